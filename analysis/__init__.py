@@ -1,0 +1,1 @@
+"""Analysis: Wilson intervals, factorial decomposition, pairwise differences, figures."""

@@ -1,0 +1,1 @@
+"""The `mpreg` command line: thin typer commands over the Python API."""

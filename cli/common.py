@@ -1,0 +1,125 @@
+"""Options and output helpers shared by every command (kept light: no heavy imports)."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable, Sequence
+from enum import Enum
+from typing import Annotated, Any
+
+import typer
+
+from mpreg.ledger.errors import MpregError
+
+DEFAULT_LEDGER = "sqlite:///mpreg.db"
+
+LedgerOpt = Annotated[
+    str,
+    typer.Option(
+        "--ledger",
+        envvar="MPREG_LEDGER",
+        help="Ledger URL (sqlite:///FILE or postgresql+psycopg://...).",
+        show_default=True,
+    ),
+]
+
+
+class Format(str, Enum):
+    """Output formats for tabular data on stdout."""
+
+    table = "table"
+    csv = "csv"
+    json = "json"
+
+
+FormatOpt = Annotated[Format, typer.Option("--format", "-f", help="Output format on stdout.")]
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def emit_rows(rows: Sequence[dict[str, Any]], fmt: Format | str, columns: Sequence[str] | None = None,
+              title: str | None = None) -> None:
+    """Write rows to stdout as a rich table, CSV or JSON (data on stdout, nothing else)."""
+    fmt = Format(fmt)
+    cols = list(columns) if columns is not None else (list(rows[0]) if rows else [])
+    if fmt is Format.json:
+        sys.stdout.write(json.dumps([{c: r.get(c) for c in cols} for r in rows], indent=2,
+                                    default=str) + "\n")
+    elif fmt is Format.csv:
+        import csv
+
+        writer = csv.DictWriter(sys.stdout, fieldnames=cols, extrasaction="ignore",
+                                lineterminator="\n")
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({c: _cell(r.get(c)) for c in cols})
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=title)
+        for c in cols:
+            table.add_column(c)
+        for r in rows:
+            table.add_row(*(_cell(r.get(c)) for c in cols))
+        Console(soft_wrap=True).print(table)
+
+
+def emit_json(obj: Any) -> None:
+    """Write one JSON document to stdout."""
+    sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
+
+
+def note(message: str) -> None:
+    """A diagnostic line on stderr."""
+    sys.stderr.write(message + "\n")
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print one error line on stderr and return the Exit to raise."""
+    sys.stderr.write(f"mpreg: error: {message}\n")
+    return typer.Exit(code)
+
+
+def _guarded(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn bad input (MpregError, OS errors on user paths) into one stderr line, exit 2."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except MpregError as exc:
+            text = str(exc).strip().splitlines()
+            raise fail(text[0] if text else type(exc).__name__) from None
+        except OSError as exc:
+            where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+            raise fail(f"{exc.strerror or exc}{where}") from None
+
+    return wrapper
+
+
+class App(typer.Typer):
+    """typer.Typer whose commands report MpregError as one line instead of a traceback."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        kwargs.setdefault("pretty_exceptions_enable", False)
+        kwargs.setdefault("add_completion", False)
+        kwargs.setdefault("no_args_is_help", True)
+        super().__init__(**kwargs)
+
+    def command(self, *args: Any, **kwargs: Any) -> Callable[[Callable[..., Any]], Any]:
+        decorator = super().command(*args, **kwargs)
+
+        def register(func: Callable[..., Any]) -> Callable[..., Any]:
+            decorator(_guarded(func))
+            return func
+
+        return register

@@ -1,0 +1,48 @@
+"""Entry point of the `mpreg` command: one app, a sub-app or command per room.
+
+Every command is a few lines over the Python API; bad input (MpregError) is printed as one
+line on stderr with exit status 2 (see `mpreg.cli.common.App`). Command modules import
+nothing heavy at module level, so `mpreg --help` stays instant.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from mpreg.cli.common import App
+
+app = App(help="mpreg: preregistered, trial-level replication of motion-prior regularization.")
+
+
+def _register() -> None:
+    import importlib
+
+    for name in ("ledger_cmd", "report_cmd", "replicate_cmd", "demos_cmd", "train_cmd",
+                 "run_cmd", "quickstart_cmd"):
+        try:
+            module = importlib.import_module(f"mpreg.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"mpreg.cli.{name}":
+                raise
+            continue
+        module.register(app)
+
+
+_register()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", help="Print the version and exit."),
+) -> None:
+    """mpreg: preregistered, trial-level replication of motion-prior regularization."""
+    if version:
+        from importlib.metadata import version as _v
+
+        typer.echo(_v("mpreg"))
+        raise typer.Exit()
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()

@@ -1,0 +1,1 @@
+"""The diffusion policy, the motion-prior regularizers, and training."""

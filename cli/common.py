@@ -10,7 +10,6 @@ from enum import Enum
 from typing import Annotated, Any
 
 import typer
-
 from mpreg.ledger.errors import MpregError
 
 DEFAULT_LEDGER = "sqlite:///mpreg.db"
@@ -45,19 +44,25 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def emit_rows(rows: Sequence[dict[str, Any]], fmt: Format | str, columns: Sequence[str] | None = None,
-              title: str | None = None) -> None:
+def emit_rows(
+    rows: Sequence[dict[str, Any]],
+    fmt: Format | str,
+    columns: Sequence[str] | None = None,
+    title: str | None = None,
+) -> None:
     """Write rows to stdout as a rich table, CSV or JSON (data on stdout, nothing else)."""
     fmt = Format(fmt)
     cols = list(columns) if columns is not None else (list(rows[0]) if rows else [])
     if fmt is Format.json:
-        sys.stdout.write(json.dumps([{c: r.get(c) for c in cols} for r in rows], indent=2,
-                                    default=str) + "\n")
+        sys.stdout.write(
+            json.dumps([{c: r.get(c) for c in cols} for r in rows], indent=2, default=str) + "\n"
+        )
     elif fmt is Format.csv:
         import csv
 
-        writer = csv.DictWriter(sys.stdout, fieldnames=cols, extrasaction="ignore",
-                                lineterminator="\n")
+        writer = csv.DictWriter(
+            sys.stdout, fieldnames=cols, extrasaction="ignore", lineterminator="\n"
+        )
         writer.writeheader()
         for r in rows:
             writer.writerow({c: _cell(r.get(c)) for c in cols})

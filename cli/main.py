@@ -8,7 +8,6 @@ nothing heavy at module level, so `mpreg --help` stays instant.
 from __future__ import annotations
 
 import typer
-
 from mpreg.cli.common import App
 
 app = App(help="mpreg: preregistered, trial-level replication of motion-prior regularization.")
@@ -17,8 +16,15 @@ app = App(help="mpreg: preregistered, trial-level replication of motion-prior re
 def _register() -> None:
     import importlib
 
-    for name in ("ledger_cmd", "report_cmd", "replicate_cmd", "demos_cmd", "train_cmd",
-                 "run_cmd", "quickstart_cmd"):
+    for name in (
+        "ledger_cmd",
+        "report_cmd",
+        "replicate_cmd",
+        "demos_cmd",
+        "train_cmd",
+        "run_cmd",
+        "quickstart_cmd",
+    ):
         try:
             module = importlib.import_module(f"mpreg.cli.{name}")
         except ModuleNotFoundError as exc:

@@ -1,0 +1,170 @@
+"""`mpreg ledger ...`: create, import, export, list, correct and verify a trial ledger."""
+
+from __future__ import annotations
+
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from mpreg.cli.common import App, Format, FormatOpt, LedgerOpt, emit_rows, fail, note
+
+app = App(help="The trial ledger: append-only, hash-chained, durable.")
+
+TRIAL_COLUMNS = [
+    "id",
+    "setting",
+    "condition",
+    "seed",
+    "checkpoint",
+    "runner",
+    "success",
+    "aborted",
+    "abort_reason",
+    "excluded",
+    "effective_success",
+    "started_at",
+    "executed_jerk_rms",
+    "duration_s",
+    "slot_id",
+    "hash",
+]
+
+
+class ExportFormat(str, Enum):
+    csv = "csv"
+    json = "json"
+    parquet = "parquet"
+
+
+def _open(url: str):
+    from mpreg.ledger.store import Ledger
+
+    return Ledger.open(url)
+
+
+@app.command("init")
+def init(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+    """Create a ledger (or check an existing one is current)."""
+    from mpreg.ledger.store import Ledger
+
+    with Ledger.init(ledger) as lg:
+        n, head = lg.head()
+        meta = lg.meta()
+    note(f"ledger {ledger}: schema version {meta['schema_version']}, {n} trials")
+    typer.echo(f"{n}:{head}")
+
+
+@app.command("import")
+def import_(
+    file: Annotated[Path, typer.Argument(help="Trial CSV (see README for columns).")],
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Import trials from CSV, validated as a whole: all rows or none."""
+    from mpreg.ledger.csvio import import_csv
+
+    with _open(ledger) as lg:
+        added = import_csv(lg, file)
+        n, head = lg.head()
+    note(f"imported {len(added)} trials from {file}")
+    typer.echo(f"{n}:{head}")
+
+
+@app.command("export")
+def export(
+    fmt: Annotated[ExportFormat, typer.Option("--format", "-f")] = ExportFormat.csv,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="File (default stdout).")] = None,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Export trials as recorded, in the columns `import` reads (so an export imports back)."""
+    from mpreg.ledger.csvio import export_rows, write_export
+
+    with _open(ledger) as lg:
+        rows = export_rows(lg)
+    write_export(rows, fmt.value, out=sys.stdout, path=out)
+
+
+@app.command("trials")
+def trials(
+    setting: Annotated[str | None, typer.Option(help="Only this setting.")] = None,
+    condition: Annotated[str | None, typer.Option(help="Only this condition.")] = None,
+    runner: Annotated[str | None, typer.Option(help="Only this runner.")] = None,
+    limit: Annotated[int | None, typer.Option(help="At most this many rows.")] = None,
+    fmt: FormatOpt = Format.table,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """List trials with corrections applied."""
+    with _open(ledger) as lg:
+        rows = lg.trials(setting=setting, condition=condition, runner=runner, limit=limit)
+    for r in rows:
+        r["checkpoint"] = (
+            r["checkpoint_sha256"][:12] if fmt is Format.table else r["checkpoint_sha256"]
+        )
+        if fmt is Format.table:
+            r["hash"] = r["hash"][:12]
+    emit_rows(rows, fmt, TRIAL_COLUMNS if fmt is Format.table else None, title="trials")
+
+
+@app.command("correct")
+def correct(
+    trial_id: Annotated[int, typer.Argument(help="Trial id.")],
+    reason: Annotated[str, typer.Option(help="Why (required).")],
+    operator: Annotated[str, typer.Option(help="Who makes the correction.")],
+    exclude: Annotated[bool, typer.Option("--exclude", help="Exclude the trial.")] = False,
+    success: Annotated[
+        bool | None, typer.Option("--success/--failure", help="Relabel the outcome.")
+    ] = None,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Append a correction to a trial: exclude it, or relabel its outcome. Nothing is erased."""
+    if exclude == (success is not None):
+        raise fail("give exactly one of --exclude or --success/--failure")
+    with _open(ledger) as lg:
+        cid = lg.correct(
+            trial_id, "exclude" if exclude else "relabel", reason, operator, new_success=success
+        )
+    typer.echo(str(cid))
+
+
+@app.command("verify")
+def verify(
+    expect: Annotated[
+        str | None, typer.Option(help="COUNT:HASH from `head`, to detect truncation.")
+    ] = None,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Recompute the hash chain; exit 1 and name the first bad row if it does not hold."""
+    with _open(ledger) as lg:
+        res = lg.verify(expect=expect)
+    if not res.ok:
+        where = f" (first bad trial: {res.first_bad_id})" if res.first_bad_id else ""
+        sys.stderr.write(f"mpreg: ledger verify FAILED: {res.message}{where}\n")
+        raise typer.Exit(1)
+    typer.echo(f"ok {res.count}:{res.head}")
+
+
+@app.command("head")
+def head(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+    """Print COUNT:HASH, the trial count and head hash a paper or commit can quote."""
+    with _open(ledger) as lg:
+        n, h = lg.head()
+    typer.echo(f"{n}:{h}")
+
+
+@app.command("summary")
+def summary(fmt: FormatOpt = Format.table, ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+    """Successes and trials per setting (corrections applied)."""
+    with _open(ledger) as lg:
+        rows = lg.summary()
+    emit_rows(
+        rows,
+        fmt,
+        ["setting", "successes", "trials", "rate", "aborts", "excluded"],
+        title="ledger summary",
+    )
+
+
+def register(root: typer.Typer) -> None:
+    """Attach `mpreg ledger` to the root app."""
+    root.add_typer(app, name="ledger")

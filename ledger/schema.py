@@ -1,0 +1,184 @@
+"""The ledger's tables (SQLAlchemy Core), its schema version and its append-only triggers.
+
+Timestamps are ISO-8601 UTC text (``2026-12-12T12:00:00.000000Z``) so that a trial's canonical
+content, and hence its hash, is byte-identical on SQLite and PostgreSQL.
+"""
+
+from __future__ import annotations
+
+from mpreg.ledger.vocabulary import METRICS
+from sqlalchemy import (
+    Boolean,
+    Column,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Table,
+    Text,
+    UniqueConstraint,
+)
+
+SCHEMA_VERSION = 1
+
+metadata = MetaData()
+
+ledger_meta = Table(
+    "ledger_meta",
+    metadata,
+    Column("key", String(64), primary_key=True),
+    Column("value", Text, nullable=False),
+)
+
+protocols = Table(
+    "protocols",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("title", Text, nullable=False),
+    Column("version", String(64), nullable=False),
+    Column("sha256", String(64), nullable=False, unique=True),
+    Column("text", Text, nullable=False),
+    Column("settings_json", Text, nullable=False),
+    Column("conditions_json", Text, nullable=False),
+    Column("locked_at", String(32), nullable=False),
+    Column("amends_id", Integer, ForeignKey("protocols.id"), nullable=True),
+    Column("amendment_reason", Text, nullable=True),
+)
+
+checkpoints = Table(
+    "checkpoints",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("sha256", String(64), nullable=False, unique=True),
+    Column("setting", String(64), nullable=False),
+    Column("training_seed", Integer, nullable=True),
+    Column("demos_sha256", String(64), nullable=True),
+    Column("weights_json", Text, nullable=True),
+    Column("config_json", Text, nullable=True),
+    Column("iterations", Integer, nullable=True),
+    Column("path", Text, nullable=True),
+    Column("software_version", String(64), nullable=True),
+    Column("external", Boolean, nullable=False),
+    Column("registered_at", String(32), nullable=False),
+)
+
+slots = Table(
+    "slots",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("protocol_id", Integer, ForeignKey("protocols.id"), nullable=False),
+    Column("position", Integer, nullable=False),
+    Column("block", Integer, nullable=False),
+    Column("setting", String(64), nullable=False),
+    Column("condition", String(64), nullable=False),
+    Column("replicate", Integer, nullable=False),
+    Column("training_run", Integer, nullable=False),
+    Column("blind_code", String(32), nullable=False),
+    Column("trial_seed", Integer, nullable=False),
+    UniqueConstraint("protocol_id", "position", name="uq_slot_position"),
+)
+
+_metric_columns = [Column(name, Float, nullable=True) for name in METRICS]
+
+trials = Table(
+    "trials",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("setting", String(64), nullable=False),
+    Column("condition", String(64), nullable=False),
+    Column("seed", Integer, nullable=False),
+    Column("checkpoint_id", Integer, ForeignKey("checkpoints.id"), nullable=False),
+    Column("runner", String(16), nullable=False),
+    Column("operator", String(128), nullable=True),
+    Column("started_at", String(32), nullable=True),
+    Column("ended_at", String(32), nullable=True),
+    Column("success", Boolean, nullable=False),
+    Column("aborted", Boolean, nullable=False),
+    Column("abort_reason", Text, nullable=True),
+    Column("note", Text, nullable=True),
+    *_metric_columns,
+    Column("phase_reached", String(32), nullable=True),
+    # JSON: the success/abort criteria and condition magnitudes this trial ran under.
+    Column("run_params", Text, nullable=True),
+    Column("software_version", String(64), nullable=False),
+    Column("protocol_id", Integer, ForeignKey("protocols.id"), nullable=True),
+    Column("slot_id", Integer, ForeignKey("slots.id"), nullable=True, unique=True),
+    Column("recorded_at", String(32), nullable=False),
+    Column("prev_hash", String(64), nullable=False),
+    Column("hash", String(64), nullable=False),
+)
+
+Index("ix_trials_setting_condition", trials.c.setting, trials.c.condition)
+
+corrections = Table(
+    "corrections",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("trial_id", Integer, ForeignKey("trials.id"), nullable=False),
+    Column("action", String(16), nullable=False),
+    Column("new_success", Boolean, nullable=True),
+    Column("operator", String(128), nullable=False),
+    Column("reason", Text, nullable=False),
+    Column("created_at", String(32), nullable=False),
+)
+
+Index("ix_corrections_trial", corrections.c.trial_id)
+
+# Tables whose rows are final once written: the database refuses UPDATE and DELETE on them.
+IMMUTABLE_TABLES = ("protocols", "checkpoints", "slots", "trials", "corrections")
+
+# Columns of a trial that its hash covers, in canonical order.
+HASHED_COLUMNS = tuple(c.name for c in trials.columns if c.name not in ("prev_hash", "hash"))
+
+# Trials as readers should see them: corrections applied, originals untouched.
+EFFECTIVE_VIEW = "trials_effective"
+EFFECTIVE_VIEW_SQL = f"""
+CREATE VIEW {EFFECTIVE_VIEW} AS
+SELECT t.*,
+  CASE WHEN EXISTS (SELECT 1 FROM corrections c
+                    WHERE c.trial_id = t.id AND c.action = 'exclude')
+       THEN 1 ELSE 0 END AS excluded,
+  COALESCE((SELECT c.new_success FROM corrections c
+            WHERE c.trial_id = t.id AND c.action = 'relabel'
+            ORDER BY c.id DESC LIMIT 1), t.success) AS effective_success
+FROM trials t
+"""
+
+
+def sqlite_trigger_sql() -> list[str]:
+    """Triggers that make the immutable tables append-only on SQLite."""
+    out = []
+    for table in IMMUTABLE_TABLES:
+        for op in ("UPDATE", "DELETE"):
+            out.append(
+                f"CREATE TRIGGER {table}_no_{op.lower()} BEFORE {op} ON {table} "
+                f"BEGIN SELECT RAISE(ABORT, 'mpreg ledger is append-only: {op} on {table} "
+                f"refused'); END"
+            )
+    return out
+
+
+def postgres_trigger_sql() -> list[str]:
+    """Triggers that make the immutable tables append-only on PostgreSQL."""
+    out = [
+        "CREATE OR REPLACE FUNCTION mpreg_append_only() RETURNS trigger AS $$ BEGIN "
+        "RAISE EXCEPTION 'mpreg ledger is append-only: % on % refused', TG_OP, TG_TABLE_NAME; "
+        "END; $$ LANGUAGE plpgsql"
+    ]
+    for table in IMMUTABLE_TABLES:
+        out.append(
+            f"CREATE TRIGGER {table}_append_only BEFORE UPDATE OR DELETE ON {table} "
+            f"FOR EACH ROW EXECUTE FUNCTION mpreg_append_only()"
+        )
+        out.append(
+            f"CREATE TRIGGER {table}_no_truncate BEFORE TRUNCATE ON {table} "
+            f"FOR EACH STATEMENT EXECUTE FUNCTION mpreg_append_only()"
+        )
+    return out
+
+
+def expected_trigger_count(dialect: str) -> int:
+    """How many append-only triggers a healthy ledger has (checked by verify)."""
+    return len(IMMUTABLE_TABLES) * 2

@@ -1,0 +1,800 @@
+"""The Ledger API: open by URL, append trials durably, correct them, verify the chain.
+
+Every write is one transaction committed before the call returns. Writers serialise on the
+chain head (SQLite: ``BEGIN IMMEDIATE``; PostgreSQL: a transaction-scoped advisory lock), so
+any number of processes may append at once and the chain stays a single valid sequence.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _pkg_version
+from typing import Any
+
+from mpreg.ledger import schema as S
+from mpreg.ledger.chain import GENESIS, trial_hash
+from mpreg.ledger.engine import make_engine, resolve_url, sqlite_path
+from mpreg.ledger.errors import LedgerError
+from mpreg.ledger.vocabulary import CONDITIONS, METRICS, PHASES, RUNNERS, SETTINGS
+from sqlalchemy import case, column, func, inspect, select, table, text, true
+from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
+
+_PG_LOCK_KEY = 0x6D70726567  # "mpreg"
+CORRECTION_ACTIONS = ("exclude", "relabel")
+
+
+def utcnow() -> str:
+    """Current UTC time in the ledger's canonical text form."""
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def normalise_time(value: Any) -> str | None:
+    """Parse an ISO-8601 time (naive means UTC) into the canonical UTC text form."""
+    if value is None or value == "":
+        return None
+    if isinstance(value, datetime):
+        dt = value
+    else:
+        try:
+            dt = datetime.fromisoformat(str(value).strip().replace("Z", "+00:00"))
+        except ValueError as exc:
+            raise LedgerError(f"not an ISO-8601 time: {value!r}") from exc
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=UTC)
+    return dt.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def software_version() -> str:
+    """The installed mpreg version, recorded with every trial and checkpoint."""
+    try:
+        return _pkg_version("mpreg")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+@dataclass(frozen=True)
+class VerifyResult:
+    """Outcome of recomputing the chain: ok, trial count, head hash, and what failed first."""
+
+    ok: bool
+    count: int
+    head: str
+    first_bad_id: int | None = None
+    message: str = "chain valid"
+
+
+@dataclass(frozen=True)
+class Vocabulary:
+    """The setting and condition names valid for new trials."""
+
+    settings: tuple[str, ...]
+    conditions: tuple[str, ...]
+
+
+def _bool(value: Any, field: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("true", "1"):
+            return True
+        if v in ("false", "0"):
+            return False
+    raise LedgerError(f"{field} must be true/false or 1/0, got {value!r}")
+
+
+def _int(value: Any, field: str) -> int:
+    if isinstance(value, bool):
+        raise LedgerError(f"{field} must be an integer, got {value!r}")
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            pass
+    raise LedgerError(f"{field} must be an integer, got {value!r}")
+
+
+def _float(value: Any, field: str) -> float | None:
+    if value is None or (isinstance(value, str) and value.strip() == ""):
+        return None
+    if isinstance(value, bool):
+        raise LedgerError(f"{field} must be a number, got {value!r}")
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise LedgerError(f"{field} must be a number, got {value!r}") from None
+    if math.isnan(out):
+        return None
+    if not math.isfinite(out):
+        raise LedgerError(f"{field} must be finite, got {value!r}")
+    return out
+
+
+def _json_text(value: Any) -> str | None:
+    """Run parameters as canonical JSON text (a dict is serialised with sorted keys)."""
+    if value is None or value == "":
+        return None
+    if isinstance(value, str):
+        try:
+            value = json.loads(value)
+        except json.JSONDecodeError:
+            raise LedgerError("run_params must be JSON") from None
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def _text(value: Any) -> str | None:
+    if value is None:
+        return None
+    s = str(value)
+    return s if s.strip() != "" else None
+
+
+class Ledger:
+    """An open ledger. Use ``Ledger.open(url)`` (or ``Ledger.init(url)`` to create one)."""
+
+    def __init__(self, engine: Engine, url: str) -> None:
+        self.engine = engine
+        self.url = url
+        self.dialect = engine.dialect.name
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def init(cls, url: str | None = None) -> Ledger:
+        """Create a new ledger at ``url`` (or open it if it already is a current ledger)."""
+        return cls.open(url, create=True)
+
+    @classmethod
+    def open(cls, url: str | None = None, create: bool = False) -> Ledger:
+        """Open a ledger, checking its schema version and applying migrations if older."""
+        url = resolve_url(url)
+        path = sqlite_path(url)
+        if path is not None:
+            if not path.exists() and not create:
+                raise LedgerError(f"no ledger at {path} (create one with `mpreg ledger init`)")
+            if create and not path.parent.exists():
+                raise LedgerError(f"cannot create ledger at {path}: directory does not exist")
+        engine = make_engine(url)
+        ledger = cls(engine, url)
+        try:
+            ledger._check_schema(create)
+        except LedgerError:
+            engine.dispose()
+            raise
+        except (DBAPIError, SQLAlchemyError) as exc:
+            engine.dispose()
+            raise LedgerError(f"cannot open ledger {url}: {_db_message(exc)}") from exc
+        return ledger
+
+    def close(self) -> None:
+        """Release the engine's connections."""
+        self.engine.dispose()
+
+    def __enter__(self) -> Ledger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check_schema(self, create: bool) -> None:
+        names = set(inspect(self.engine).get_table_names())
+        if "ledger_meta" not in names:
+            if names:
+                raise LedgerError(f"{self.url} is a database but not an mpreg ledger")
+            if not create:
+                raise LedgerError(f"{self.url} is not an mpreg ledger (run `mpreg ledger init`)")
+            self._create()
+            return
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(S.ledger_meta.c.value).where(S.ledger_meta.c.key == "schema_version")
+            ).first()
+        try:
+            found = int(row[0]) if row else None
+        except ValueError:
+            found = None
+        if found is None:
+            raise LedgerError(f"{self.url}: ledger has an unknown schema version")
+        if found > S.SCHEMA_VERSION:
+            raise LedgerError(
+                f"{self.url}: ledger schema version {found} is newer than this mpreg supports "
+                f"({S.SCHEMA_VERSION}); upgrade mpreg"
+            )
+        if found < S.SCHEMA_VERSION:
+            from mpreg.ledger.migrations import migrate
+
+            migrate(self.engine, found)
+
+    def _create(self) -> None:
+        with self.engine.begin() as conn:
+            S.metadata.create_all(conn)
+            conn.exec_driver_sql(S.EFFECTIVE_VIEW_SQL)
+            triggers = (
+                S.sqlite_trigger_sql() if self.dialect == "sqlite" else S.postgres_trigger_sql()
+            )
+            for sql in triggers:
+                conn.exec_driver_sql(sql)
+            conn.execute(
+                S.ledger_meta.insert(),
+                [
+                    {"key": "schema_version", "value": str(S.SCHEMA_VERSION)},
+                    {"key": "created_at", "value": utcnow()},
+                    {"key": "created_by", "value": software_version()},
+                ],
+            )
+
+    @contextmanager
+    def _write(self) -> Iterator[Connection]:
+        """One serialised write transaction, committed on exit (or rolled back whole)."""
+        try:
+            with self.engine.begin() as conn:
+                if self.dialect == "postgresql":
+                    conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK_KEY})
+                yield conn
+        except IntegrityError as exc:
+            raise LedgerError(f"ledger refused the write: {_db_message(exc)}") from exc
+        except DBAPIError as exc:
+            raise LedgerError(f"ledger write failed: {_db_message(exc)}") from exc
+
+    @staticmethod
+    def _next_id(conn: Connection, table) -> int:
+        return int(conn.execute(select(func.coalesce(func.max(table.c.id), 0))).scalar_one()) + 1
+
+    # ------------------------------------------------------------- vocabulary
+    def vocabulary(self, conn: Connection | None = None) -> Vocabulary:
+        """Valid names: the latest locked protocol's, else the canonical ones."""
+        stmt = (
+            select(S.protocols.c.settings_json, S.protocols.c.conditions_json)
+            .order_by(S.protocols.c.id.desc())
+            .limit(1)
+        )
+        if conn is not None:
+            row = conn.execute(stmt).first()
+        else:
+            with self.engine.connect() as c:
+                row = c.execute(stmt).first()
+        if row is None:
+            return Vocabulary(tuple(SETTINGS), CONDITIONS)
+        return Vocabulary(tuple(json.loads(row[0])), tuple(json.loads(row[1])))
+
+    # ------------------------------------------------------------ checkpoints
+    def register_checkpoint(
+        self,
+        sha256: str,
+        setting: str,
+        training_seed: int | None = None,
+        demos_sha256: str | None = None,
+        weights: Mapping[str, float] | None = None,
+        config: Mapping[str, Any] | None = None,
+        iterations: int | None = None,
+        path: str | None = None,
+        software_version: str | None = None,
+        external: bool = False,
+    ) -> int:
+        """Register a checkpoint by content hash; re-registering the same content is a no-op."""
+        sha256 = sha256.strip().lower()
+        if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):
+            raise LedgerError(f"checkpoint sha256 must be 64 hex digits, got {sha256!r}")
+        row = {
+            "sha256": sha256,
+            "setting": setting,
+            "training_seed": training_seed,
+            "demos_sha256": demos_sha256,
+            "weights_json": json.dumps(dict(weights), sort_keys=True) if weights else None,
+            "config_json": json.dumps(config, sort_keys=True, default=str) if config else None,
+            "iterations": iterations,
+            "path": path,
+            "software_version": software_version,
+            "external": bool(external),
+        }
+        with self._write() as conn:
+            return self._register_checkpoint(conn, row)
+
+    def _register_checkpoint(self, conn: Connection, row: dict[str, Any]) -> int:
+        existing = conn.execute(
+            select(S.checkpoints).where(S.checkpoints.c.sha256 == row["sha256"])
+        ).first()
+        if existing is not None:
+            ex = existing._mapping
+            if ex["setting"] != row["setting"]:
+                raise LedgerError(
+                    f"checkpoint {row['sha256'][:12]} is registered for setting "
+                    f"{ex['setting']!r}, not {row['setting']!r}"
+                )
+            return int(ex["id"])
+        new_id = self._next_id(conn, S.checkpoints)
+        conn.execute(S.checkpoints.insert().values(id=new_id, registered_at=utcnow(), **row))
+        return new_id
+
+    def checkpoint(self, ref: int | str) -> dict[str, Any] | None:
+        """A checkpoint by id or sha256 (or a unique sha256 prefix of 8+ digits)."""
+        with self.engine.connect() as conn:
+            return self._find_checkpoint(conn, ref)
+
+    @staticmethod
+    def _find_checkpoint(conn: Connection, ref: int | str) -> dict[str, Any] | None:
+        c = S.checkpoints.c
+        if isinstance(ref, int) or (
+            isinstance(ref, str) and ref.strip().isdigit() and len(ref.strip()) < 8
+        ):
+            row = conn.execute(select(S.checkpoints).where(c.id == int(ref))).first()
+        else:
+            ref = str(ref).strip().lower()
+            if len(ref) == 64:
+                row = conn.execute(select(S.checkpoints).where(c.sha256 == ref)).first()
+            elif len(ref) >= 8:
+                rows = conn.execute(
+                    select(S.checkpoints).where(c.sha256.like(ref + "%"))
+                ).fetchall()
+                if len(rows) > 1:
+                    raise LedgerError(f"checkpoint prefix {ref!r} is ambiguous")
+                row = rows[0] if rows else None
+            else:
+                row = None
+        return _checkpoint_dict(row) if row is not None else None
+
+    def checkpoints(self) -> list[dict[str, Any]]:
+        """All registered checkpoints, oldest first."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(select(S.checkpoints).order_by(S.checkpoints.c.id)).fetchall()
+        return [_checkpoint_dict(r) for r in rows]
+
+    # ----------------------------------------------------------------- trials
+    def validate_trial(self, record: Mapping[str, Any], vocab: Vocabulary) -> dict[str, Any]:
+        """Check and normalise one trial record; raises LedgerError naming the bad field."""
+        allowed = {
+            "setting", "condition", "seed", "checkpoint", "checkpoint_id", "runner", "operator",
+            "started_at", "ended_at", "success", "abort", "aborted", "abort_reason", "note",
+            "phase_reached", "software_version", "protocol_id", "slot_id", "run_params",
+            *METRICS,
+        }  # fmt: skip
+        extra = set(record) - allowed
+        if extra:
+            raise LedgerError(f"unknown trial field(s): {', '.join(sorted(extra))}")
+        for field in ("setting", "condition", "seed", "success"):
+            if record.get(field) is None or record.get(field) == "":
+                raise LedgerError(f"trial is missing {field}")
+        setting = str(record["setting"]).strip()
+        condition = str(record["condition"]).strip()
+        if setting not in vocab.settings:
+            raise LedgerError(f"unknown setting {setting!r} (valid: {', '.join(vocab.settings)})")
+        if condition not in vocab.conditions:
+            raise LedgerError(
+                f"unknown condition {condition!r} (valid: {', '.join(vocab.conditions)})"
+            )
+        aborted_raw = record.get("aborted", record.get("abort", False))
+        success = _bool(record["success"], "success")
+        aborted = _bool(aborted_raw if aborted_raw not in (None, "") else False, "abort")
+        if success and aborted:
+            raise LedgerError("a trial cannot both succeed and abort (an abort is a failure)")
+        runner = str(record.get("runner") or "import").strip()
+        if runner not in RUNNERS:
+            raise LedgerError(f"unknown runner {runner!r} (valid: {', '.join(RUNNERS)})")
+        phase = _text(record.get("phase_reached"))
+        if phase is not None and phase not in PHASES:
+            raise LedgerError(f"unknown phase_reached {phase!r} (valid: {', '.join(PHASES)})")
+        out: dict[str, Any] = {
+            "setting": setting,
+            "condition": condition,
+            "seed": _int(record["seed"], "seed"),
+            "runner": runner,
+            "operator": _text(record.get("operator")),
+            "started_at": normalise_time(record.get("started_at")),
+            "ended_at": normalise_time(record.get("ended_at")),
+            "success": success,
+            "aborted": aborted,
+            "abort_reason": _text(record.get("abort_reason")),
+            "note": _text(record.get("note")),
+            "phase_reached": phase,
+            "run_params": _json_text(record.get("run_params")),
+            "software_version": _text(record.get("software_version")) or software_version(),
+            "protocol_id": None
+            if record.get("protocol_id") in (None, "")
+            else _int(record["protocol_id"], "protocol_id"),
+            "slot_id": None
+            if record.get("slot_id") in (None, "")
+            else _int(record["slot_id"], "slot_id"),
+        }
+        for m in METRICS:
+            out[m] = _float(record.get(m), m)
+        if out["started_at"] and out["ended_at"] and out["ended_at"] < out["started_at"]:
+            raise LedgerError("ended_at is before started_at")
+        ref = record.get("checkpoint_id", record.get("checkpoint"))
+        if ref is None or str(ref).strip() == "":
+            raise LedgerError("trial is missing checkpoint")
+        out["_checkpoint_ref"] = ref
+        return out
+
+    def _resolve_checkpoint(self, conn: Connection, rec: dict[str, Any]) -> int:
+        ref = rec.pop("_checkpoint_ref")
+        found = self._find_checkpoint(conn, ref)
+        if found is not None:
+            if found["setting"] != rec["setting"]:
+                raise LedgerError(
+                    f"checkpoint {found['sha256'][:12]} belongs to setting {found['setting']!r}, "
+                    f"not {rec['setting']!r}"
+                )
+            return int(found["id"])
+        ref_s = str(ref).strip().lower()
+        if len(ref_s) == 64 and all(c in "0123456789abcdef" for c in ref_s):
+            return self._register_checkpoint(
+                conn,
+                {"sha256": ref_s, "setting": rec["setting"], "training_seed": None,
+                 "demos_sha256": None, "weights_json": None, "config_json": None,
+                 "iterations": None, "path": None, "software_version": None, "external": True},
+            )  # fmt: skip
+        raise LedgerError(f"unknown checkpoint {ref!r} (give a registered id or a sha256)")
+
+    def append_trial(self, record: Mapping[str, Any]) -> dict[str, Any]:
+        """Validate and append one trial in its own durable transaction; returns id and hash."""
+        return self.append_trials([record])[0]
+
+    def append_trials(self, records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+        """Validate all records, then append them in one transaction: all or none."""
+        with self._write() as conn:
+            vocab = self.vocabulary(conn)
+            clean = []
+            for i, r in enumerate(records):
+                try:
+                    clean.append(self.validate_trial(r, vocab))
+                except LedgerError as exc:
+                    where = f"row {i + 1}: " if len(records) > 1 else ""
+                    raise LedgerError(f"{where}{exc}") from None
+            return self._insert_trials(conn, clean)
+
+    def _insert_trials(self, conn: Connection, clean: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        head = conn.execute(
+            select(S.trials.c.id, S.trials.c.hash).order_by(S.trials.c.id.desc()).limit(1)
+        ).first()
+        next_id, prev = (int(head[0]) + 1, head[1]) if head else (1, GENESIS)
+        ckpt_cache: dict[tuple[str, str], int] = {}
+        rows = []
+        now = utcnow()
+        for rec in clean:
+            key = (str(rec["_checkpoint_ref"]), rec["setting"])
+            if key in ckpt_cache:
+                rec.pop("_checkpoint_ref")
+                rec["checkpoint_id"] = ckpt_cache[key]
+            else:
+                rec["checkpoint_id"] = ckpt_cache[key] = self._resolve_checkpoint(conn, rec)
+            rec["id"] = next_id
+            rec["recorded_at"] = now
+            rec["prev_hash"] = prev
+            rec["hash"] = prev = trial_hash(prev, rec)
+            rows.append(rec)
+            next_id += 1
+        if rows:
+            conn.execute(S.trials.insert(), rows)
+        return [{"id": r["id"], "hash": r["hash"], "slot_id": r["slot_id"]} for r in rows]
+
+    def trials(
+        self,
+        setting: str | None = None,
+        condition: str | None = None,
+        runner: str | None = None,
+        protocol_id: int | None = None,
+        include_excluded: bool = True,
+        limit: int | None = None,
+    ) -> list[dict[str, Any]]:
+        """Trials with corrections applied (``excluded``, ``effective_success``), by id."""
+        view = _effective_view()
+        stmt = select(view, S.checkpoints.c.sha256.label("checkpoint_sha256")).join(
+            S.checkpoints, S.checkpoints.c.id == view.c.checkpoint_id
+        )
+        if setting:
+            stmt = stmt.where(view.c.setting == setting)
+        if condition:
+            stmt = stmt.where(view.c.condition == condition)
+        if runner:
+            stmt = stmt.where(view.c.runner == runner)
+        if protocol_id is not None:
+            stmt = stmt.where(view.c.protocol_id == protocol_id)
+        if not include_excluded:
+            stmt = stmt.where(view.c.excluded == 0)
+        stmt = stmt.order_by(view.c.id)
+        if limit:
+            stmt = stmt.limit(limit)
+        with self.engine.connect() as conn:
+            rows = conn.execute(stmt).fetchall()
+        out = []
+        for r in rows:
+            d = dict(r._mapping)
+            d["success"] = bool(d["success"])
+            d["aborted"] = bool(d["aborted"])
+            d["excluded"] = bool(d["excluded"])
+            d["effective_success"] = bool(d["effective_success"])
+            out.append(d)
+        return out
+
+    def summary(self) -> list[dict[str, Any]]:
+        """Per-setting counts (corrections applied), aggregated in SQL, Table I order."""
+        from mpreg.ledger.vocabulary import order_settings
+
+        v = _effective_view()
+        kept = case((v.c.excluded == 0, 1), else_=0)
+        won = case(((v.c.excluded == 0) & (v.c.effective_success == true()), 1), else_=0)
+        stmt = select(
+            v.c.setting,
+            func.count().label("recorded"),
+            func.sum(kept).label("trials"),
+            func.sum(won).label("successes"),
+            func.sum(case((v.c.aborted == true(), 1), else_=0)).label("aborts"),
+        ).group_by(v.c.setting)
+        with self.engine.connect() as conn:
+            rows = {r.setting: dict(r._mapping) for r in conn.execute(stmt)}
+        out = []
+        for name in order_settings(list(rows)):
+            r = rows[name]
+            n, k = int(r["trials"] or 0), int(r["successes"] or 0)
+            out.append(
+                {
+                    "setting": name,
+                    "successes": k,
+                    "trials": n,
+                    "rate": (k / n) if n else None,
+                    "aborts": int(r["aborts"] or 0),
+                    "excluded": int(r["recorded"]) - n,
+                }
+            )
+        return out
+
+    def count(self) -> int:
+        """Number of trials recorded (corrections do not change it)."""
+        with self.engine.connect() as conn:
+            return int(conn.execute(select(func.count()).select_from(S.trials)).scalar_one())
+
+    # ------------------------------------------------------------ corrections
+    def correct(
+        self,
+        trial_id: int,
+        action: str,
+        reason: str,
+        operator: str,
+        new_success: bool | None = None,
+    ) -> int:
+        """Append a correction (exclude, or relabel the outcome) naming who and why."""
+        if action not in CORRECTION_ACTIONS:
+            raise LedgerError(f"correction action must be one of {', '.join(CORRECTION_ACTIONS)}")
+        if not reason or not reason.strip():
+            raise LedgerError("a correction needs a reason")
+        if not operator or not operator.strip():
+            raise LedgerError("a correction needs an operator")
+        if action == "relabel":
+            if new_success is None:
+                raise LedgerError("relabel needs the corrected outcome (--success true|false)")
+            new_success = _bool(new_success, "success")
+        elif new_success is not None:
+            raise LedgerError("exclude takes no outcome")
+        with self._write() as conn:
+            trial = conn.execute(
+                select(S.trials.c.id, S.trials.c.aborted).where(S.trials.c.id == trial_id)
+            ).first()
+            if trial is None:
+                raise LedgerError(f"no trial with id {trial_id}")
+            if action == "relabel" and new_success and trial[1]:
+                raise LedgerError(f"trial {trial_id} aborted; an aborted trial cannot succeed")
+            new_id = self._next_id(conn, S.corrections)
+            conn.execute(
+                S.corrections.insert().values(
+                    id=new_id, trial_id=trial_id, action=action, new_success=new_success,
+                    operator=operator.strip(), reason=reason.strip(), created_at=utcnow(),
+                )
+            )  # fmt: skip
+        return new_id
+
+    def corrections(self) -> list[dict[str, Any]]:
+        """All corrections, oldest first."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(select(S.corrections).order_by(S.corrections.c.id)).fetchall()
+        return [dict(r._mapping) for r in rows]
+
+    # -------------------------------------------------------------- integrity
+    def head(self) -> tuple[int, str]:
+        """Trial count and head hash (the genesis hash for an empty ledger)."""
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(S.trials.c.id, S.trials.c.hash).order_by(S.trials.c.id.desc()).limit(1)
+            ).first()
+            n = conn.execute(select(func.count()).select_from(S.trials)).scalar_one()
+        return int(n), (row[1] if row else GENESIS)
+
+    def verify(self, expect: str | None = None, batch: int = 20_000) -> VerifyResult:
+        """Recompute the chain from genesis; name the first row that does not match.
+
+        ``expect`` is ``COUNT:HASH`` as printed by ``head``: a ledger shorter than it, or whose
+        row at COUNT does not carry HASH, has been truncated or rewritten.
+        """
+        exp_count, exp_hash = _parse_expect(expect) if expect else (None, None)
+        prev, n, expected_id = GENESIS, 0, 1
+        seen_at_expected: str | None = None
+        with self.engine.connect() as conn:
+            trig = self._trigger_count(conn)
+            last = 0
+            while True:
+                rows = conn.execute(
+                    select(S.trials).where(S.trials.c.id > last).order_by(S.trials.c.id)
+                    .limit(batch)
+                ).fetchall()  # fmt: skip
+                if not rows:
+                    break
+                for r in rows:
+                    m = r._mapping
+                    rid = int(m["id"])
+                    if rid != expected_id:
+                        return VerifyResult(
+                            False,
+                            n,
+                            prev,
+                            expected_id,
+                            f"trial {expected_id} is missing (next id is {rid})",
+                        )
+                    if m["prev_hash"] != prev:
+                        return VerifyResult(
+                            False, n, prev, rid, f"trial {rid}: previous-hash link broken"
+                        )
+                    h = trial_hash(prev, m)
+                    if h != m["hash"]:
+                        return VerifyResult(
+                            False, n, prev, rid, f"trial {rid}: content does not match its hash"
+                        )
+                    prev, n, expected_id = h, n + 1, rid + 1
+                    if exp_count is not None and n == exp_count:
+                        seen_at_expected = h
+                    last = rid
+        if trig < S.expected_trigger_count(self.dialect):
+            return VerifyResult(
+                False, n, prev, None, "append-only triggers are missing: the ledger was altered"
+            )
+        if exp_count is not None:
+            if n < exp_count:
+                return VerifyResult(
+                    False,
+                    n,
+                    prev,
+                    n + 1,
+                    f"ledger has {n} trials, expected at least {exp_count}: truncated",
+                )
+            if seen_at_expected != exp_hash:
+                return VerifyResult(
+                    False,
+                    n,
+                    prev,
+                    exp_count,
+                    f"trial {exp_count} does not carry the expected head hash",
+                )
+        return VerifyResult(True, n, prev)
+
+    def _trigger_count(self, conn: Connection) -> int:
+        if self.dialect == "sqlite":
+            sql = "SELECT count(*) FROM sqlite_master WHERE type='trigger'"
+        else:
+            sql = (
+                "SELECT count(*) FROM pg_trigger t JOIN pg_class c ON c.oid = t.tgrelid "
+                "WHERE NOT t.tgisinternal AND t.tgenabled <> 'D' AND c.relname IN "
+                f"({', '.join(repr(x) for x in S.IMMUTABLE_TABLES)}) "
+                "AND c.relnamespace = current_schema()::regnamespace"
+            )
+        return int(conn.exec_driver_sql(sql).scalar_one())
+
+    # ---------------------------------------------------- protocols and slots
+    def lock_protocol(
+        self,
+        text_: str,
+        sha256: str,
+        title: str,
+        version: str,
+        settings: Sequence[str],
+        conditions: Sequence[str],
+        amends_id: int | None = None,
+        amendment_reason: str | None = None,
+    ) -> int:
+        """Store a protocol's canonical text and hash with the UTC lock time; immutable."""
+        with self._write() as conn:
+            dup = conn.execute(
+                select(S.protocols.c.id).where(S.protocols.c.sha256 == sha256)
+            ).first()
+            if dup is not None:
+                raise LedgerError(f"protocol {sha256[:12]} is already locked (id {dup[0]})")
+            new_id = self._next_id(conn, S.protocols)
+            conn.execute(
+                S.protocols.insert().values(
+                    id=new_id, title=title, version=version, sha256=sha256, text=text_,
+                    settings_json=json.dumps(list(settings)),
+                    conditions_json=json.dumps(list(conditions)), locked_at=utcnow(),
+                    amends_id=amends_id, amendment_reason=amendment_reason,
+                )
+            )  # fmt: skip
+        return new_id
+
+    def protocols(self) -> list[dict[str, Any]]:
+        """Locked protocols, oldest first."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(select(S.protocols).order_by(S.protocols.c.id)).fetchall()
+        return [dict(r._mapping) for r in rows]
+
+    def latest_protocol(self) -> dict[str, Any] | None:
+        """The most recently locked protocol (the one in force), or None."""
+        ps = self.protocols()
+        return ps[-1] if ps else None
+
+    def add_slots(self, protocol_id: int, slot_rows: Iterable[Mapping[str, Any]]) -> int:
+        """Store a protocol's schedule (refused if it already has one)."""
+        with self._write() as conn:
+            have = conn.execute(
+                select(func.count()).select_from(S.slots)
+                .where(S.slots.c.protocol_id == protocol_id)
+            ).scalar_one()  # fmt: skip
+            if have:
+                raise LedgerError(f"protocol {protocol_id} already has a schedule")
+            start = self._next_id(conn, S.slots)
+            rows = [
+                {**dict(r), "id": start + i, "protocol_id": protocol_id}
+                for i, r in enumerate(slot_rows)
+            ]
+            if rows:
+                conn.execute(S.slots.insert(), rows)
+        return len(rows)
+
+    def slots(self, protocol_id: int) -> list[dict[str, Any]]:
+        """A protocol's schedule, in run order."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(S.slots).where(S.slots.c.protocol_id == protocol_id)
+                .order_by(S.slots.c.position)
+            ).fetchall()  # fmt: skip
+        return [dict(r._mapping) for r in rows]
+
+    def pending_slots(self, protocol_id: int) -> list[dict[str, Any]]:
+        """Slots of a protocol's schedule that have no trial logged yet, in run order."""
+        done = select(S.trials.c.slot_id).where(S.trials.c.slot_id.is_not(None))
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(S.slots).where(S.slots.c.protocol_id == protocol_id)
+                .where(S.slots.c.id.not_in(done)).order_by(S.slots.c.position)
+            ).fetchall()  # fmt: skip
+        return [dict(r._mapping) for r in rows]
+
+    def meta(self) -> dict[str, str]:
+        """The ledger's own metadata (schema version, creation time)."""
+        with self.engine.connect() as conn:
+            return {k: v for k, v in conn.execute(select(S.ledger_meta)).fetchall()}
+
+
+def _effective_view():
+    cols = [c.name for c in S.trials.columns] + ["excluded", "effective_success"]
+    return table(S.EFFECTIVE_VIEW, *[column(c) for c in cols])
+
+
+def _checkpoint_dict(row) -> dict[str, Any]:
+    d = dict(row._mapping)
+    d["weights"] = json.loads(d.pop("weights_json")) if d.get("weights_json") else None
+    d["config"] = json.loads(d.pop("config_json")) if d.get("config_json") else None
+    d["external"] = bool(d["external"])
+    return d
+
+
+def _parse_expect(expect: str) -> tuple[int, str]:
+    try:
+        count_s, hash_s = expect.split(":", 1)
+        count = int(count_s)
+    except ValueError:
+        raise LedgerError(f"--expect must be COUNT:HASH, got {expect!r}") from None
+    return count, hash_s.strip().lower()
+
+
+def _db_message(exc: Exception) -> str:
+    orig = getattr(exc, "orig", None)
+    msg = str(orig) if orig is not None else str(exc)
+    return msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__

@@ -181,8 +181,12 @@ def generic_matching_scale(translation_scale: Tensor | list[float], action_dim: 
 # ----------------------------------------------------------------------------- SE(3) transforms
 
 
-def random_rotation(n: int, max_angle_rad: float, generator: torch.Generator | None = None,
-                    dtype: torch.dtype = torch.float32) -> Tensor:
+def random_rotation(
+    n: int,
+    max_angle_rad: float,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Tensor:
     """n rotations about uniformly random axes with angles uniform in [−max, max]; (n,3,3)."""
     axis = torch.randn(n, 3, generator=generator, dtype=dtype)
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -203,9 +207,13 @@ def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
     return eye + s * K + (1 - c) * (K @ K)
 
 
-def random_se3(n: int, max_angle_rad: float, max_translation: float,
-               generator: torch.Generator | None = None,
-               dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+def random_se3(
+    n: int,
+    max_angle_rad: float,
+    max_translation: float,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> tuple[Tensor, Tensor]:
     """Bounded random rigid transforms g = (R, t): angle ≤ max, ‖t‖ ≤ max (uniform in a ball)."""
     R = random_rotation(n, max_angle_rad, generator, dtype)
     d = torch.randn(n, 3, generator=generator, dtype=dtype)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from mpreg.ledger.schema import HASHED_COLUMNS
@@ -12,28 +12,27 @@ from mpreg.ledger.schema import HASHED_COLUMNS
 GENESIS = "0" * 64
 
 
-def _norm(value: Any) -> Any:
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return value
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
+_BOOL_POS = tuple(i for i, n in enumerate(HASHED_COLUMNS) if n in ("success", "aborted"))
+_dumps = json.JSONEncoder(separators=(",", ":"), ensure_ascii=True, default=str).encode
 
 
-def canonical_bytes(row: Mapping[str, Any]) -> bytes:
-    """Canonical serialisation of a trial's hashed columns (booleans as JSON, floats by repr)."""
-    content = []
-    for name in HASHED_COLUMNS:
-        value = row.get(name)
-        if name in ("success", "aborted") and value is not None:
-            value = bool(value)
-        content.append(_norm(value))
-    return json.dumps(content, separators=(",", ":"), ensure_ascii=True).encode()
+def canonical_bytes(row: Mapping[str, Any] | Sequence[Any]) -> bytes:
+    """Canonical serialisation of a trial's hashed columns, in schema order.
+
+    JSON with floats in shortest round-trip form (``repr``), booleans as JSON booleans, and
+    timestamps as the ledger's canonical UTC text, so SQLite and PostgreSQL hash alike.
+    """
+    if isinstance(row, Mapping):
+        values = [row.get(n) for n in HASHED_COLUMNS]
+    else:  # already the hashed columns' values, in schema order
+        values = list(row)
+    for i in _BOOL_POS:
+        if values[i] is not None:
+            values[i] = bool(values[i])
+    return _dumps(values).encode()
 
 
-def trial_hash(prev_hash: str, row: Mapping[str, Any]) -> str:
+def trial_hash(prev_hash: str, row: Mapping[str, Any] | Sequence[Any]) -> str:
     """sha256 over the previous hash and the row's canonical content."""
     h = hashlib.sha256(prev_hash.encode("ascii"))
     h.update(b"\n")

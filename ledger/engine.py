@@ -14,7 +14,6 @@ from mpreg.ledger.errors import LedgerError
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError
-from sqlalchemy.pool import NullPool
 
 DEFAULT_URL = "sqlite:///mpreg.db"
 BUSY_TIMEOUT_MS = 60_000
@@ -56,7 +55,8 @@ def make_engine(url: str | None = None) -> Engine:
         raise LedgerError(f"not a valid ledger URL: {url!r}") from exc
     backend = parsed.get_backend_name()
     if backend == "sqlite":
-        engine = create_engine(url, poolclass=NullPool, connect_args={"timeout": 60})
+        # One pooled connection per process; a forked child must call engine.dispose().
+        engine = create_engine(url, pool_size=1, max_overflow=4, connect_args={"timeout": 60})
         event.listen(engine, "connect", _sqlite_pragmas)
         event.listen(engine, "begin", _sqlite_begin)
         return engine

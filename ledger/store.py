@@ -7,6 +7,7 @@ any number of processes may append at once and the chain stays a single valid se
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -28,6 +29,12 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
 
 _PG_LOCK_KEY = 0x6D70726567  # "mpreg"
 CORRECTION_ACTIONS = ("exclude", "relabel")
+_TRIAL_FIELDS = frozenset({
+    "setting", "condition", "seed", "checkpoint", "checkpoint_id", "runner", "operator",
+    "started_at", "ended_at", "success", "abort", "aborted", "abort_reason", "note",
+    "phase_reached", "software_version", "protocol_id", "slot_id", "run_params", *METRICS,
+})  # fmt: skip
+_TRIAL_COLUMNS = tuple(c.name for c in S.trials.columns)
 
 
 def utcnow() -> str:
@@ -51,6 +58,7 @@ def normalise_time(value: Any) -> str | None:
     return dt.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
+@functools.lru_cache(maxsize=1)
 def software_version() -> str:
     """The installed mpreg version, recorded with every trial and checkpoint."""
     try:
@@ -149,6 +157,8 @@ class Ledger:
         self.engine = engine
         self.url = url
         self.dialect = engine.dialect.name
+        # Checkpoints are immutable once registered, so (ref, setting) -> id is safe to cache.
+        self._ckpt_ids: dict[tuple[str, str], int] = {}
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -225,7 +235,8 @@ class Ledger:
                 S.sqlite_trigger_sql() if self.dialect == "sqlite" else S.postgres_trigger_sql()
             )
             for sql in triggers:
-                conn.exec_driver_sql(sql)
+                # psycopg reads '%' as a placeholder even without parameters
+                conn.exec_driver_sql(sql.replace("%", "%%") if self.dialect != "sqlite" else sql)
             conn.execute(
                 S.ledger_meta.insert(),
                 [
@@ -354,13 +365,7 @@ class Ledger:
     # ----------------------------------------------------------------- trials
     def validate_trial(self, record: Mapping[str, Any], vocab: Vocabulary) -> dict[str, Any]:
         """Check and normalise one trial record; raises LedgerError naming the bad field."""
-        allowed = {
-            "setting", "condition", "seed", "checkpoint", "checkpoint_id", "runner", "operator",
-            "started_at", "ended_at", "success", "abort", "aborted", "abort_reason", "note",
-            "phase_reached", "software_version", "protocol_id", "slot_id", "run_params",
-            *METRICS,
-        }  # fmt: skip
-        extra = set(record) - allowed
+        extra = record.keys() - _TRIAL_FIELDS
         if extra:
             raise LedgerError(f"unknown trial field(s): {', '.join(sorted(extra))}")
         for field in ("setting", "condition", "seed", "success"):
@@ -452,32 +457,48 @@ class Ledger:
                 except LedgerError as exc:
                     where = f"row {i + 1}: " if len(records) > 1 else ""
                     raise LedgerError(f"{where}{exc}") from None
-            return self._insert_trials(conn, clean)
+            added, resolved = self._insert_trials(conn, clean)
+        # cache checkpoint ids only once the transaction that may have registered them commits
+        self._ckpt_ids.update(resolved)
+        return added
 
-    def _insert_trials(self, conn: Connection, clean: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    def _insert_trials(
+        self, conn: Connection, clean: list[dict[str, Any]]
+    ) -> tuple[list[dict[str, Any]], dict[tuple[str, str], int]]:
+        """Chain and insert validated records; returns them and the checkpoint ids resolved."""
+        resolved: dict[tuple[str, str], int] = {}
         head = conn.execute(
             select(S.trials.c.id, S.trials.c.hash).order_by(S.trials.c.id.desc()).limit(1)
         ).first()
         next_id, prev = (int(head[0]) + 1, head[1]) if head else (1, GENESIS)
-        ckpt_cache: dict[tuple[str, str], int] = {}
         rows = []
         now = utcnow()
         for rec in clean:
-            key = (str(rec["_checkpoint_ref"]), rec["setting"])
-            if key in ckpt_cache:
+            key = (str(rec["_checkpoint_ref"]).strip().lower(), rec["setting"])
+            cached = self._ckpt_ids.get(key) or resolved.get(key)
+            if cached is not None:
                 rec.pop("_checkpoint_ref")
-                rec["checkpoint_id"] = ckpt_cache[key]
+                rec["checkpoint_id"] = cached
             else:
-                rec["checkpoint_id"] = ckpt_cache[key] = self._resolve_checkpoint(conn, rec)
+                rec["checkpoint_id"] = self._resolve_checkpoint(conn, rec)
+                resolved[key] = rec["checkpoint_id"]
             rec["id"] = next_id
             rec["recorded_at"] = now
             rec["prev_hash"] = prev
-            rec["hash"] = prev = trial_hash(prev, rec)
-            rows.append(rec)
+            values = [rec.get(c) for c in _TRIAL_COLUMNS[:-1]]
+            values.append(trial_hash(prev, values[:-1]))
+            rec["hash"] = prev = values[-1]
+            rows.append(tuple(values))
             next_id += 1
         if rows:
-            conn.execute(S.trials.insert(), rows)
-        return [{"id": r["id"], "hash": r["hash"], "slot_id": r["slot_id"]} for r in rows]
+            mark = "?" if self.engine.dialect.paramstyle == "qmark" else "%s"
+            sql = (
+                f"INSERT INTO trials ({', '.join(_TRIAL_COLUMNS)}) "
+                f"VALUES ({', '.join([mark] * len(_TRIAL_COLUMNS))})"
+            )
+            conn.exec_driver_sql(sql, rows)
+        added = [{"id": r["id"], "hash": r["hash"], "slot_id": r["slot_id"]} for r in clean]
+        return added, resolved
 
     def trials(
         self,

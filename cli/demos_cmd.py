@@ -1,0 +1,62 @@
+"""`mpreg demos`: record scripted demonstrations in the MuJoCo cell and inspect datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mpreg.cli.common import App, emit_json, note
+
+demos_app = App(help="Scripted demonstrations in the MuJoCo stand-in cell.")
+
+
+@demos_app.command("record")
+def record(
+    out: Annotated[Path, typer.Option("--out", help="Output directory (must be empty).")],
+    n: Annotated[int, typer.Option("--n", help="Number of successful demonstrations.")] = 15,
+    seed: Annotated[int, typer.Option("--seed", help="Base seed of the episode seeds.")] = 0,
+    condition: Annotated[str, typer.Option("--condition", help="Condition class.")] = "seen",
+    obs_mode: Annotated[str, typer.Option("--obs-mode", help="state or image.")] = "state",
+    image_size: Annotated[int, typer.Option("--image-size", help="Image side (px).")] = 96,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress",
+                                           help="Progress bar on stderr.")] = True,
+) -> None:
+    """Record N successful demonstrations; prints the dataset hash on stdout."""
+    from mpreg.sim.demos import record_demos
+
+    ds = record_demos(out, n=n, seed=seed, condition=condition, obs_mode=obs_mode,
+                      image_size=image_size, progress=progress)
+    tries = len(ds.attempts)
+    note(f"wrote {len(ds)} episodes ({tries} attempts) to {out}")
+    typer.echo(ds.sha256)
+
+
+@demos_app.command("info")
+def info(directory: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
+    """Verify a dataset's hash and print a JSON summary."""
+    from mpreg.sim.demos import load_demos
+
+    ds = load_demos(directory)
+    lengths = [int(e["action"].shape[0]) for e in ds.episodes]
+    emit_json({
+        "path": str(directory),
+        "dataset_sha256": ds.sha256,
+        "n_episodes": len(ds),
+        "obs_mode": ds.meta.get("obs_mode"),
+        "condition": ds.meta.get("condition"),
+        "policy_hz": ds.meta.get("policy_hz"),
+        "state_dim": len(ds.meta.get("state_names", [])),
+        "action_dim": len(ds.meta.get("action_names", [])),
+        "steps_total": sum(lengths),
+        "steps_min": min(lengths),
+        "steps_max": max(lengths),
+        "attempts": len(ds.attempts),
+        "software": ds.meta.get("software"),
+    })
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `demos` group to the main app."""
+    app.add_typer(demos_app, name="demos")

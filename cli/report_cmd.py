@@ -1,0 +1,125 @@
+"""`mpreg report`: success rates with Wilson intervals, the 2 x 2 decomposition, pairwise
+differences, the trial-level model and Fig. 2. Heavy libraries are imported inside the command.
+"""
+
+from __future__ import annotations
+
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from mpreg.cli.common import App, note
+from mpreg.ledger.errors import MpregError
+
+
+class ReportFormat(str, Enum):
+    """Output formats of `mpreg report` on stdout."""
+
+    table = "table"
+    markdown = "markdown"
+    csv = "csv"
+    json = "json"
+
+
+def register(app: App) -> None:
+    """Add the `report` command to the app."""
+
+    @app.command("report")
+    def report(
+        ledger: Annotated[
+            str | None,
+            typer.Option(
+                "--ledger",
+                help="Ledger URL (default: $MPREG_LEDGER, else the embedded sqlite:///mpreg.db).",
+            ),
+        ] = None,
+        counts: Annotated[
+            Path | None,
+            typer.Option(
+                "--counts", help="Counts CSV: setting,successes,trials[,condition].",
+                dir_okay=False,
+            ),
+        ] = None,
+        paper: Annotated[
+            bool, typer.Option("--paper", help="Use the seed paper's published counts (Fig. 2).")
+        ] = False,
+        out: Annotated[
+            Path | None,
+            typer.Option(
+                "--out", help="Write report.md/.html/.json, CSV tables and figures here."
+            ),
+        ] = None,
+        fmt: Annotated[
+            ReportFormat, typer.Option("--format", "-f", help="Output format on stdout.")
+        ] = ReportFormat.table,
+        confidence: Annotated[
+            float, typer.Option("--confidence", help="Two-sided confidence level.")
+        ] = 0.95,
+    ) -> None:
+        """Analyse success counts: Wilson intervals, 2 x 2 decomposition, pairwise, Fig. 2."""
+        if sum((ledger is not None, counts is not None, paper)) > 1:
+            raise MpregError("give one input: --ledger, --counts or --paper")
+        from mpreg.analysis import counts as C
+        from mpreg.analysis import report as R
+        from mpreg.analysis.intervals import check_confidence
+
+        confidence = check_confidence(confidence)
+        if paper:
+            ds = C.from_paper()
+        elif counts is not None:
+            ds = C.from_counts_csv(counts)
+        else:
+            ds = C.from_ledger(ledger)
+        try:
+            doc = R.build(ds, confidence)
+        finally:
+            if ds.ledger is not None:
+                ds.ledger.close()
+        if out is not None:
+            written = R.write(doc, out)
+            note(f"wrote {len(written)} files to {out}")
+        _emit(doc, fmt)
+
+
+def _emit(doc, fmt: ReportFormat) -> None:
+    from mpreg.analysis import report as R
+    from mpreg.cli.common import emit_json
+
+    if fmt is ReportFormat.json:
+        emit_json(doc)
+        return
+    if fmt is ReportFormat.markdown:
+        sys.stdout.write(R.markdown(doc))
+        return
+    if fmt is ReportFormat.csv:
+        import csv
+
+        w = csv.DictWriter(
+            sys.stdout, fieldnames=R.SETTING_COLUMNS, extrasaction="ignore", lineterminator="\n"
+        )
+        w.writeheader()
+        for r in doc["settings"]:
+            w.writerow(r)
+        return
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    console = Console(soft_wrap=True)
+    console.print(f"Source: {doc['source']['description']}", highlight=False)
+    for title, table in R.sections(doc):
+        if table is None:
+            continue
+        cols, rows = table
+        t = Table(title=title)
+        for c in cols:
+            t.add_column(c)
+        for r in rows:
+            t.add_row(*(escape(str(c)) for c in r))
+        console.print(t)
+    for title, lines in R._text_blocks(doc):
+        console.print(f"[bold]{title}[/bold]")
+        for ln in lines:
+            console.print(f"  - {ln}", highlight=False, markup=False)

@@ -10,6 +10,7 @@ from enum import Enum
 from typing import Annotated, Any
 
 import typer
+
 from mpreg.ledger.errors import MpregError
 
 DEFAULT_LEDGER = "sqlite:///mpreg.db"

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
 from mpreg.cli.common import App, Format, FormatOpt, LedgerOpt, emit_rows, fail, note
 
 app = App(help="The trial ledger: append-only, hash-chained, durable.")

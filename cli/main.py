@@ -8,6 +8,7 @@ nothing heavy at module level, so `mpreg --help` stays instant.
 from __future__ import annotations
 
 import typer
+
 from mpreg.cli.common import App
 
 app = App(help="mpreg: preregistered, trial-level replication of motion-prior regularization.")

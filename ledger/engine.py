@@ -10,10 +10,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from mpreg.ledger.errors import LedgerError
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError
+
+from mpreg.ledger.errors import LedgerError
 
 DEFAULT_URL = "sqlite:///mpreg.db"
 BUSY_TIMEOUT_MS = 60_000

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from mpreg.ledger import schema as S
-from mpreg.ledger.errors import LedgerError
 from sqlalchemy import update
 from sqlalchemy.engine import Connection, Engine
+
+from mpreg.ledger import schema as S
+from mpreg.ledger.errors import LedgerError
 
 Migration = Callable[[Connection], None]
 

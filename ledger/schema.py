@@ -6,7 +6,6 @@ content, and hence its hash, is byte-identical on SQLite and PostgreSQL.
 
 from __future__ import annotations
 
-from mpreg.ledger.vocabulary import METRICS
 from sqlalchemy import (
     Boolean,
     Column,
@@ -20,6 +19,8 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
 )
+
+from mpreg.ledger.vocabulary import METRICS
 
 SCHEMA_VERSION = 1
 

@@ -18,14 +18,15 @@ from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _pkg_version
 from typing import Any
 
+from sqlalchemy import case, column, func, inspect, select, table, text, true
+from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
+
 from mpreg.ledger import schema as S
 from mpreg.ledger.chain import GENESIS, trial_hash
 from mpreg.ledger.engine import make_engine, resolve_url, sqlite_path
 from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.vocabulary import CONDITIONS, METRICS, PHASES, RUNNERS, SETTINGS
-from sqlalchemy import case, column, func, inspect, select, table, text, true
-from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
 
 _PG_LOCK_KEY = 0x6D70726567  # "mpreg"
 CORRECTION_ACTIONS = ("exclude", "relabel")

@@ -20,8 +20,9 @@ def test_init_empty_head(ledger_url):
 def test_append_chain_and_verify(ledger_url, make_trial):
     with Ledger.init(ledger_url) as lg:
         first = lg.append_trial(make_trial(seed=1))
-        second = lg.append_trial(make_trial(seed=2, success=False, abort=True,
-                                            abort_reason="force_limit"))
+        second = lg.append_trial(
+            make_trial(seed=2, success=False, abort=True, abort_reason="force_limit")
+        )
         assert (first["id"], second["id"]) == (1, 2)
         n, head = lg.head()
         assert n == 2 and head == second["hash"] != first["hash"]
@@ -127,9 +128,12 @@ def test_edit_behind_triggers_is_found(ledger_url, make_trial):
     with Ledger.init(ledger_url) as lg:
         for seed in range(5):
             lg.append_trial(make_trial(seed=seed, success=False))
-        _behind_the_triggers(lg, "UPDATE trials SET success = TRUE WHERE id = 3"
-                             if lg.dialect == "postgresql"
-                             else "UPDATE trials SET success = 1 WHERE id = 3")
+        _behind_the_triggers(
+            lg,
+            "UPDATE trials SET success = TRUE WHERE id = 3"
+            if lg.dialect == "postgresql"
+            else "UPDATE trials SET success = 1 WHERE id = 3",
+        )
         res = lg.verify()
         assert not res.ok and res.first_bad_id == 3 and "content" in res.message
 
@@ -184,8 +188,9 @@ def test_protocol_vocabulary_governs_names(ledger_url, make_trial):
 
 def test_checkpoint_registration_idempotent(ledger_url):
     with Ledger.init(ledger_url) as lg:
-        a = lg.register_checkpoint("d" * 64, "neither", training_seed=3,
-                                   weights={"jerk": 0.0, "curvature": 0.0})
+        a = lg.register_checkpoint(
+            "d" * 64, "neither", training_seed=3, weights={"jerk": 0.0, "curvature": 0.0}
+        )
         assert lg.register_checkpoint("d" * 64, "neither") == a
         with pytest.raises(LedgerError, match="registered for setting"):
             lg.register_checkpoint("d" * 64, "full")
@@ -210,8 +215,9 @@ def test_schema_versions(sqlite_url):
     with pytest.raises(LedgerError, match="newer than this mpreg supports"):
         Ledger.open(sqlite_url)
     # a migration path: an older ledger is brought forward step by step
-    lg = Ledger(__import__("mpreg.ledger.engine", fromlist=["x"]).make_engine(sqlite_url),
-                sqlite_url)
+    lg = Ledger(
+        __import__("mpreg.ledger.engine", fromlist=["x"]).make_engine(sqlite_url), sqlite_url
+    )
     with lg.engine.begin() as conn:
         conn.exec_driver_sql("UPDATE ledger_meta SET value = '0' WHERE key = 'schema_version'")
     applied = []

@@ -40,8 +40,13 @@ def test_main_job_path(tmp_path):
     assert invoke("ledger", "head", "--ledger", url).stdout.strip() == f"{count}:{head}"
     res = invoke("ledger", "summary", "--ledger", url, "--format", "json")
     rows = json.loads(res.stdout)
-    assert [r["setting"] for r in rows] == ["full", "jerk_only", "curvature_only", "neither",
-                                            "generic"]
+    assert [r["setting"] for r in rows] == [
+        "full",
+        "jerk_only",
+        "curvature_only",
+        "neither",
+        "generic",
+    ]
     with SAMPLE.open() as f:
         expected = sum(r["success"] == "true" for r in csv.DictReader(f))
     assert sum(r["successes"] for r in rows) == expected
@@ -71,21 +76,42 @@ def test_parquet_export(tmp_path):
     url = _ledger(tmp_path)
     invoke("ledger", "import", str(SAMPLE), "--ledger", url)
     out = tmp_path / "t.parquet"
-    assert invoke("ledger", "export", "-f", "parquet", "-o", str(out), "--ledger",
-                  url).exit_code == 0
+    assert (
+        invoke("ledger", "export", "-f", "parquet", "-o", str(out), "--ledger", url).exit_code == 0
+    )
     assert len(pd.read_parquet(out)) == 100
 
 
 def test_trials_listing_and_correct(tmp_path):
     url = _ledger(tmp_path)
     invoke("ledger", "import", str(SAMPLE), "--ledger", url)
-    res = invoke("ledger", "trials", "--setting", "neither", "--condition", "pose",
-                 "--format", "csv", "--ledger", url)
+    res = invoke(
+        "ledger",
+        "trials",
+        "--setting",
+        "neither",
+        "--condition",
+        "pose",
+        "--format",
+        "csv",
+        "--ledger",
+        url,
+    )
     rows = list(csv.DictReader(io.StringIO(res.stdout)))
     assert len(rows) == 5 and {r["setting"] for r in rows} == {"neither"}
     tid = rows[0]["id"]
-    res = invoke("ledger", "correct", tid, "--exclude", "--reason", "fixture slipped",
-                 "--operator", "rev", "--ledger", url)
+    res = invoke(
+        "ledger",
+        "correct",
+        tid,
+        "--exclude",
+        "--reason",
+        "fixture slipped",
+        "--operator",
+        "rev",
+        "--ledger",
+        url,
+    )
     assert res.exit_code == 0, res.output
     res = invoke("ledger", "trials", "--setting", "neither", "-f", "json", "--ledger", url)
     excluded = [r for r in json.loads(res.stdout) if r["excluded"]]
@@ -109,8 +135,11 @@ CK = "ab" * 32
     [
         (GOOD_HEADER, f"fast,seen,1,{CK},true,false", "unknown setting 'fast'"),
         (GOOD_HEADER, f"full,space,1,{CK},true,false", "unknown condition 'space'"),
-        ("setting,condition,seed,checkpoint,success", f"full,seen,1,{CK},true",
-         "missing column(s): abort"),
+        (
+            "setting,condition,seed,checkpoint,success",
+            f"full,seen,1,{CK},true",
+            "missing column(s): abort",
+        ),
         (GOOD_HEADER + ",color", f"full,seen,1,{CK},true,false,red", "unknown column(s): color"),
         (GOOD_HEADER, f"full,seen,one,{CK},true,false", "seed must be an integer"),
         (GOOD_HEADER, f"full,seen,1,{CK},yes,false", "success must be true/false"),
@@ -138,10 +167,14 @@ def test_bad_locations_and_files(tmp_path):
         (["ledger", "head", "--ledger", f"sqlite:///{junk}"], "cannot open ledger"),
         (["ledger", "init", "--ledger", f"sqlite:///{tmp_path}/no/dir/l.db"], "does not exist"),
         (["ledger", "head", "--ledger", f"sqlite:///{tmp_path}/absent.db"], "no ledger at"),
-        (["ledger", "import", str(tmp_path / "none.csv"), "--ledger", _ledger(tmp_path)],
-         "no such file"),
-        (["ledger", "verify", "--expect", "abc", "--ledger", f"sqlite:///{tmp_path}/l.db"],
-         "COUNT:HASH"),
+        (
+            ["ledger", "import", str(tmp_path / "none.csv"), "--ledger", _ledger(tmp_path)],
+            "no such file",
+        ),
+        (
+            ["ledger", "verify", "--expect", "abc", "--ledger", f"sqlite:///{tmp_path}/l.db"],
+            "COUNT:HASH",
+        ),
     ]
     for args, message in cases:
         res = invoke(*args)
@@ -183,6 +216,7 @@ def test_help_imports_nothing_heavy():
         " if m in sys.modules]\n"
         "print('HEAVY', heavy)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
     assert out.strip().endswith("HEAVY []"), out

@@ -143,7 +143,8 @@ def main() -> None:
         f"ratio {api_a / raw_a:.2f} (target >= 0.50)"
     )
     print(
-        f"bulk CSV import: ledger {api_i:,.0f} rows/s  raw executemany (same table) {raw_i:,.0f} rows/s  "
+        f"bulk CSV import: ledger {api_i:,.0f} rows/s  "
+        f"raw executemany (same table) {raw_i:,.0f} rows/s  "
         f"ratio {api_i / raw_i:.2f} (target >= 0.25)"
     )
 

@@ -46,8 +46,7 @@ def train_command(
 
     from mpreg.policy.train import train
 
-    result = train(cfg, demos, out_dir, setting, seed, progress=not quiet and sys.stderr.isatty()
-                   or not quiet, ledger_url=ledger)
+    result = train(cfg, demos, out_dir, setting, seed, progress=not quiet, ledger_url=ledger)
     if result.resumed_from:
         note(f"resumed at iteration {result.resumed_from}")
     if ledger:

@@ -65,8 +65,11 @@ DEFAULT_BC = 0.1
 DEFAULT_EQV = 0.1
 # Motion-prior strengths. L_J is computed on positions in millimetres (see
 # RegularizerConfig.length_unit_m); L_C is dimensionless; L_generic is matched to L_J.
-DEFAULT_JERK = 0.01
-DEFAULT_CURVATURE = 0.05
+# λ_J: the sim's demonstrations have translation increments of about ±6 mm/step, so the trace
+# of L_J's quadratic form in the normalised chunk is 6·Σ s_d² ≈ 650 mm²; λ_J = 3e-4 makes
+# λ_J·L_J about 0.2× an MSE on the normalised chunk (docs/policy.md, "Strength").
+DEFAULT_JERK = 3e-4
+DEFAULT_CURVATURE = 0.1
 
 # setting -> which motion terms are on (bc and eqv are on in every setting).
 SETTING_TERMS: dict[str, tuple[str, ...]] = {
@@ -147,18 +150,16 @@ class RegularizerConfig:
     """Conventions of the regularizers (see docs/policy.md and regularizers.py)."""
 
     length_unit_m: float = 1e-3  # positions for L_J / L_C are expressed in millimetres
-    curvature_floor: float = 1e-3  # floor on normalised curvature κ̃ (turning per step)
+    curvature_floor: float = 1e-3  # numerical floor on normalised curvature κ̃ before κ̃^(-1/3)
+    curvature_mask: float = 1e-2  # samples with κ̃ below this (rad/step) are masked out
     speed_mask_frac: float = 0.05  # mask samples slower than this fraction of chunk mean speed
     speed_mask_abs: float = 0.05  # ... or slower than this (length units per step)
     eqv_max_angle_deg: float = 10.0  # bound of the random SE(3) rotation
     eqv_max_translation_m: float = 0.02  # bound of the random SE(3) translation
-    rot6d_layout: str = "columns"  # 6-D rotation = [first column, second column] of R
     increment_frame: str = "base"  # action increments expressed in the base frame
     wrench_frame: str = "tool"  # wrench expressed in the tool frame (invariant under g)
 
     def __post_init__(self) -> None:
-        if self.rot6d_layout not in ("columns", "interleaved"):
-            raise MpregError("rot6d_layout must be 'columns' or 'interleaved'")
         if self.increment_frame not in ("base", "tool"):
             raise MpregError("increment_frame must be 'base' or 'tool'")
         if self.wrench_frame not in ("base", "tool"):

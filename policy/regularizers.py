@@ -26,8 +26,6 @@ and each chunk's value is weighted by ``ᾱ_t`` (see `noise_level_weight`). Reas
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -103,6 +101,7 @@ def speed_curvature(positions: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tenso
 def curvature_loss(
     positions: Tensor,
     curvature_floor: float = 1e-3,
+    curvature_mask: float = 1e-2,
     speed_mask_frac: float = 0.05,
     speed_mask_abs: float = 0.05,
     eps: float = 1e-6,
@@ -116,13 +115,18 @@ def curvature_loss(
     * Normalisation: with s̄ = mean_k v_k the chunk's mean speed (length per step),
       ṽ_k = v_k / s̄ (dimensionless, mean 1) and κ̃_k = κ_k · s̄ (turning angle per step).
       Both are invariant to the length unit and to uniform time scaling of the chunk.
-    * Near-zero curvature: κ̃ is floored, κ̃ ← max(κ̃, ``curvature_floor``), so κ̃^{−1/3} is at
-      most floor^{−1/3} (10 for 1e-3); the floor has zero gradient, so straight segments are
-      not pushed to bend.
-    * Mask: samples slower than ``speed_mask_frac``·s̄ or ``speed_mask_abs`` (length units per
-      step) have undefined direction, hence meaningless curvature; they get weight 0 (they
-      still count in the 1/(H−1) normalisation, as in the paper's sum). A chunk with fewer
-      than two valid samples contributes 0.
+    * Near-zero curvature, mask and floor (both): the power law predicts unbounded speed on
+      a straight segment, so it says nothing useful there. Samples with
+      κ̃ < ``curvature_mask`` (0.01 rad of turning per step) are masked out, so straight
+      stretches (e.g. a straight insertion) are not pushed toward constant speed. In
+      addition κ̃ is floored, κ̃ ← max(κ̃, ``curvature_floor``), before the power −1/3, so
+      κ̃^{−1/3} ≤ floor^{−1/3} (10 for 1e-3) and no inf/NaN can reach the gradient even for
+      masked samples.
+    * Speed mask: samples slower than ``speed_mask_frac``·s̄ or ``speed_mask_abs`` (length
+      units per step) have an undefined direction, hence meaningless curvature; they are
+      masked out too. Masked samples still count in the 1/(H−1) normalisation, as in the
+      paper's sum. A chunk with fewer than two valid samples contributes 0 (so a straight
+      line gives exactly 0 with a zero, finite gradient).
     * Fitted scale: α̃ is the closed-form least-squares fit over the valid samples,
       α̃ = Σ m ṽ u / Σ m u² with u = κ̃^{−1/3}, detached from the graph. Because α̃ minimises
       the loss, ∂L_C/∂α̃ = 0 at α̃ (envelope theorem), so the gradient with or without
@@ -137,6 +141,7 @@ def curvature_loss(
     k_n = torch.clamp(curv * mean_speed, min=curvature_floor)
     u = k_n.pow(-1.0 / 3.0)
     mask = (speed > speed_mask_frac * mean_speed) & (speed > speed_mask_abs)
+    mask = mask & (curv * mean_speed >= curvature_mask)
     m = mask.to(speed.dtype)
     n_valid = m.sum(dim=1)
     with torch.no_grad():
@@ -222,15 +227,12 @@ def random_se3(
     return R, d * r
 
 
-def rot6d_to_matrix(x: Tensor, layout: str = "columns") -> Tensor:
+def rot6d_to_matrix(x: Tensor) -> Tensor:
     """6-D rotation -> matrix by Gram–Schmidt (Zhou et al. 2019); (..., 6) -> (..., 3, 3).
 
-    ``layout="columns"``: x = [R[:,0], R[:,1]]; ``"interleaved"``: x = R[:, :2].reshape(6).
+    Layout of `mpreg.sim.spaces`: x = [R[:,0], R[:,1]] (first column, then second column).
     """
-    if layout == "columns":
-        a1, a2 = x[..., 0:3], x[..., 3:6]
-    else:
-        a1, a2 = x[..., 0::2], x[..., 1::2]
+    a1, a2 = x[..., 0:3], x[..., 3:6]
     b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(1e-8)
     a2p = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
     b2 = a2p / a2p.norm(dim=-1, keepdim=True).clamp_min(1e-8)
@@ -238,34 +240,87 @@ def rot6d_to_matrix(x: Tensor, layout: str = "columns") -> Tensor:
     return torch.stack([b1, b2, b3], dim=-1)
 
 
-def matrix_to_rot6d(R: Tensor, layout: str = "columns") -> Tensor:
+def matrix_to_rot6d(R: Tensor) -> Tensor:
     """Inverse of `rot6d_to_matrix` for proper rotations; (..., 3, 3) -> (..., 6)."""
-    if layout == "columns":
-        return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
-    return R[..., :, :2].reshape(*R.shape[:-2], 6)
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
-def rotate_rot6d_left(x6: Tensor, R: Tensor, layout: str = "columns") -> Tensor:
+def rotate_rot6d_left(x6: Tensor, R: Tensor) -> Tensor:
     """6-D of R·M for the rotation M encoded by ``x6`` (…,6); R broadcasts as (B,1…,3,3).
 
     Left-multiplication rotates each column of M, so this is linear in x6 and needs no
     Gram–Schmidt: exact for unnormalised inputs too.
     """
-    if layout == "columns":
-        c1, c2 = x6[..., 0:3], x6[..., 3:6]
-        rc1 = (R @ c1.unsqueeze(-1)).squeeze(-1)
-        rc2 = (R @ c2.unsqueeze(-1)).squeeze(-1)
-        return torch.cat([rc1, rc2], dim=-1)
-    c1, c2 = x6[..., 0::2], x6[..., 1::2]
-    rc1 = (R @ c1.unsqueeze(-1)).squeeze(-1)
-    rc2 = (R @ c2.unsqueeze(-1)).squeeze(-1)
-    return torch.stack([rc1, rc2], dim=-1).reshape(*x6.shape)
+    rc1 = (R @ x6[..., 0:3].unsqueeze(-1)).squeeze(-1)
+    rc2 = (R @ x6[..., 3:6].unsqueeze(-1)).squeeze(-1)
+    return torch.cat([rc1, rc2], dim=-1)
 
 
-def conjugate_rot6d(x6: Tensor, R: Tensor, layout: str = "columns") -> Tensor:
+def conjugate_rot6d(x6: Tensor, R: Tensor) -> Tensor:
     """6-D of R·M·Rᵀ for M encoded by ``x6`` — a base-frame rotation increment seen from g."""
-    M = rot6d_to_matrix(x6, layout)
-    return matrix_to_rot6d(R @ M @ R.transpose(-1, -2), layout)
+    M = rot6d_to_matrix(x6)
+    return matrix_to_rot6d(R @ M @ R.transpose(-1, -2))
+
+
+def rotate_yaw(cs: Tensor, R: Tensor) -> Tensor:
+    """(cos ψ, sin ψ) of a yaw-only orientation after R: the rotated x-axis projected on xy."""
+    shape = cs.shape
+    c = cs.reshape(shape[0], -1, 2)
+    v = torch.cat([c, torch.zeros_like(c[..., :1])], dim=-1) @ R.transpose(1, 2)
+    xy = v[..., :2]
+    xy = xy / xy.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    return xy.reshape(shape)
+
+
+def transform_points(x: Tensor, R: Tensor, centre: Tensor, t: Tensor) -> Tensor:
+    """x' = R (x − c) + c + t for points x (B, …, 3); R (B,3,3), centre and t (B,3)."""
+    shape = x.shape
+    xb = x.reshape(shape[0], -1, 3)
+    c = centre.unsqueeze(1)
+    y = (xb - c) @ R.transpose(1, 2) + c + t.unsqueeze(1)
+    return y.reshape(shape)
+
+
+def rotate_vectors(x: Tensor, R: Tensor) -> Tensor:
+    """x' = R x for vectors x (B, …, 3)."""
+    shape = x.shape
+    return (x.reshape(shape[0], -1, 3) @ R.transpose(1, 2)).reshape(shape)
+
+
+def transform_state(state: Tensor, groups: list[tuple[str, list[int]]], R: Tensor,
+                    centre: Tensor, t: Tensor) -> Tensor:
+    """Apply g = (R about ``centre``, then t) to raw states (B, To, S) group by group.
+
+    ``point`` groups move as points, ``vector`` groups rotate, ``rot6d`` groups are
+    left-multiplied (R_ee' = R·R_ee), ``yaw`` groups (cos, sin) take the yaw of R·Rz(ψ);
+    entries in no group (wrench in the tool frame, gripper) are invariant.
+    """
+    out = state.clone()
+    for kind, ix in groups:
+        v = state[..., ix]
+        if kind == "point":
+            out[..., ix] = transform_points(v, R, centre, t)
+        elif kind == "vector":
+            out[..., ix] = rotate_vectors(v, R)
+        elif kind == "rot6d":
+            out[..., ix] = rotate_rot6d_left(v, R.unsqueeze(1))
+        elif kind == "yaw":
+            out[..., ix] = rotate_yaw(v, R)
+    return out
+
+
+def transform_actions(action: Tensor, R: Tensor, frame: str = "base") -> Tensor:
+    """Apply g to raw action chunks (B, H, 11): Δx' = R Δx and ΔR' = R ΔR Rᵀ (base frame).
+
+    Increments expressed in the tool frame are invariant under a change of base frame;
+    gripper and compliance are always invariant.
+    """
+    if frame == "tool":
+        return action
+    out = action.clone()
+    out[..., 0:3] = rotate_vectors(action[..., 0:3], R)
+    out[..., 3:9] = conjugate_rot6d(action[..., 3:9], R.unsqueeze(1))
+    return out
 
 
 def consistency_loss(pred_of_transformed: Tensor, transformed_pred: Tensor) -> Tensor:
@@ -290,7 +345,11 @@ __all__ = [
     "matrix_to_rot6d",
     "rotate_rot6d_left",
     "conjugate_rot6d",
+    "rotate_yaw",
+    "transform_points",
+    "rotate_vectors",
+    "transform_state",
+    "transform_actions",
     "consistency_loss",
 ]
 
-_ = math  # (kept for callers converting degrees)

@@ -81,6 +81,19 @@ slots = Table(
     UniqueConstraint("protocol_id", "position", name="uq_slot_position"),
 )
 
+# A slot's trial has started (written before the rollout): a start with no trial after it
+# is an interrupted trial, handled as the protocol's interruption rule says.
+slot_starts = Table(
+    "slot_starts",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("slot_id", Integer, ForeignKey("slots.id"), nullable=False),
+    Column("started_at", String(32), nullable=False),
+    Column("host", String(128), nullable=True),
+)
+
+Index("ix_slot_starts_slot", slot_starts.c.slot_id)
+
 _metric_columns = [Column(name, Float, nullable=True) for name in METRICS]
 
 trials = Table(
@@ -128,7 +141,7 @@ corrections = Table(
 Index("ix_corrections_trial", corrections.c.trial_id)
 
 # Tables whose rows are final once written: the database refuses UPDATE and DELETE on them.
-IMMUTABLE_TABLES = ("protocols", "checkpoints", "slots", "trials", "corrections")
+IMMUTABLE_TABLES = ("protocols", "checkpoints", "slots", "slot_starts", "trials", "corrections")
 
 # Columns of a trial that its hash covers, in canonical order.
 HASHED_COLUMNS = tuple(c.name for c in trials.columns if c.name not in ("prev_hash", "hash"))

@@ -370,7 +370,7 @@ class Ledger:
         if extra:
             raise LedgerError(f"unknown trial field(s): {', '.join(sorted(extra))}")
         for field in ("setting", "condition", "seed", "success"):
-            if record.get(field) is None or record.get(field) == "":
+            if record.get(field) in (None, ""):
                 raise LedgerError(f"trial is missing {field}")
         setting = str(record["setting"]).strip()
         condition = str(record["condition"]).strip()
@@ -414,7 +414,8 @@ class Ledger:
             else _int(record["slot_id"], "slot_id"),
         }
         for m in METRICS:
-            out[m] = _float(record.get(m), m)
+            v = record.get(m)
+            out[m] = v if v is None or type(v) is float and math.isfinite(v) else _float(v, m)
         if out["started_at"] and out["ended_at"] and out["ended_at"] < out["started_at"]:
             raise LedgerError("ended_at is before started_at")
         ref = record.get("checkpoint_id", record.get("checkpoint"))
@@ -787,6 +788,41 @@ class Ledger:
                 .where(S.slots.c.id.not_in(done)).order_by(S.slots.c.position)
             ).fetchall()  # fmt: skip
         return [dict(r._mapping) for r in rows]
+
+    def mark_started(self, slot_ids: Sequence[int], host: str | None = None) -> None:
+        """Record that these slots' trials are starting (durably, before the rollout)."""
+        with self._write() as conn:
+            start = self._next_id(conn, S.slot_starts)
+            now = utcnow()
+            conn.execute(
+                S.slot_starts.insert(),
+                [{"id": start + i, "slot_id": sid, "started_at": now, "host": host}
+                 for i, sid in enumerate(slot_ids)],
+            )  # fmt: skip
+
+    def interrupted_slots(self, protocol_id: int) -> list[int]:
+        """Slots that were started but have no trial: interrupted (killed) trials."""
+        done = select(S.trials.c.slot_id).where(S.trials.c.slot_id.is_not(None))
+        stmt = (
+            select(S.slot_starts.c.slot_id).distinct()
+            .join(S.slots, S.slots.c.id == S.slot_starts.c.slot_id)
+            .where(S.slots.c.protocol_id == protocol_id)
+            .where(S.slot_starts.c.slot_id.not_in(done))
+            .order_by(S.slot_starts.c.slot_id)
+        )  # fmt: skip
+        with self.engine.connect() as conn:
+            return [int(r[0]) for r in conn.execute(stmt)]
+
+    def slot_start_counts(self, protocol_id: int) -> dict[int, int]:
+        """How many times each slot of a protocol was started (more than once: rerun)."""
+        stmt = (
+            select(S.slot_starts.c.slot_id, func.count())
+            .join(S.slots, S.slots.c.id == S.slot_starts.c.slot_id)
+            .where(S.slots.c.protocol_id == protocol_id)
+            .group_by(S.slot_starts.c.slot_id)
+        )  # fmt: skip
+        with self.engine.connect() as conn:
+            return {int(a): int(b) for a, b in conn.execute(stmt)}
 
     def meta(self) -> dict[str, str]:
         """The ledger's own metadata (schema version, creation time)."""

@@ -20,14 +20,22 @@ def record(
     condition: Annotated[str, typer.Option("--condition", help="Condition class.")] = "seen",
     obs_mode: Annotated[str, typer.Option("--obs-mode", help="state or image.")] = "state",
     image_size: Annotated[int, typer.Option("--image-size", help="Image side (px).")] = 96,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress",
-                                           help="Progress bar on stderr.")] = True,
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", help="Progress bar on stderr.")
+    ] = True,
 ) -> None:
     """Record N successful demonstrations; prints the dataset hash on stdout."""
     from mpreg.sim.demos import record_demos
 
-    ds = record_demos(out, n=n, seed=seed, condition=condition, obs_mode=obs_mode,
-                      image_size=image_size, progress=progress)
+    ds = record_demos(
+        out,
+        n=n,
+        seed=seed,
+        condition=condition,
+        obs_mode=obs_mode,
+        image_size=image_size,
+        progress=progress,
+    )
     tries = len(ds.attempts)
     note(f"wrote {len(ds)} episodes ({tries} attempts) to {out}")
     typer.echo(ds.sha256)
@@ -40,21 +48,23 @@ def info(directory: Annotated[Path, typer.Argument(help="Dataset directory.")]) 
 
     ds = load_demos(directory)
     lengths = [int(e["action"].shape[0]) for e in ds.episodes]
-    emit_json({
-        "path": str(directory),
-        "dataset_sha256": ds.sha256,
-        "n_episodes": len(ds),
-        "obs_mode": ds.meta.get("obs_mode"),
-        "condition": ds.meta.get("condition"),
-        "policy_hz": ds.meta.get("policy_hz"),
-        "state_dim": len(ds.meta.get("state_names", [])),
-        "action_dim": len(ds.meta.get("action_names", [])),
-        "steps_total": sum(lengths),
-        "steps_min": min(lengths),
-        "steps_max": max(lengths),
-        "attempts": len(ds.attempts),
-        "software": ds.meta.get("software"),
-    })
+    emit_json(
+        {
+            "path": str(directory),
+            "dataset_sha256": ds.sha256,
+            "n_episodes": len(ds),
+            "obs_mode": ds.meta.get("obs_mode"),
+            "condition": ds.meta.get("condition"),
+            "policy_hz": ds.meta.get("policy_hz"),
+            "state_dim": len(ds.meta.get("state_names", [])),
+            "action_dim": len(ds.meta.get("action_names", [])),
+            "steps_total": sum(lengths),
+            "steps_min": min(lengths),
+            "steps_max": max(lengths),
+            "attempts": len(ds.attempts),
+            "software": ds.meta.get("software"),
+        }
+    )
 
 
 def register(app: typer.Typer) -> None:

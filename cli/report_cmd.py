@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
 from mpreg.cli.common import App, note
 from mpreg.ledger.errors import MpregError
 
@@ -38,7 +39,8 @@ def register(app: App) -> None:
         counts: Annotated[
             Path | None,
             typer.Option(
-                "--counts", help="Counts CSV: setting,successes,trials[,condition].",
+                "--counts",
+                help="Counts CSV: setting,successes,trials[,condition].",
                 dir_okay=False,
             ),
         ] = None,
@@ -47,9 +49,7 @@ def register(app: App) -> None:
         ] = False,
         out: Annotated[
             Path | None,
-            typer.Option(
-                "--out", help="Write report.md/.html/.json, CSV tables and figures here."
-            ),
+            typer.Option("--out", help="Write report.md/.html/.json, CSV tables and figures here."),
         ] = None,
         fmt: Annotated[
             ReportFormat, typer.Option("--format", "-f", help="Output format on stdout.")

@@ -1,0 +1,333 @@
+"""Load success counts for the report: from a ledger (aggregated in SQL), a counts CSV, or the
+paper's published counts; and validate them.
+
+Everything downstream works from a ``Dataset``: per-setting totals in report order, optional
+per-condition rows, and (ledger only) the setting x condition x checkpoint cells that the
+logistic model uses, plus the corrections that were applied.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mpreg.ledger.errors import MpregError
+from mpreg.ledger.vocabulary import order_settings, setting_label
+
+COUNT_COLUMNS = ("setting", "successes", "trials")
+PAPER_SOURCE = (
+    "seed paper (Dissecting Motion-Prior Regularization for Data-Scarce Robotic Insertion), "
+    "Fig. 2 and Section III.C: published pooled counts"
+)
+SYSTEM_NOTE = (
+    "earlier archived system comparison (seed paper Section III.C), not a concurrent "
+    "randomized factorial run: reported for context only and excluded from component "
+    "attribution"
+)
+
+
+@dataclass
+class Dataset:
+    """Counts ready for analysis (all counts are ints, validated)."""
+
+    kind: str  # "paper" | "counts" | "ledger"
+    source: str
+    settings: list[dict[str, Any]]  # setting, label, successes, trials (+ aborts, excluded)
+    conditions: list[dict[str, Any]] = field(default_factory=list)
+    cells: list[dict[str, Any]] = field(default_factory=list)  # ledger: + checkpoint_id
+    corrections: list[dict[str, Any]] = field(default_factory=list)
+    recorded: int | None = None
+    excluded: int = 0
+    system_comparison: list[dict[str, Any]] | None = None
+    notes: list[str] = field(default_factory=list)
+    ledger: Any = None  # the open Ledger (for trial-level metrics), ledger input only
+    metric_counts: dict[str, int] = field(default_factory=dict)  # non-null values per metric
+
+
+# ---------------------------------------------------------------- validation
+def _as_count(value: Any, what: str, where: str) -> int:
+    if isinstance(value, bool):
+        raise MpregError(f"{where}: {what} must be a non-negative integer, got {value!r}")
+    if isinstance(value, int):
+        n = value
+    elif isinstance(value, float) and value.is_integer():
+        n = int(value)
+    else:
+        s = str(value).strip() if value is not None else ""
+        if s == "":
+            raise MpregError(f"{where}: {what} is empty")
+        try:
+            n = int(s)
+        except ValueError:
+            raise MpregError(f"{where}: {what} must be a non-negative integer, got {s!r}") from None
+    if n < 0:
+        raise MpregError(f"{where}: {what} must be a non-negative integer, got {n}")
+    return n
+
+
+def validate_rows(
+    rows: Sequence[Mapping[str, Any]], with_condition: bool = False, what: str = "counts"
+) -> list[dict[str, Any]]:
+    """Check count rows (ints, 0 <= successes <= trials, trials > 0, no duplicates)."""
+    if not rows:
+        raise MpregError(f"{what}: no rows")
+    seen: set[tuple[str, ...]] = set()
+    out = []
+    for i, r in enumerate(rows, start=1):
+        where = str(r.get("_where") or f"{what} row {i}")
+        setting = str(r.get("setting") or "").strip()
+        if not setting:
+            raise MpregError(f"{where}: setting is empty")
+        key: tuple[str, ...] = (setting,)
+        if with_condition:
+            condition = str(r.get("condition") or "").strip()
+            if not condition:
+                raise MpregError(f"{where}: condition is empty")
+            key = (setting, condition)
+        if key in seen:
+            label = " x ".join(key)
+            raise MpregError(f"{where}: duplicate row for {label}")
+        seen.add(key)
+        k = _as_count(r.get("successes"), "successes", where)
+        n = _as_count(r.get("trials"), "trials", where)
+        if n == 0:
+            raise MpregError(f"{where}: zero trials for {' x '.join(key)}")
+        if k > n:
+            raise MpregError(f"{where}: successes ({k}) exceed trials ({n}) for {' x '.join(key)}")
+        row = {"setting": setting, "successes": k, "trials": n}
+        if with_condition:
+            row["condition"] = key[1]
+        label = str(r.get("label") or "").strip()
+        row["label"] = label or setting_label(setting)
+        out.append(row)
+    return out
+
+
+def _totals(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per-setting sums of per-condition rows, in report order."""
+    acc: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        a = acc.setdefault(
+            r["setting"],
+            {"setting": r["setting"], "label": r["label"], "successes": 0, "trials": 0},
+        )
+        a["successes"] += r["successes"]
+        a["trials"] += r["trials"]
+    return [acc[s] for s in order_settings(list(acc))]
+
+
+def _order_conditions(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    from mpreg.ledger.vocabulary import CONDITIONS
+
+    settings = order_settings([r["setting"] for r in rows])
+    conds = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
+    conds += [c for c in dict.fromkeys(r["condition"] for r in rows) if c not in conds]
+    return sorted(rows, key=lambda r: (settings.index(r["setting"]), conds.index(r["condition"])))
+
+
+# ------------------------------------------------------------------ CSV input
+def read_counts_csv(path: str | Path) -> list[dict[str, Any]]:
+    """Raw rows of a counts CSV (``#`` lines are comments); header checked, values not yet."""
+    path = Path(path)
+    if not path.is_file():
+        raise MpregError(f"no such counts file: {path}")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise MpregError(f"{path} is not a UTF-8 CSV file") from None
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise MpregError(f"{path} is empty")
+    reader = csv.DictReader(io.StringIO("\n".join(lines)))
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    reader.fieldnames = header
+    dups = sorted({h for h in header if header.count(h) > 1})
+    if dups:
+        raise MpregError(f"{path}: duplicate column(s): {', '.join(dups)}")
+    missing = [c for c in COUNT_COLUMNS if c not in header]
+    if missing:
+        raise MpregError(
+            f"{path}: missing column(s): {', '.join(missing)} "
+            f"(need setting,successes,trials and optionally condition)"
+        )
+    rows = []
+    for i, row in enumerate(reader, start=2):
+        if None in row:
+            raise MpregError(f"{path} line {i}: more fields than columns")
+        rows.append({**row, "_where": f"{path.name} row {i - 1}"})
+    if not rows:
+        raise MpregError(f"{path} has a header but no rows")
+    return rows
+
+
+def from_counts_csv(path: str | Path) -> Dataset:
+    """A Dataset from a counts CSV (``setting,successes,trials[,condition]``)."""
+    raw = read_counts_csv(path)
+    with_condition = "condition" in raw[0]
+    rows = validate_rows(raw, with_condition=with_condition, what=str(path))
+    sources = sorted({str(r.get("source")).strip() for r in raw if r.get("source")})
+    source = f"counts file {path}" + (f" ({'; '.join(sources)})" if sources else "")
+    if with_condition:
+        conditions = _order_conditions(rows)
+        return Dataset("counts", source, _totals(conditions), conditions=conditions)
+    order = order_settings([r["setting"] for r in rows])
+    by = {r["setting"]: r for r in rows}
+    return Dataset("counts", source, [by[s] for s in order])
+
+
+def from_paper() -> Dataset:
+    """The seed paper's published counts (Fig. 2), with the system comparison alongside."""
+    from mpreg.data import data_path
+
+    ds = from_counts_csv(data_path("paper", "fig2_counts.csv"))
+    ds.kind, ds.source = "paper", PAPER_SOURCE
+    raw = read_counts_csv(data_path("paper", "system_comparison.csv"))
+    ds.system_comparison = validate_rows(raw, what="system_comparison.csv")
+    ds.notes.append(
+        "Only pooled counts were published: no condition-level counts, no trial ledger and "
+        "no training-seed (checkpoint) information."
+    )
+    return ds
+
+
+# --------------------------------------------------------------- ledger input
+# One pass over trials grouped by setting x condition x checkpoint, with the (few) corrections
+# folded in by a separate aggregate over corrections joined to their trials. This gives the
+# same counts as grouping the ``trials_effective`` view, without its two correlated subqueries
+# per trial (which dominate at 10^6 trials). Booleans are read through CASE so that the same
+# SQL runs on SQLite (0/1) and PostgreSQL (boolean).
+_CELLS_TEMPLATE = """
+WITH per_trial AS (
+  SELECT c.trial_id,
+         MAX(CASE WHEN c.action = 'exclude' THEN 1 ELSE 0 END) AS excluded,
+         (SELECT CASE WHEN c2.new_success THEN 1 ELSE 0 END FROM corrections c2
+           WHERE c2.trial_id = c.trial_id AND c2.action = 'relabel'
+           ORDER BY c2.id DESC LIMIT 1) AS relabel
+  FROM corrections c GROUP BY c.trial_id
+),
+corr AS (
+  SELECT p.trial_id, t.setting, t.condition, t.checkpoint_id, p.excluded, p.relabel,
+         CASE WHEN t.success THEN 1 ELSE 0 END AS won
+  FROM per_trial p JOIN trials t ON t.id = p.trial_id
+),
+adj AS (
+  SELECT setting, condition, checkpoint_id,
+         SUM(excluded) AS n_excluded,
+         SUM(CASE WHEN excluded = 1 THEN won ELSE 0 END) AS k_excluded,
+         SUM(CASE WHEN excluded = 0 AND relabel IS NOT NULL THEN relabel - won ELSE 0 END)
+           AS k_relabel,
+         SUM(CASE WHEN excluded = 0 AND relabel IS NOT NULL AND relabel <> won THEN 1 ELSE 0 END)
+           AS n_relabelled
+  FROM corr GROUP BY setting, condition, checkpoint_id
+),
+base AS (
+  SELECT setting, condition, checkpoint_id, COUNT(*) AS recorded,
+         SUM(CASE WHEN success THEN 1 ELSE 0 END) AS won,
+         SUM(CASE WHEN aborted THEN 1 ELSE 0 END) AS aborts{metric_counts}
+  FROM trials{hint} GROUP BY setting, condition, checkpoint_id
+)
+SELECT b.setting, b.condition, b.checkpoint_id, b.recorded, b.aborts,
+       b.recorded - COALESCE(a.n_excluded, 0) AS trials,
+       b.won - COALESCE(a.k_excluded, 0) + COALESCE(a.k_relabel, 0) AS successes,
+       COALESCE(a.n_excluded, 0) AS excluded,
+       COALESCE(a.n_relabelled, 0) AS relabelled{metric_select}
+FROM base b LEFT JOIN adj a
+  ON a.setting = b.setting AND a.condition = b.condition AND a.checkpoint_id = b.checkpoint_id
+"""
+
+
+def cells_sql(dialect: str = "sqlite") -> str:
+    """The cells query. On SQLite the base scan is ``NOT INDEXED``: a sequential scan with a
+    sorter beats walking ix_trials_setting_condition (random row lookups) at 10^6 rows. The
+    base scan also counts each metric column's non-null values (``n_<metric>``), so that the
+    motion summary knows which metrics exist without another pass."""
+    from mpreg.ledger.vocabulary import METRICS
+
+    return _CELLS_TEMPLATE.format(
+        metric_counts="".join(f",\n         COUNT({m}) AS n_{m}" for m in METRICS),
+        metric_select="".join(f", b.n_{m}" for m in METRICS),
+        hint=" NOT INDEXED" if dialect == "sqlite" else "",
+    )
+
+
+CELLS_SQL = cells_sql("sqlite")
+
+# The reference definition: the same cells from the ``trials_effective`` view (used by tests to
+# check CELLS_SQL; slower at scale because of the view's correlated subqueries).
+CELLS_VIEW_SQL = """
+SELECT setting, condition, checkpoint_id, COUNT(*) AS recorded,
+       SUM(CASE WHEN aborted THEN 1 ELSE 0 END) AS aborts,
+       SUM(CASE WHEN excluded = 0 THEN 1 ELSE 0 END) AS trials,
+       SUM(CASE WHEN excluded = 0 AND effective_success THEN 1 ELSE 0 END) AS successes,
+       SUM(excluded) AS excluded
+FROM trials_effective GROUP BY setting, condition, checkpoint_id
+"""
+
+
+def ledger_cells(engine: Any) -> list[dict[str, Any]]:
+    """Setting x condition x checkpoint counts with corrections applied, aggregated in SQL."""
+    with engine.connect() as conn:
+        result = conn.exec_driver_sql(cells_sql(engine.dialect.name))
+        return [{k: (int(v) if k not in ("setting", "condition") else v)
+                 for k, v in r._mapping.items()} for r in result]  # fmt: skip
+
+
+def from_ledger(url: str | None) -> Dataset:
+    """A Dataset from a ledger: trial-level cells, corrections applied and listed."""
+    from mpreg.ledger.store import Ledger
+    from mpreg.ledger.vocabulary import METRICS
+
+    ledger = Ledger.open(url)
+    cells = ledger_cells(ledger.engine)
+    recorded = sum(c["recorded"] for c in cells)
+    if recorded == 0:
+        ledger.close()
+        raise MpregError(f"ledger {ledger.url} has no trials")
+    corrections = ledger.corrections()
+    excluded = sum(c["excluded"] for c in cells)
+    by_cond: dict[tuple[str, str], dict[str, Any]] = {}
+    for c in cells:
+        r = by_cond.setdefault(
+            (c["setting"], c["condition"]),
+            {"setting": c["setting"], "condition": c["condition"], "label": None,
+             "successes": 0, "trials": 0, "aborts": 0, "excluded": 0},
+        )  # fmt: skip
+        for k in ("successes", "trials", "aborts", "excluded"):
+            r[k] += c[k]
+    notes = []
+    empty = [r for r in by_cond.values() if r["trials"] == 0]
+    for r in empty:
+        notes.append(
+            f"{r['setting']} x {r['condition']}: every trial is excluded; left out of the analysis"
+        )
+    conditions = _order_conditions([r for r in by_cond.values() if r["trials"] > 0])
+    for r in conditions:
+        r["label"] = setting_label(r["setting"])
+    if not conditions:
+        ledger.close()
+        raise MpregError(f"ledger {ledger.url}: every trial is excluded by a correction")
+    totals = _totals(conditions)
+    extra = {}
+    for r in by_cond.values():
+        e = extra.setdefault(r["setting"], {"aborts": 0, "excluded": 0})
+        e["aborts"] += r["aborts"]
+        e["excluded"] += r["excluded"]
+    for t in totals:
+        t.update(extra[t["setting"]])
+    return Dataset(
+        "ledger",
+        f"ledger {ledger.url} (trial-level; corrections applied)",
+        totals,
+        conditions=conditions,
+        cells=[c for c in cells if c["trials"] > 0],
+        corrections=corrections,
+        recorded=recorded,
+        excluded=excluded,
+        notes=notes,
+        ledger=ledger,
+        metric_counts={m: sum(c.get(f"n_{m}", 0) for c in cells) for m in METRICS},
+    )

@@ -1,0 +1,447 @@
+"""Assemble the report: one JSON-able dict (see docs/report-json.md), then Markdown, HTML
+(self-contained, figures inline as SVG), CSV/JSON tables and figure files from it.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from mpreg.analysis.counts import SYSTEM_NOTE, Dataset
+from mpreg.analysis.factorial import MOVER_METHOD, factorial
+from mpreg.analysis.intervals import (
+    NEWCOMBE_METHOD,
+    SCORE_TEST,
+    WILSON_METHOD,
+    check_confidence,
+    wilson,
+)
+from mpreg.analysis.pairwise import HOLM, pairwise
+
+REPORT_VERSION = 1
+
+CAVEATS = [
+    "Overlapping intervals are not a test: whether two settings' marginal Wilson intervals "
+    "overlap says nothing definite about their difference; see the pairwise intervals.",
+    "A tie is not equivalence: equal or nearly equal counts do not show that two settings "
+    "perform the same; that needs an equivalence margin fixed in advance.",
+    "Pooled results say nothing per condition: a pooled rate can hide opposite differences "
+    "between conditions.",
+    "Pairwise p-values and the factorial decomposition are descriptive (not preregistered "
+    "tests); Holm's adjustment covers the pairwise family only.",
+    "Wilson intervals treat trials as independent Bernoulli draws; they do not include "
+    "training-run (checkpoint) variability unless several checkpoints per setting were run.",
+]
+
+
+def _with_interval(row: Mapping[str, Any], confidence: float) -> dict[str, Any]:
+    k, n = int(row["successes"]), int(row["trials"])
+    low, high = wilson(k, n, confidence)
+    out = {
+        "setting": row["setting"],
+        "label": row.get("label") or row["setting"],
+        "successes": k,
+        "trials": n,
+        "rate": k / n,
+        "wilson_low": low,
+        "wilson_high": high,
+    }
+    if "condition" in row:
+        out = {"setting": row["setting"], "condition": row["condition"], **out}
+    for extra in ("aborts", "excluded"):
+        if extra in row:
+            out[extra] = int(row[extra])
+    return out
+
+
+def _corrections(ds: Dataset) -> dict[str, Any]:
+    rows = []
+    for c in ds.corrections:
+        rows.append(
+            {
+                "id": c["id"],
+                "trial_id": c["trial_id"],
+                "action": c["action"],
+                "new_success": None if c.get("new_success") is None else bool(c["new_success"]),
+                "operator": c["operator"],
+                "reason": c["reason"],
+                "created_at": c["created_at"],
+            }
+        )
+    relabelled = sum(int(c.get("relabelled", 0)) for c in ds.cells)
+    return {
+        "applied": ds.kind == "ledger",
+        "recorded": ds.recorded,
+        "excluded": ds.excluded,
+        "relabelled_changed": relabelled,
+        "listed": rows,
+    }
+
+
+def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
+    """The report document for a dataset (plain JSON types, unrounded proportions)."""
+    confidence = check_confidence(confidence)
+    settings = [_with_interval(r, confidence) for r in ds.settings]
+    conditions = [_with_interval(r, confidence) for r in ds.conditions]
+    doc: dict[str, Any] = {
+        "mpreg_report": REPORT_VERSION,
+        "source": {"kind": ds.kind, "description": ds.source},
+        "confidence": confidence,
+        "settings": settings,
+        "factorial": factorial(settings, confidence),
+        "pairwise": pairwise(settings, confidence),
+        "conditions": conditions,
+        "model": None,
+        "motion": None,
+        "corrections": _corrections(ds),
+        "system_comparison": None,
+        "caveats": list(CAVEATS),
+        "notes": list(ds.notes),
+        "methods": {
+            "rate_interval": WILSON_METHOD,
+            "pairwise_interval": NEWCOMBE_METHOD,
+            "pairwise_test": SCORE_TEST,
+            "pairwise_adjustment": HOLM,
+            "factorial_interval": MOVER_METHOD,
+        },
+    }
+    if doc["factorial"] is None:
+        doc["notes"].append(
+            "Factorial decomposition not computed: it needs all four component settings "
+            "(full, jerk_only, curvature_only, neither)."
+        )
+    if ds.kind == "ledger":
+        from mpreg.analysis.model import logistic_model
+        from mpreg.analysis.motion import motion_summary
+
+        doc["model"] = logistic_model(ds.cells, confidence)
+        if ds.ledger is not None and ds.metric_counts:
+            present = [m for m, n in ds.metric_counts.items() if n]
+            doc["motion"] = motion_summary(
+                ds.ledger.engine, ds.corrections, [r["setting"] for r in settings], present
+            )
+    else:
+        doc["model"] = {
+            "fitted": False,
+            "coefficients": None,
+            "reason": "needs trial-level data (a ledger); counts alone carry no checkpoint "
+            "or trial structure",
+        }
+    if ds.system_comparison is not None:
+        doc["system_comparison"] = {
+            "note": SYSTEM_NOTE,
+            "excluded_from_component_attribution": True,
+            "settings": [_with_interval(r, confidence) for r in ds.system_comparison],
+        }
+    return doc
+
+
+# ------------------------------------------------------------------- tables
+def pct(x: float | None, digits: int = 2) -> str:
+    return "" if x is None else f"{100 * x:.{digits}f}"
+
+
+def num(x: float | None, digits: int = 3) -> str:
+    return "" if x is None else f"{x:.{digits}f}"
+
+
+def setting_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    cols = ["setting", "successes/trials", "rate %", f"Wilson {_c(doc)}% CI"]
+    rows = [
+        [r["label"], f"{r['successes']}/{r['trials']}", pct(r["rate"]),
+         f"{pct(r['wilson_low'])} to {pct(r['wilson_high'])}"]
+        for r in doc["settings"]
+    ]  # fmt: skip
+    return cols, rows
+
+
+def factorial_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    f = doc["factorial"]
+    if not f:
+        return None
+    cols = ["contrast", "estimate (pp)", f"{_c(doc)}% CI (pp)"]
+    rows = []
+    for item in [f["main_effect_jerk"], f["main_effect_curvature"], f["interaction"],
+                 *f["simple_effects"]]:  # fmt: skip
+        rows.append([item["name"], f"{item['estimate']:+.3f}",
+                     f"{item['low']:+.2f} to {item['high']:+.2f}"])  # fmt: skip
+    return cols, rows
+
+
+def pairwise_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    cols = ["a", "b", "a - b (pp)", f"Newcombe {_c(doc)}% CI (pp)", "p", "p (Holm)"]
+    rows = [
+        [r["a"], r["b"], f"{100 * r['difference']:+.2f}",
+         f"{100 * r['low']:+.2f} to {100 * r['high']:+.2f}", num(r["p_value"]), num(r["p_holm"])]
+        for r in doc["pairwise"]
+    ]  # fmt: skip
+    return cols, rows
+
+
+def condition_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    if not doc["conditions"]:
+        return None
+    cols = ["setting", "condition", "successes/trials", "rate %", f"Wilson {_c(doc)}% CI"]
+    rows = [
+        [r["label"], r["condition"], f"{r['successes']}/{r['trials']}", pct(r["rate"]),
+         f"{pct(r['wilson_low'])} to {pct(r['wilson_high'])}"]
+        for r in doc["conditions"]
+    ]  # fmt: skip
+    return cols, rows
+
+
+def model_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    m = doc["model"]
+    if not m or not m.get("fitted"):
+        return None
+    cols = ["term", "log-odds", "SE", f"{_c(doc)}% CI", "odds ratio", "p"]
+    rows = [
+        [c["term"], num(c["estimate"]), num(c["se"]), f"{num(c['low'])} to {num(c['high'])}",
+         num(c["odds_ratio"]), num(c["p_value"])]
+        for c in m["coefficients"]
+    ]  # fmt: skip
+    return cols, rows
+
+
+def motion_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    mo = doc["motion"]
+    if not mo:
+        return None
+    cols = ["metric", "setting", "n", "median", "IQR (q1 to q3)"]
+    rows = [
+        [r["metric"], r["setting"], str(r["n"]), f"{r['median']:.4g}",
+         f"{r['q1']:.4g} to {r['q3']:.4g}"]
+        for r in mo["per_setting"]
+    ]  # fmt: skip
+    return cols, rows
+
+
+def system_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    sc = doc["system_comparison"]
+    if not sc:
+        return None
+    cols = ["system", "successes/trials", "rate %", f"Wilson {_c(doc)}% CI"]
+    rows = [
+        [r["label"], f"{r['successes']}/{r['trials']}", pct(r["rate"]),
+         f"{pct(r['wilson_low'])} to {pct(r['wilson_high'])}"]
+        for r in sc["settings"]
+    ]  # fmt: skip
+    return cols, rows
+
+
+def _c(doc: Mapping[str, Any]) -> str:
+    return f"{100 * doc['confidence']:g}"
+
+
+def sections(doc: Mapping[str, Any]) -> list[tuple[str, tuple[list[str], list[list[str]]] | None]]:
+    """(title, table) pairs in report order; a None table is skipped."""
+    return [
+        ("Success by setting", setting_table(doc)),
+        ("2 x 2 component decomposition (percentage points)", factorial_table(doc)),
+        ("Pairwise differences (descriptive)", pairwise_table(doc)),
+        ("Success by setting and condition", condition_table(doc)),
+        ("Logistic model", model_table(doc)),
+        ("Executed-motion metrics", motion_table(doc)),
+        (
+            "Earlier non-concurrent system comparison (excluded from component attribution)",
+            system_table(doc),
+        ),
+    ]
+
+
+# ----------------------------------------------------------------- markdown
+def _md_table(cols: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    esc = [[str(c).replace("|", "\\|") for c in r] for r in rows]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(r) + " |" for r in esc]
+    return "\n".join(lines)
+
+
+def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """Paragraph lists per section: method notes, model status, corrections, caveats."""
+    out = []
+    m = doc["methods"]
+    out.append(
+        (
+            "Methods",
+            [
+                f"Rates: {m['rate_interval']}, {_c(doc)}% two-sided.",
+                f"Pairwise: {m['pairwise_interval']}; p-values: {m['pairwise_test']}; "
+                f"{m['pairwise_adjustment']}.",
+            ]
+            + ([f"Factorial: {m['factorial_interval']}."] if doc["factorial"] else []),
+        )
+    )
+    model = doc["model"]
+    if model:
+        if model.get("fitted"):
+            lines = [f"{model['formula']}; {model['family']}; SEs {model['se_type']}."]
+            lines += model.get("notes", [])
+        else:
+            lines = [f"Not fitted: {model['reason']}."]
+        out.append(("Logistic model", lines))
+    corr = doc["corrections"]
+    if corr["applied"]:
+        lines = [
+            f"{corr['recorded']} trials recorded; {corr['excluded']} excluded by correction; "
+            f"{corr['relabelled_changed']} relabelled to a different outcome."
+        ]
+        for c in corr["listed"]:
+            what = c["action"] if c["action"] == "exclude" else (
+                f"relabel to {'success' if c['new_success'] else 'failure'}")  # fmt: skip
+            lines.append(
+                f"Correction {c['id']}: trial {c['trial_id']} {what} by {c['operator']} "
+                f"({c['created_at']}): {c['reason']}"
+            )
+        out.append(("Corrections", lines))
+    if doc["system_comparison"]:
+        out.append(("System comparison", [doc["system_comparison"]["note"] + "."]))
+    if doc["notes"]:
+        out.append(("Notes", list(doc["notes"])))
+    out.append(("What these numbers do not show", list(doc["caveats"])))
+    return out
+
+
+def markdown(doc: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
+    """The report as Markdown (figures referenced by file name)."""
+    parts = ["# mpreg report", "", f"Source: {doc['source']['description']}.", ""]
+    for f in figures:
+        parts += [f"![{f}]({f})", ""]
+    for title, table in sections(doc):
+        if table is None:
+            continue
+        parts += [f"## {title}", "", _md_table(*table), ""]
+    for title, lines in _text_blocks(doc):
+        parts += [f"## {title}", ""] + [f"- {ln}" for ln in lines] + [""]
+    return "\n".join(parts)
+
+
+def html_report(doc: Mapping[str, Any], svgs: Sequence[tuple[str, str]] = ()) -> str:
+    """A self-contained HTML page: inline SVG figures, tables, methods and caveats."""
+    e = html.escape
+    body = [f"<h1>mpreg report</h1><p>Source: {e(doc['source']['description'])}.</p>"]
+    for caption, svg in svgs:
+        body.append(f"<figure>{svg}<figcaption>{e(caption)}</figcaption></figure>")
+    for title, table in sections(doc):
+        if table is None:
+            continue
+        cols, rows = table
+        head = "".join(f"<th>{e(c)}</th>" for c in cols)
+        trs = "".join("<tr>" + "".join(f"<td>{e(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+        body.append(f"<h2>{e(title)}</h2><table><tr>{head}</tr>{trs}</table>")
+    for title, lines in _text_blocks(doc):
+        lis = "".join(f"<li>{e(ln)}</li>" for ln in lines)
+        body.append(f"<h2>{e(title)}</h2><ul>{lis}</ul>")
+    style = (
+        "body{font-family:system-ui,sans-serif;max-width:60rem;margin:2rem auto;padding:0 1rem}"
+        "table{border-collapse:collapse;margin:.5rem 0}td,th{border:1px solid #ccc;"
+        "padding:.2rem .5rem;text-align:left}figure{margin:1rem 0}figure svg{max-width:100%;"
+        "height:auto}figcaption{font-size:.9rem;color:#444}"
+    )
+    return (
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>mpreg report</title>"
+        f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n"
+    )
+
+
+# ------------------------------------------------------------------ writing
+def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], cols: Sequence[str]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(cols), extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({c: ("" if r.get(c) is None else r.get(c)) for c in cols})
+
+
+SETTING_COLUMNS = ["setting", "label", "successes", "trials", "rate", "wilson_low", "wilson_high"]
+PAIR_COLUMNS = ["a", "b", "difference", "low", "high", "p_value", "p_holm", "test",
+                "interval_method"]  # fmt: skip
+EFFECT_COLUMNS = ["name", "description", "estimate", "low", "high", "units", "method"]
+
+
+def build_figures(doc: Mapping[str, Any]) -> list[tuple[str, str, Any]]:
+    """(stem, caption, Figure) for every figure this document supports."""
+    from mpreg.analysis import figures as F
+
+    paper = doc["source"]["kind"] == "paper"
+    fig = F.fig2(doc["settings"], doc["confidence"], paper=paper)
+    out = [("fig2_success", fig._mpreg_caption, fig)]
+    if doc["conditions"] and len({r["condition"] for r in doc["conditions"]}) > 0:
+        out.append(
+            (
+                "fig_conditions",
+                "Success by setting within each condition; small per-condition samples.",
+                F.condition_figure(doc["conditions"], doc["confidence"]),
+            )
+        )
+    if doc["motion"]:
+        out.append(
+            (
+                "fig_metrics",
+                "Executed-motion metrics per setting: median and interquartile range.",
+                F.metrics_figure(doc["motion"]),
+            )
+        )
+    return out
+
+
+def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
+    """Write report.md, report.html, report.json, the CSV tables and the figures."""
+    from mpreg.analysis import figures as F
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    figs = build_figures(doc)
+    svgs = []
+    for stem, caption, fig in figs:
+        written += F.save(fig, out, stem)
+        svgs.append((caption, F.svg_text(fig)))
+        F.close(fig)
+    (out / "report.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    (out / "report.md").write_text(markdown(doc, [f"{s}.png" for s, _, _ in figs]))
+    (out / "report.html").write_text(html_report(doc, svgs))
+    written += [out / "report.json", out / "report.md", out / "report.html"]
+    tables = [("settings.csv", doc["settings"], SETTING_COLUMNS),
+              ("pairwise.csv", doc["pairwise"], PAIR_COLUMNS)]  # fmt: skip
+    if doc["factorial"]:
+        f = doc["factorial"]
+        effects = [f["main_effect_jerk"], f["main_effect_curvature"], f["interaction"],
+                   *f["simple_effects"]]  # fmt: skip
+        tables.append(("factorial.csv", effects, EFFECT_COLUMNS))
+    if doc["conditions"]:
+        tables.append(("conditions.csv", doc["conditions"], ["condition", *SETTING_COLUMNS]))
+    if doc["model"] and doc["model"].get("fitted"):
+        tables.append(
+            (
+                "model.csv",
+                doc["model"]["coefficients"],
+                ["term", "estimate", "se", "low", "high", "odds_ratio", "p_value"],
+            )
+        )
+    if doc["motion"]:
+        tables.append(
+            (
+                "metrics.csv",
+                doc["motion"]["per_setting"],
+                ["metric", "setting", "n", "median", "q1", "q3", "iqr", "unit"],
+            )
+        )
+        tables.append(("metrics_association.csv", doc["motion"]["association"],
+                       ["metric", "setting", "n_success", "n_failure", "median_success",
+                        "median_failure", "u", "p_value", "rank_biserial"]))  # fmt: skip
+    if doc["corrections"]["listed"]:
+        tables.append(("corrections.csv", doc["corrections"]["listed"],
+                       ["id", "trial_id", "action", "new_success", "operator", "reason",
+                        "created_at"]))  # fmt: skip
+    if doc["system_comparison"]:
+        tables.append(("system_comparison.csv", doc["system_comparison"]["settings"],
+                       SETTING_COLUMNS))  # fmt: skip
+    for name, rows, cols in tables:
+        _write_csv(out / name, rows, cols)
+        written.append(out / name)
+    return written

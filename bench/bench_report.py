@@ -1,0 +1,187 @@
+"""Benchmark `mpreg report --format json` on a large ledger against a raw sqlite3 GROUP BY.
+
+    .venv/bin/python bench/bench_report.py [--trials 1000000] [--db PATH] [--keep]
+                                           [--metrics N] [--corrections N] [--repeat 3]
+
+Builds a SQLite ledger of N trials (default 1,000,000) over the five settings x four conditions,
+two checkpoints per setting, with N metric columns filled on every trial (default 1) and a
+few corrections (default 100: exclusions and relabels). Rows are inserted through the ledger's
+own ``Ledger._insert_trials`` inside ``Ledger._write()`` in batches of 100,000: the same code
+path as ``append_trials`` (hash chain computed by ``mpreg.ledger.chain.trial_hash``, one
+transaction per batch) minus per-row validation, which is skipped because the rows are built
+valid here.
+
+Then, in the same run, it times (best of --repeat):
+- ``report``: `mpreg report --format json --ledger URL` as a subprocess (stdout discarded);
+- ``raw``: the `sqlite3` command-line tool running
+  ``SELECT setting, condition, COUNT(*), SUM(success) FROM trials GROUP BY setting, condition``
+  over the same file (falls back to Python's sqlite3 module when the CLI is absent);
+- ``startup``: `python -c pass`;
+- ``imports``: `python -c "import <the libraries the report needs>"` (numpy, pandas, scipy,
+  statsmodels, sqlalchemy, mpreg.analysis), i.e. the fixed cost any Python implementation pays.
+
+Target: report <= 2 x (raw + startup). The ratio with the import floor included is also
+printed, since the statistics libraries' import alone exceeds a 10^6-row GROUP BY.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SETTINGS = ("full", "jerk_only", "curvature_only", "neither", "generic")
+CONDITIONS = ("seen", "geometry", "pose", "lighting")
+RATES = {"full": 0.87, "jerk_only": 0.87, "curvature_only": 0.86, "neither": 0.82, "generic": 0.84}
+RAW_SQL = (
+    "SELECT setting, condition, COUNT(*), SUM(success) FROM trials GROUP BY setting, condition;"
+)
+IMPORTS = (
+    "import numpy, pandas, scipy.stats, sqlalchemy, statsmodels.stats.proportion, "
+    "statsmodels.stats.multitest, statsmodels.genmod.generalized_linear_model, "
+    "mpreg.analysis.report, mpreg.cli.main"
+)
+
+
+def build(path: Path, n: int, n_metrics: int, n_corrections: int, batch: int = 100_000) -> None:
+    import numpy as np
+
+    from mpreg.ledger.store import Ledger, software_version
+    from mpreg.ledger.vocabulary import METRICS
+
+    metrics = list(METRICS)[:n_metrics]
+    rng = np.random.default_rng(12)
+    ledger = Ledger.init(f"sqlite:///{path}")
+    ckpt = {}
+    for s in SETTINGS:
+        for c in range(2):
+            sha = hashlib.sha256(f"bench-{s}-{c}".encode()).hexdigest()
+            ckpt[(s, c)] = ledger.register_checkpoint(sha, s, training_seed=c)
+    version = software_version()
+    t0 = time.perf_counter()
+    done = 0
+    while done < n:
+        m = min(batch, n - done)
+        idx = np.arange(done, done + m)
+        s_idx = idx % len(SETTINGS)
+        c_idx = (idx // len(SETTINGS)) % len(CONDITIONS)
+        k_idx = (idx // (len(SETTINGS) * len(CONDITIONS))) % 2
+        u = rng.random(m)
+        vals = rng.gamma(4.0, 0.5, size=(m, max(1, n_metrics)))
+        rows = []
+        for i in range(m):
+            s = SETTINGS[s_idx[i]]
+            ok = bool(u[i] < RATES[s])
+            rec = {
+                "setting": s, "condition": CONDITIONS[c_idx[i]], "seed": int(idx[i]),
+                "runner": "sim", "operator": None, "started_at": None, "ended_at": None,
+                "success": ok, "aborted": False, "abort_reason": None, "note": None,
+                "phase_reached": None, "run_params": None, "software_version": version,
+                "protocol_id": None, "slot_id": None, "_checkpoint_ref": ckpt[(s, int(k_idx[i]))],
+            }  # fmt: skip
+            for name in METRICS:
+                rec[name] = None
+            for j, name in enumerate(metrics):
+                rec[name] = float(vals[i, j])
+            rows.append(rec)
+        with ledger._write() as conn:
+            ledger._insert_trials(conn, rows)
+        done += m
+        print(f"  inserted {done:,} trials ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    step = max(1, n // max(1, n_corrections))
+    for j in range(n_corrections):
+        tid = 1 + j * step
+        if j % 2 == 0:
+            ledger.correct(tid, "exclude", "bench: simulated camera fault", "bench")
+        else:
+            ledger.correct(tid, "relabel", "bench: relabel on review", "bench", new_success=False)
+    ledger.close()
+
+
+def best(cmd: list[str], repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def raw_query(path: Path, repeat: int) -> tuple[float, str]:
+    cli = shutil.which("sqlite3")
+    if cli:
+        return best([cli, str(path), RAW_SQL], repeat), "sqlite3 CLI (process, incl. its start)"
+    import sqlite3
+
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        con = sqlite3.connect(path)
+        con.execute(RAW_SQL).fetchall()
+        con.close()
+        times.append(time.perf_counter() - t0)
+    return min(times), "Python sqlite3 module (in process)"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=1_000_000)
+    ap.add_argument("--db", type=Path, default=None, help="reuse/keep this ledger file")
+    ap.add_argument("--keep", action="store_true", help="keep the temporary ledger")
+    ap.add_argument("--metrics", type=int, default=1, help="metric columns filled per trial")
+    ap.add_argument("--corrections", type=int, default=100)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+
+    tmp = None
+    if args.db is None:
+        tmp = Path(tempfile.mkdtemp(prefix="mpreg-bench-"))
+        path = tmp / "bench.db"
+    else:
+        path = args.db
+    if not path.exists():
+        t0 = time.perf_counter()
+        build(path, args.trials, args.metrics, args.corrections)
+        print(f"built {args.trials:,}-trial ledger in {time.perf_counter() - t0:.1f} s",
+              file=sys.stderr)  # fmt: skip
+    url = f"sqlite:///{path}"
+    py = sys.executable
+    mpreg = [py, "-c", "from mpreg.cli.main import main; main()"]
+    report = best([*mpreg, "report", "--format", "json", "--ledger", url], args.repeat)
+    raw, raw_how = raw_query(path, args.repeat)
+    startup = best([py, "-c", "pass"], args.repeat)
+    imports = best([py, "-c", IMPORTS], args.repeat)
+    out = subprocess.run(
+        [*mpreg, "report", "--format", "json", "--ledger", url],
+        check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    doc = json.loads(out.stdout)
+    result = {
+        "trials_recorded": doc["corrections"]["recorded"],
+        "trials_analysed": sum(r["trials"] for r in doc["settings"]),
+        "metric_columns": args.metrics,
+        "corrections": len(doc["corrections"]["listed"]),
+        "report_s": round(report, 3),
+        "raw_groupby_s": round(raw, 3),
+        "raw_how": raw_how,
+        "python_startup_s": round(startup, 3),
+        "library_imports_s": round(imports, 3),
+        "ratio_vs_raw_plus_startup": round(report / (raw + startup), 2),
+        "ratio_vs_raw_plus_startup_plus_imports": round(report / (raw + imports), 2),
+        "target": "report <= 2 x (raw + startup)",
+    }
+    print(json.dumps(result, indent=2))
+    if tmp is not None and not args.keep:
+        shutil.rmtree(tmp)
+    elif tmp is not None:
+        print(f"kept {path}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -200,15 +200,18 @@ class Conventions:
     length_unit_m: float = 1e-3
     speed_normalisation: str = "chunk_mean_speed"
     curvature_normalisation: str = "times_chunk_mean_speed"
-    near_zero_curvature: str = "floor"
+    near_zero_curvature: str = "mask_below_curvature_mask_then_floor"
     curvature_floor: float = 1e-3
+    curvature_mask: float = 1e-2
     speed_mask_frac: float = 0.05
     speed_mask_abs: float = 0.05
     alpha_fit: str = "closed_form_least_squares_detached"
     generic_penalty: str = "first_difference_all_action_dims_strength_matched_to_jerk"
 
     # Numeric conventions a checkpoint's config["reg"] must reproduce exactly.
-    NUMERIC = ("length_unit_m", "curvature_floor", "speed_mask_frac", "speed_mask_abs")
+    NUMERIC = (
+        "length_unit_m", "curvature_floor", "curvature_mask", "speed_mask_frac", "speed_mask_abs",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -534,6 +537,7 @@ def _parse(data: Mapping[str, Any]) -> Protocol:
         curvature_normalisation=conv_t.str("curvature_normalisation", d.curvature_normalisation),
         near_zero_curvature=conv_t.str("near_zero_curvature", d.near_zero_curvature),
         curvature_floor=conv_t.num("curvature_floor", d.curvature_floor, positive=True),
+        curvature_mask=conv_t.num("curvature_mask", d.curvature_mask, minimum=0.0),
         speed_mask_frac=conv_t.num("speed_mask_frac", d.speed_mask_frac, minimum=0.0),
         speed_mask_abs=conv_t.num("speed_mask_abs", d.speed_mask_abs, minimum=0.0),
         alpha_fit=conv_t.str("alpha_fit", d.alpha_fit),

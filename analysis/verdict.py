@@ -1,0 +1,341 @@
+"""The preregistered verdict: primary and secondary analyses on the ledger, against the original.
+
+For each hypothesis (treatment minus control success rate, corrections applied):
+
+* **estimate** with the two-sided interval at the hypothesis's ``confidence`` (method as
+  declared, default Newcombe hybrid score), and for a one-sided hypothesis the one-sided
+  ``1 - alpha`` bound (the matching bound of the two-sided ``1 - 2 alpha`` interval);
+* **p-value** of the declared test with the declared sidedness (score test by default,
+  statsmodels ``test_proportions_2indep``; ``fisher`` uses scipy's exact test); secondary
+  hypotheses also get a Holm-adjusted p-value over the secondary family when declared;
+* **original**: the same estimate, interval and p-value from the original study's counts
+  (``data/paper/fig2_counts.csv`` unless the protocol names another file);
+* **consistency**: (a) whether the original estimate lies inside the replication's two-sided
+  interval; (b) a z-test of the difference between the two studies' estimates,
+  ``(d_rep - d_orig) / sqrt(sum of the four arms' p(1-p)/n)`` (Wald variances, two-sided),
+  with its interval at ``1 - consistency_alpha``; the studies are called *consistent* when
+  that test does not reject at ``analysis.consistency_alpha``; (c) whether the replication is
+  significant in the original's direction.
+
+The verdict refuses while ``conformance.check`` finds violations, unless
+``allow_deviations``; the deviations (violations and warnings) always travel with it.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import warnings
+from collections import defaultdict
+from collections.abc import Mapping
+from typing import Any
+
+from mpreg.ledger.errors import MpregError
+
+TEST_LABELS = {
+    "score": "score test (statsmodels test_proportions_2indep, method='score')",
+    "wald": "Wald test (statsmodels test_proportions_2indep, method='wald')",
+    "agresti-caffo": "Agresti-Caffo test (statsmodels test_proportions_2indep)",
+    "fisher": "Fisher exact test (scipy.stats.fisher_exact)",
+}
+INTERVAL_LABELS = {
+    "newcombe": "Newcombe hybrid score interval (statsmodels, method='newcomb')",
+    "score": "Miettinen-Nurminen score interval (statsmodels, method='score')",
+    "wald": "Wald interval (statsmodels, method='wald')",
+    "agresti-caffo": "Agresti-Caffo interval (statsmodels, method='agresti-caffo')",
+}
+BETWEEN_STUDIES = (
+    "two-sided z-test of d_replication - d_original with Wald variances of the four arms"
+)
+
+
+class VerdictRefused(MpregError):
+    """The ledger has protocol violations and ``allow_deviations`` was not given."""
+
+    def __init__(self, message: str, deviations: list[Any]) -> None:
+        super().__init__(message)
+        self.deviations = deviations
+
+
+def read_counts(path: Any) -> dict[str, tuple[int, int]]:
+    """setting -> (successes, trials) from a counts CSV (``#`` lines are comments)."""
+    with open(path, encoding="utf-8", newline="") as f:
+        lines = [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
+    out: dict[str, tuple[int, int]] = {}
+    for row in csv.DictReader(lines):
+        if row.get("condition"):
+            continue
+        out[row["setting"].strip()] = (int(row["successes"]), int(row["trials"]))
+    return out
+
+
+def original_counts(protocol: Any) -> dict[str, tuple[int, int]]:
+    """The original study's counts named by the protocol (under mpreg.data)."""
+    from mpreg.data import data_path
+
+    path = data_path(*protocol.analysis.original_counts.split("/"))
+    if not path.exists():
+        raise MpregError(f"original counts not found: {path}")
+    return read_counts(path)
+
+
+def test_p(k1: int, n1: int, k2: int, n2: int, test: str, alternative: str) -> float:
+    """p-value of H0: p1 == p2 against ``alternative`` (larger: p1 > p2)."""
+    if test == "fisher":
+        from scipy.stats import fisher_exact
+
+        alt = {"larger": "greater", "smaller": "less", "two-sided": "two-sided"}[alternative]
+        return float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]], alternative=alt)[1])
+    from statsmodels.stats.proportion import test_proportions_2indep
+
+    pooled = (k1 + k2) / (n1 + n2)
+    if pooled in (0.0, 1.0):
+        return 1.0  # both arms all-failure or all-success: the statistic is 0/0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = test_proportions_2indep(
+            k1, n1, k2, n2, method=test, compare="diff", alternative=alternative
+        )
+    p = float(res.pvalue)
+    return 1.0 if math.isnan(p) else min(1.0, max(0.0, p))
+
+
+def difference_interval(
+    k1: int, n1: int, k2: int, n2: int, method: str, confidence: float
+) -> tuple[float, float, float]:
+    """(difference, low, high) of k1/n1 - k2/n2 with a two-sided interval."""
+    if method == "newcombe":
+        from mpreg.analysis.intervals import newcombe_difference
+
+        return newcombe_difference(k1, n1, k2, n2, confidence)
+    from statsmodels.stats.proportion import confint_proportions_2indep
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        low, high = confint_proportions_2indep(
+            k1, n1, k2, n2, method=method, compare="diff", alpha=1 - confidence
+        )
+    diff = (k1 * n2 - k2 * n1) / (n1 * n2)
+    return diff, max(-1.0, min(diff, float(low))), min(1.0, max(diff, float(high)))
+
+
+def estimate(k1: int, n1: int, k2: int, n2: int, hyp: Any) -> dict[str, Any]:
+    """Estimate, two-sided interval, one-sided bound and p-value for one hypothesis."""
+    diff, low, high = difference_interval(k1, n1, k2, n2, hyp.interval, hyp.confidence)
+    out: dict[str, Any] = {
+        "estimate": diff,
+        "low": low,
+        "high": high,
+        "bound": None,
+        "bound_side": None,
+        "p_value": test_p(k1, n1, k2, n2, hyp.test, hyp.alternative),
+    }
+    if hyp.one_sided:
+        _, lo2, hi2 = difference_interval(k1, n1, k2, n2, hyp.interval, 1 - 2 * hyp.alpha)
+        out["bound"] = lo2 if hyp.alternative == "larger" else hi2
+        out["bound_side"] = "lower" if hyp.alternative == "larger" else "upper"
+    return out
+
+
+def between_studies(
+    rep: tuple[int, int, int, int], orig: tuple[int, int, int, int], alpha: float
+) -> dict[str, Any]:
+    """z-test of the difference between two studies' rate differences (Wald variances)."""
+    from scipy.stats import norm
+
+    def d_var(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float]:
+        p1, p2 = k1 / n1, k2 / n2
+        return p1 - p2, p1 * (1 - p1) / n1 + p2 * (1 - p2) / n2
+
+    d1, v1 = d_var(*rep)
+    d0, v0 = d_var(*orig)
+    delta, se = d1 - d0, math.sqrt(v1 + v0)
+    if se == 0:
+        p = 1.0 if delta == 0 else 0.0
+        lo = hi = delta
+    else:
+        p = float(2 * norm.sf(abs(delta) / se))
+        z = float(norm.ppf(1 - alpha / 2))
+        lo, hi = delta - z * se, delta + z * se
+    return {"difference": delta, "low": lo, "high": hi, "p_value": p, "method": BETWEEN_STUDIES}
+
+
+def _attached_trials(ledger: Any, pid: int) -> list[dict[str, Any]]:
+    slot_ids = {int(s["id"]) for s in ledger.slots(pid)}
+    return [
+        t for t in ledger.trials()
+        if t["protocol_id"] == pid or (t["slot_id"] is not None and t["slot_id"] in slot_ids)
+    ]  # fmt: skip
+
+
+def counts_from_trials(
+    trials: list[Mapping[str, Any]], settings: tuple[str, ...], conditions: tuple[str, ...]
+) -> tuple[dict[str, dict[str, int]], dict[tuple[str, str], dict[str, int]]]:
+    """Per-setting and per-cell successes/trials/excluded (corrections applied)."""
+    per: dict[str, dict[str, int]] = {s: defaultdict(int) for s in settings}
+    cell: dict[tuple[str, str], dict[str, int]] = {
+        (s, c): defaultdict(int) for s in settings for c in conditions
+    }
+    for t in trials:
+        for d in (per.get(t["setting"]), cell.get((t["setting"], t["condition"]))):
+            if d is None:
+                continue
+            if t["excluded"]:
+                d["excluded"] += 1
+                continue
+            d["trials"] += 1
+            d["successes"] += int(bool(t["effective_success"]))
+    return per, cell
+
+
+def verdict(
+    ledger: Any, protocol_id: int | None = None, allow_deviations: bool = False
+) -> dict[str, Any]:
+    """Run the preregistered analyses (see the module doc); raises VerdictRefused."""
+    from mpreg.analysis.conformance import check, summary
+    from mpreg.analysis.intervals import wilson
+    from mpreg.analysis.pairwise import holm
+    from mpreg.ledger.protocol import locked_protocol
+
+    devs = check(ledger, protocol_id)
+    counts = summary(devs)
+    if counts["violations"] and not allow_deviations:
+        raise VerdictRefused(
+            f"{counts['violations']} protocol violation(s): the preregistered analysis does not "
+            "apply as it stands (see `mpreg replicate check`; --allow-deviations to run it anyway)",
+            devs,
+        )
+    lp = locked_protocol(ledger, protocol_id)
+    p = lp.protocol
+    original = original_counts(p)
+    per, cell = counts_from_trials(
+        _attached_trials(ledger, lp.id), p.setting_names, p.condition_names
+    )
+
+    settings_rows = []
+    for s in p.setting_names:
+        k, n = per[s]["successes"], per[s]["trials"]
+        lo, hi = wilson(k, n) if n else (None, None)
+        ok, on = original.get(s, (None, None))
+        settings_rows.append(
+            {
+                "setting": s, "successes": k, "trials": n, "excluded": per[s]["excluded"],
+                "rate": k / n if n else None, "wilson_low": lo, "wilson_high": hi,
+                "original_successes": ok, "original_trials": on,
+                "original_rate": ok / on if on else None,
+            }
+        )  # fmt: skip
+    condition_rows = []
+    for s in p.setting_names:
+        for c in p.condition_names:
+            d = cell[(s, c)]
+            k, n = d["successes"], d["trials"]
+            condition_rows.append(
+                {"setting": s, "condition": c, "successes": k, "trials": n,
+                 "rate": k / n if n else None}
+            )  # fmt: skip
+
+    hyps = []
+    for role, h in [("primary", p.primary)] + [("secondary", h) for h in p.secondary]:
+        kt, nt = per[h.treatment]["successes"], per[h.treatment]["trials"]
+        kc, nc = per[h.control]["successes"], per[h.control]["trials"]
+        row: dict[str, Any] = {
+            "name": h.name, "role": role, "statement": h.statement,
+            "treatment": h.treatment, "control": h.control, "alternative": h.alternative,
+            "alpha": h.alpha, "confidence": h.confidence,
+            "test": TEST_LABELS[h.test], "interval_method": INTERVAL_LABELS[h.interval],
+            "treatment_successes": kt, "treatment_trials": nt,
+            "control_successes": kc, "control_trials": nc,
+        }  # fmt: skip
+        if nt and nc:
+            row.update(estimate(kt, nt, kc, nc, h))
+        else:
+            row.update(
+                {"estimate": None, "low": None, "high": None, "bound": None, "bound_side": None,
+                 "p_value": None}
+            )  # fmt: skip
+        row["p_adjusted"] = row["p_value"]
+        row["adjustment"] = None
+        o = None
+        if h.treatment in original and h.control in original:
+            (okt, ont), (okc, onc) = original[h.treatment], original[h.control]
+            o = estimate(okt, ont, okc, onc, h)
+            o.update(
+                {"treatment_successes": okt, "treatment_trials": ont,
+                 "control_successes": okc, "control_trials": onc}
+            )  # fmt: skip
+        row["original"] = o
+        row["consistency"] = None
+        if o is not None and row["estimate"] is not None:
+            b = between_studies(
+                (kt, nt, kc, nc),
+                (o["treatment_successes"], ont, o["control_successes"], onc),
+                p.analysis.consistency_alpha,
+            )
+            row["consistency"] = {
+                "original_in_interval": bool(row["low"] <= o["estimate"] <= row["high"]),
+                "between_studies": b,
+                "consistent": bool(b["p_value"] >= p.analysis.consistency_alpha),
+            }
+        hyps.append(row)
+
+    sec = [r for r in hyps if r["role"] == "secondary" and r["p_value"] is not None]
+    if sec and p.analysis.secondary_adjustment == "holm":
+        for r, adj in zip(sec, holm([r["p_value"] for r in sec]), strict=True):
+            r["p_adjusted"] = adj
+            r["adjustment"] = "Holm over the secondary family"
+    for r in hyps:
+        r["significant"] = None if r["p_adjusted"] is None else bool(r["p_adjusted"] < r["alpha"])
+        r["conclusion"] = _conclusion(r)
+
+    return {
+        "protocol": {
+            "id": lp.id,
+            "title": p.title,
+            "version": p.version,
+            "sha256": lp.sha256,
+            "locked_at": lp.locked_at,
+        },  # fmt: skip
+        "violations": counts["violations"],
+        "warnings": counts["warnings"],
+        "allowed_deviations": bool(counts["violations"]) and allow_deviations,
+        "deviations": [d.to_dict() for d in devs],
+        "settings": settings_rows,
+        "conditions": condition_rows,
+        "hypotheses": hyps,
+        "notes": [
+            "Differences are treatment minus control success rates (proportions).",
+            "Intervals are two-sided at each hypothesis's confidence; `bound` is the one-sided "
+            "1 - alpha bound of a one-sided hypothesis.",
+            "Consistency: the original estimate inside the replication interval, and a "
+            "between-studies z-test not rejecting at analysis.consistency_alpha.",
+            "A non-significant difference is not evidence of no effect; a tie is not equivalence.",
+        ],
+    }
+
+
+def _conclusion(r: Mapping[str, Any]) -> str:
+    if r["estimate"] is None:
+        return "no trials in one of the arms"
+    sig = r["significant"]
+    side = {"larger": "treatment > control", "smaller": "treatment < control"}.get(
+        r["alternative"], "treatment != control"
+    )
+    parts = [f"{'supports' if sig else 'does not support'} {side} at alpha {r['alpha']:g}"]
+    c = r.get("consistency")
+    if c is not None:
+        o = r["original"]["estimate"]
+        same = (r["estimate"] > 0) == (o > 0) if o != 0 else None
+        if sig and same:
+            parts.append("significant in the original's direction")
+        parts.append(
+            "consistent with the original"
+            if c["consistent"]
+            else "inconsistent with the original (between-studies test rejects)"
+        )
+        parts.append(
+            "original estimate inside the replication interval"
+            if c["original_in_interval"]
+            else "original estimate outside the replication interval"
+        )
+    return "; ".join(parts)

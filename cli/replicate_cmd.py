@@ -1,0 +1,339 @@
+"""`mpreg replicate ...`: lock a preregistered protocol, schedule it, check it, judge it.
+
+Every command takes ``--format table|json`` (JSON carries the same content as the tables,
+unrounded) and ``--ledger URL``. Heavy imports (statsmodels, scipy) happen inside commands.
+"""
+
+from __future__ import annotations
+
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from mpreg.cli.common import App, LedgerOpt, emit_json, emit_rows, fail, note
+
+app = App(help="Preregistered replication: lock a protocol, schedule, check, verdict, power.")
+
+
+class Fmt(str, Enum):
+    table = "table"
+    json = "json"
+
+
+FmtOpt = Annotated[Fmt, typer.Option("--format", "-f", help="Output format on stdout.")]
+
+
+def _open(url: str, create: bool = False):
+    from mpreg.ledger.store import Ledger
+
+    return Ledger.init(url) if create else Ledger.open(url)
+
+
+def _ranges(ids: list[int]) -> str:
+    """[1, 2, 3, 7] -> '1-3, 7'."""
+    ids = sorted(set(ids))
+    out, i = [], 0
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        out.append(str(ids[i]) if i == j else f"{ids[i]}-{ids[j]}")
+        i = j + 1
+    return ", ".join(out)
+
+
+def _pct(x: float | None, signed: bool = False) -> str:
+    if x is None:
+        return ""
+    return f"{100 * x:+.2f}" if signed else f"{100 * x:.2f}"
+
+
+def _p(x: float | None) -> str:
+    return "" if x is None else (f"{x:.4f}" if x >= 1e-4 else f"{x:.2e}")
+
+
+# ----------------------------------------------------------------------------- init
+@app.command("init")
+def init(
+    protocol: Annotated[Path, typer.Argument(help="Protocol TOML file (docs/protocol.md).")],
+    amends: Annotated[
+        int | None, typer.Option("--amends", help="Id of the locked protocol this amends.")
+    ] = None,
+    reason: Annotated[str | None, typer.Option("--reason", help="Why (amendments).")] = None,
+    fmt: FmtOpt = Fmt.table,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Validate a protocol and lock it in the ledger: canonical text, sha256, UTC time."""
+    from mpreg.ledger.protocol import load_protocol, lock
+
+    proto = load_protocol(protocol)
+    with _open(ledger, create=True) as lg:
+        lp = lock(lg, proto, amends_id=amends, reason=reason)
+    info = {
+        "id": lp.id, "sha256": lp.sha256, "locked_at": lp.locked_at, "title": proto.title,
+        "version": proto.version, "amends_id": lp.amends_id,
+        "amendment_reason": lp.amendment_reason,
+    }  # fmt: skip
+    if fmt is Fmt.json:
+        emit_json(info)
+        return
+    what = f"amendment of protocol {amends}" if amends is not None else "protocol"
+    note(f"locked {what} {lp.id}: {proto.title} v{proto.version} at {lp.locked_at}")
+    typer.echo(lp.sha256)
+
+
+# ----------------------------------------------------------------------------- schedule
+@app.command("schedule")
+def schedule(
+    unblind: Annotated[
+        bool, typer.Option("--unblind", help="Show setting names (not for the evaluator).")
+    ] = False,
+    fmt: FmtOpt = Fmt.table,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Build and store the trial slots of the locked protocol (shows the stored one if any)."""
+    from mpreg.ledger.protocol import locked_protocol
+    from mpreg.ledger.schedule import store_schedule
+
+    with _open(ledger) as lg:
+        lp = locked_protocol(lg)
+        slots = lg.slots(lp.id)
+        if slots:
+            note(f"protocol {lp.id} already has a schedule ({len(slots)} slots)")
+        else:
+            slots = store_schedule(lg, lp.id, lp.protocol)
+            note(f"stored the schedule of protocol {lp.id}: {len(slots)} slots")
+    cols = ["id", "position", "block", "condition", "blind_code", "replicate", "training_run",
+            "trial_seed"]  # fmt: skip
+    if unblind:
+        cols.insert(4, "setting")
+    rows = [{c: s[c] for c in cols} for s in slots]
+    if fmt is Fmt.json:
+        emit_json(
+            {"protocol_id": lp.id, "sha256": lp.sha256, "blinded": not unblind, "slots": rows}
+        )
+    else:
+        emit_rows(rows, "table", cols, title=f"schedule of protocol {lp.id} ({len(rows)} slots)")
+
+
+# ----------------------------------------------------------------------------- check
+def _deviation_rows(devs: list[Any]) -> list[dict[str, Any]]:
+    return [
+        {"severity": d["severity"], "kind": d["kind"], "trials": _ranges(d["trials"]),
+         "message": d["message"]}
+        for d in devs
+    ]  # fmt: skip
+
+
+@app.command("check")
+def check(
+    protocol_id: Annotated[
+        int | None, typer.Option("--protocol-id", help="Default: the protocol in force.")
+    ] = None,
+    fmt: FmtOpt = Fmt.table,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """List every deviation from the locked protocol; exit 1 on any violation."""
+    from mpreg.analysis.conformance import check as run_check
+    from mpreg.analysis.conformance import summary
+    from mpreg.ledger.errors import MpregError
+    from mpreg.ledger.protocol import locked_protocol
+
+    with _open(ledger) as lg:
+        devs = run_check(lg, protocol_id)
+        try:
+            lp = locked_protocol(lg, protocol_id)
+            pid, sha = lp.id, lp.sha256
+        except MpregError:  # a tampered, unparsable protocol: still report
+            row = lg.protocols()[-1]
+            pid, sha = row["id"], row["sha256"]
+    counts = summary(devs)
+    dicts = [d.to_dict() for d in devs]
+    if fmt is Fmt.json:
+        emit_json({"protocol_id": pid, "sha256": sha, **counts, "deviations": dicts})
+    else:
+        title = (
+            f"protocol {pid}: {counts['violations']} violation(s), {counts['warnings']} warning(s)"
+        )
+        if dicts:
+            emit_rows(_deviation_rows(dicts), "table", ["severity", "kind", "trials", "message"],
+                      title=title)  # fmt: skip
+        else:
+            typer.echo(f"{title}: the ledger conforms to the protocol")
+    if counts["violations"]:
+        raise typer.Exit(1)
+
+
+# ----------------------------------------------------------------------------- verdict
+@app.command("verdict")
+def verdict(
+    allow_deviations: Annotated[
+        bool,
+        typer.Option("--allow-deviations", help="Run the analysis despite violations."),
+    ] = False,
+    protocol_id: Annotated[int | None, typer.Option("--protocol-id")] = None,
+    fmt: FmtOpt = Fmt.table,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """The preregistered primary and secondary analyses, compared with the original study."""
+    from mpreg.analysis.verdict import VerdictRefused
+    from mpreg.analysis.verdict import verdict as run_verdict
+
+    with _open(ledger) as lg:
+        try:
+            result = run_verdict(lg, protocol_id, allow_deviations=allow_deviations)
+        except VerdictRefused as exc:
+            dicts = [d.to_dict() for d in exc.deviations]
+            if fmt is Fmt.json:
+                emit_json({"refused": True, "reason": str(exc), "deviations": dicts})
+            else:
+                emit_rows(_deviation_rows([d for d in dicts if d["severity"] == "violation"]),
+                          "table", ["severity", "kind", "trials", "message"],
+                          title="violations")  # fmt: skip
+            raise fail(str(exc), code=1) from None
+    if fmt is Fmt.json:
+        emit_json(result)
+        return
+    _print_verdict(result)
+
+
+def _print_verdict(r: dict[str, Any]) -> None:
+    pr = r["protocol"]
+    est, orig = [], []
+    for h in r["hypotheses"]:
+        o, c = h["original"], h["consistency"]
+        ci = "" if h["low"] is None else f" [{_pct(h['low'], True)}, {_pct(h['high'], True)}]"
+        p = _p(h["p_value"]) + (f" (adj {_p(h['p_adjusted'])})" if h["adjustment"] else "")
+        est.append(
+            {
+                "hypothesis": f"{h['name']} ({h['role']})",
+                "comparison": f"{h['treatment']} - {h['control']}, {h['alternative']}",
+                "counts": f"{h['treatment_successes']}/{h['treatment_trials']} vs "
+                f"{h['control_successes']}/{h['control_trials']}",
+                f"estimate_pp [{h['confidence']:.0%}]": _pct(h["estimate"], True) + ci,
+                "bound_pp": "" if h["bound"] is None
+                else f"{h['bound_side']} {_pct(h['bound'], True)}",
+                "p": p,
+                "significant": h["significant"],
+            }
+        )  # fmt: skip
+        orig.append(
+            {
+                "hypothesis": h["name"],
+                "original_pp": "" if o is None else f"{_pct(o['estimate'], True)} "
+                f"[{_pct(o['low'], True)}, {_pct(o['high'], True)}]",
+                "original_p": "" if o is None else _p(o["p_value"]),
+                "original_in_interval": "" if c is None else c["original_in_interval"],
+                "between_studies_p": "" if c is None else _p(c["between_studies"]["p_value"]),
+                "consistent": "" if c is None else c["consistent"],
+            }
+        )  # fmt: skip
+    title = (
+        f"verdict: {pr['title']} v{pr['version']} (protocol {pr['id']}, {pr['sha256'][:12]}); "
+        "percentage points"
+    )
+    emit_rows(est, "table", list(est[0]) if est else [], title=title)
+    emit_rows(orig, "table", list(orig[0]) if orig else [], title="compared with the original")
+    for h in r["hypotheses"]:
+        typer.echo(f"{h['name']}: {h['conclusion']}  [test: {h['test']}; interval: "
+                   f"{h['interval_method']}]")  # fmt: skip
+    srows = [
+        {"setting": s["setting"], "successes": s["successes"], "trials": s["trials"],
+         "excluded": s["excluded"], "rate_%": _pct(s["rate"]),
+         "wilson_95%": "" if s["wilson_low"] is None
+         else f"[{_pct(s['wilson_low'])}, {_pct(s['wilson_high'])}]",
+         "original": "" if s["original_trials"] is None
+         else f"{s['original_successes']}/{s['original_trials']} ({_pct(s['original_rate'])}%)"}
+        for s in r["settings"]
+    ]  # fmt: skip
+    emit_rows(srows, "table", list(srows[0]), title="success per setting (corrections applied)")
+    if r["deviations"]:
+        title = f"deviations: {r['violations']} violation(s), {r['warnings']} warning(s)"
+        if r["allowed_deviations"]:
+            title += " -- analysis run with --allow-deviations"
+        emit_rows(_deviation_rows(r["deviations"]), "table",
+                  ["severity", "kind", "trials", "message"], title=title)  # fmt: skip
+    for n in r["notes"]:
+        typer.echo(f"note: {n}")
+
+
+# ----------------------------------------------------------------------------- power
+@app.command("power")
+def power(
+    protocol: Annotated[
+        Path | None,
+        typer.Option("--protocol", help="Protocol TOML (default: the ledger's locked one)."),
+    ] = None,
+    p0: Annotated[float | None, typer.Option("--p0", help="Control success rate.")] = None,
+    p1: Annotated[float | None, typer.Option("--p1", help="Treatment success rate.")] = None,
+    alpha: Annotated[float | None, typer.Option("--alpha")] = None,
+    n: Annotated[
+        int | None, typer.Option("--n", help="Trials per arm (default: protocol's, else 80).")
+    ] = None,
+    fmt: FmtOpt = Fmt.table,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Sample size per arm and power of the primary hypothesis, over a range of effects."""
+    from mpreg.analysis import power as P
+    from mpreg.ledger.errors import MpregError
+    from mpreg.ledger.protocol import load_protocol, locked_protocol
+
+    proto = None
+    if protocol is not None:
+        proto = load_protocol(protocol)
+    else:
+        try:
+            with _open(ledger) as lg:
+                if lg.protocols():
+                    proto = locked_protocol(lg).protocol
+        except MpregError:
+            proto = None
+    if proto is not None:
+        res = P.protocol_analysis(proto, p0=p0, p1=p1, alpha=alpha)
+        if n is not None:
+            res = P.analysis(res["p0"], res["p1"], res["alpha"], n, res["target_power"],
+                             res["primary_sidedness"], source=res["source"])  # fmt: skip
+    else:
+        res = P.analysis(
+            p0=P.DEFAULT_P0 if p0 is None else p0,
+            p1=P.DEFAULT_P1 if p1 is None else p1,
+            alpha=0.05 if alpha is None else alpha,
+            n=80 if n is None else n,
+        )
+    if fmt is Fmt.json:
+        emit_json(res)
+        return
+    head = (
+        f"power: p0 {res['p0']:.4g} -> p1 {res['p1']:.4g} (h = {res['effect_size_h']:.4f}), "
+        f"alpha {res['alpha']:g}, {res['trials_per_arm']} trials per arm; primary hypothesis "
+        f"is {res['primary_sidedness']}; source: {res['source']}"
+    )
+    rows = [
+        {"figure": f["figure"], "sidedness": f["sidedness"],
+         "value": f"{f['value']:.3f}" if f["value"] < 1.5 else f"{f['value']:.1f} "
+         f"(round up: {f['rounded_up']})"}
+        for f in res["figures"]
+    ]  # fmt: skip
+    emit_rows(rows, "table", ["figure", "sidedness", "value"], title=head)
+    grid = [
+        {"p0": f"{g['p0']:.4g}", "p1": f"{g['p1']:.4g}",
+         "difference_pp": _pct(g["difference"], True),
+         "h": f"{g['h']:.4f}", "power_one_sided": f"{g['power_one_sided']:.3f}",
+         "power_two_sided": f"{g['power_two_sided']:.3f}",
+         f"n_{res['target_power']:.0%}_one_sided": g["n_one_sided"],
+         f"n_{res['target_power']:.0%}_two_sided": g["n_two_sided"]}
+        for g in res["effects"]
+    ]  # fmt: skip
+    if grid:
+        title = f"power at {res['trials_per_arm']} per arm over a range of effects"
+        emit_rows(grid, "table", list(grid[0]), title=title)
+    typer.echo(f"method: {res['method']}")
+    sys.stdout.flush()
+
+
+def register(root: typer.Typer) -> None:
+    """Attach `mpreg replicate` to the root app."""
+    root.add_typer(app, name="replicate")

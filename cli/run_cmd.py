@@ -1,0 +1,103 @@
+"""`mpreg run`: execute the locked schedule's pending slots (or an ad-hoc sweep) and log them."""
+
+from __future__ import annotations
+
+import os
+import sys
+from enum import Enum
+from typing import Annotated
+
+import typer
+
+from mpreg.cli.common import LedgerOpt, emit_json, fail, note
+
+
+class RunnerKind(str, Enum):
+    sim = "sim"
+    real = "real"
+
+
+class ExecutorKind(str, Enum):
+    process = "process"
+    serial = "serial"
+    ray = "ray"
+
+
+def run(
+    runner: Annotated[RunnerKind, typer.Option("--runner", help="sim (MuJoCo) or real.")] = (
+        RunnerKind.sim
+    ),
+    workers: Annotated[int, typer.Option(help="Sim worker processes (default: cores).")] = 0,
+    executor: Annotated[ExecutorKind, typer.Option(help="Where sim trials run.")] = (
+        ExecutorKind.process
+    ),
+    ray_address: Annotated[
+        str | None, typer.Option(help="Ray cluster address (default: start a local one).")
+    ] = None,
+    limit: Annotated[int | None, typer.Option(help="Run at most this many slots.")] = None,
+    setting: Annotated[str | None, typer.Option(help="Ad-hoc sweep: setting.")] = None,
+    condition: Annotated[str | None, typer.Option(help="Ad-hoc sweep: condition.")] = None,
+    trials: Annotated[int | None, typer.Option(help="Ad-hoc sweep: number of trials.")] = None,
+    checkpoint: Annotated[
+        str | None, typer.Option(help="Ad-hoc sweep: checkpoint id, sha256 or file.")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Ad-hoc sweep: first trial seed.")] = 0,
+    manual: Annotated[
+        bool, typer.Option(help="Real robot: log outcomes only (robot driven by other means).")
+    ] = False,
+    robot_host: Annotated[str, typer.Option(help="AUBO controller address.")] = "127.0.0.1",
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    ledger: LedgerOpt = "sqlite:///mpreg.db",
+) -> None:
+    """Run trials and append each to the ledger as it ends (resumable; Ctrl-C stops cleanly)."""
+    from mpreg.ledger.store import Ledger
+    from mpreg.runner.plan import plan_adhoc, plan_schedule
+    from mpreg.runner.progress import RichProgress
+    from mpreg.runner.session import run_plan
+
+    adhoc = [setting, condition, trials, checkpoint]
+    with Ledger.open(ledger) as lg:
+        if any(v is not None for v in adhoc):
+            if any(v is None for v in adhoc):
+                raise fail(
+                    "an ad-hoc sweep needs --setting, --condition, --trials and --checkpoint"
+                )
+            plan = plan_adhoc(lg, setting, condition, trials, checkpoint, seed=seed)
+        else:
+            plan = plan_schedule(lg, limit=limit)
+        if not plan.specs and not plan.interrupted:
+            note("nothing to run: every scheduled slot is logged")
+            emit_json({"logged": 0, "head": "{}:{}".format(*lg.head())})
+            return
+        if runner is RunnerKind.sim:
+            from mpreg.runner.executors import make_executor
+            from mpreg.runner.sim_trial import run_sim_trial
+
+            n = workers or os.cpu_count() or 1
+            ex = make_executor(executor.value, min(n, len(plan.specs) or 1), ray_address)
+            fn = run_sim_trial
+        else:
+            from mpreg.runner.executors import SerialExecutor
+            from mpreg.runner.real import make_real_trial_fn
+
+            ex = SerialExecutor()
+            fn = make_real_trial_fn(robot_host, manual=manual, blinded=plan.blinded)
+        note(f"running {len(plan.specs)} trials ({runner.value}, {type(ex).__name__})")
+        summary = run_plan(lg, plan, ex, fn, RichProgress(enabled=not quiet), runner=runner.value)
+        head = "{}:{}".format(*lg.head())
+    emit_json({
+        "logged": summary.logged,
+        "interrupted_recorded": summary.interrupted_recorded,
+        "stopped_early": summary.stopped_early,
+        "successes": dict(summary.successes),
+        "trials": dict(summary.trials),
+        "head": head,
+    })  # fmt: skip
+    if summary.stopped_early:
+        note("stopped by Ctrl-C after logging the trials in flight; rerun to continue")
+        sys.exit(130)
+
+
+def register(app: typer.Typer) -> None:
+    """Attach `mpreg run` to the root app."""
+    app.command("run")(run)

@@ -1,0 +1,163 @@
+"""Where trials execute: in this process, a local process pool, or a Ray cluster.
+
+Every executor yields ``(spec, record)`` in plan order, whatever order trials finish in, so the
+ledger's trial order follows the schedule. ``submit_hook`` runs in the parent just before a
+spec is handed out (the session uses it to mark the slot as started).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from abc import ABC, abstractmethod
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Any
+
+from mpreg.ledger.errors import MpregError
+from mpreg.runner.plan import TrialSpec
+
+TrialFn = Callable[[TrialSpec], dict[str, Any]]
+Hook = Callable[[TrialSpec], None]
+
+
+class Executor(ABC):
+    """Base: run ``fn`` over specs, yielding results in plan order; ``stop()`` drains."""
+
+    def __init__(self) -> None:
+        self._stopping = False
+
+    def stop(self) -> None:
+        """Hand out no more specs; those in flight still finish and are yielded."""
+        self._stopping = True
+
+    @abstractmethod
+    def run(
+        self, specs: Sequence[TrialSpec], fn: TrialFn, submit_hook: Hook | None = None
+    ) -> Iterator[tuple[TrialSpec, dict[str, Any]]]:
+        """Yield (spec, record) for each spec, in plan order."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
+        """Release workers."""
+
+
+class SerialExecutor(Executor):
+    """Trials one after another in this process (the default for real-robot runs)."""
+
+    def run(self, specs, fn, submit_hook=None):
+        for spec in specs:
+            if self._stopping:
+                return
+            if submit_hook:
+                submit_hook(spec)
+            yield spec, fn(spec)
+
+
+class _WindowedExecutor(Executor):
+    """Keeps up to ``window`` trials in flight and yields them in order as they complete."""
+
+    window: int
+
+    @abstractmethod
+    def _submit(self, fn: TrialFn, spec: TrialSpec) -> Any:
+        """Start one trial; return a handle."""
+
+    @abstractmethod
+    def _result(self, handle: Any) -> dict[str, Any]:
+        """Wait for a handle's record."""
+
+    def run(self, specs, fn, submit_hook=None):
+        queue: deque[tuple[TrialSpec, Any]] = deque()
+        it = iter(specs)
+        exhausted = False
+        while True:
+            while not exhausted and not self._stopping and len(queue) < self.window:
+                spec = next(it, None)
+                if spec is None:
+                    exhausted = True
+                    break
+                if submit_hook:
+                    submit_hook(spec)
+                queue.append((spec, self._submit(fn, spec)))
+            if not queue:
+                return
+            spec, handle = queue.popleft()
+            yield spec, self._result(handle)
+
+
+class ProcessExecutor(_WindowedExecutor):
+    """A local pool of worker processes (spawned: torch and fork do not mix)."""
+
+    def __init__(self, workers: int) -> None:
+        super().__init__()
+        from mpreg.runner.sim_trial import init_worker
+
+        self.window = max(1, workers) * 2
+        self._pool = ProcessPoolExecutor(
+            max_workers=max(1, workers), mp_context=mp.get_context("spawn"), initializer=init_worker
+        )
+
+    def _submit(self, fn, spec) -> Future:
+        return self._pool.submit(fn, spec)
+
+    def _result(self, handle: Future) -> dict[str, Any]:
+        return handle.result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayExecutor(_WindowedExecutor):
+    """Trials as Ray tasks: ``address`` joins an existing cluster, None starts a local one."""
+
+    def __init__(self, address: str | None = None, workers: int | None = None) -> None:
+        super().__init__()
+        try:
+            import ray
+        except ModuleNotFoundError:
+            raise MpregError("--executor ray needs Ray: pip install 'mpreg[ray]'") from None
+        self._ray = ray
+        self._owns = not ray.is_initialized()
+        if self._owns:
+            kwargs: dict[str, Any] = {
+                "address": address,
+                "log_to_driver": False,
+                "include_dashboard": False,
+            }
+            if address is None and workers:
+                kwargs["num_cpus"] = workers
+            try:
+                ray.init(**kwargs)
+            except (ConnectionError, RuntimeError) as exc:
+                raise MpregError(f"cannot reach the Ray cluster at {address}: {exc}") from None
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.window = max(1, workers or cpus) * 2
+        self._remote = ray.remote(num_cpus=1)(_ray_trial)
+
+    def _submit(self, fn, spec):
+        return self._remote.remote(fn, spec)
+
+    def _result(self, handle) -> dict[str, Any]:
+        return self._ray.get(handle)
+
+    def close(self) -> None:
+        if self._owns:
+            self._ray.shutdown()
+
+
+def _ray_trial(fn: TrialFn, spec: TrialSpec) -> dict[str, Any]:
+    import torch
+
+    torch.set_num_threads(1)
+    return fn(spec)
+
+
+def make_executor(kind: str, workers: int, address: str | None = None) -> Executor:
+    """An executor by name: ``serial``, ``process`` (the default for sim) or ``ray``."""
+    if kind == "serial" or (kind == "process" and workers <= 1):
+        return SerialExecutor()
+    if kind == "process":
+        return ProcessExecutor(workers)
+    if kind == "ray":
+        return RayExecutor(address, workers)
+    raise MpregError(f"unknown executor {kind!r} (serial, process, ray)")

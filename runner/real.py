@@ -1,0 +1,519 @@
+"""Real-robot trials (``mpreg run --runner real``): operator in the loop, AUBO-i5 backend.
+
+For each slot: show it to the operator (blinding code, condition, setup), wait for the reset,
+roll the slot's policy out on the arm (unless ``manual``), ask the outcome, and return the
+ledger record (``runner="real"``). The rollout mirrors the sim's control: each 10 Hz action
+moves the commanded TCP target (same clamps as ``mpreg.sim.env``), the target is interpolated
+and streamed with ``servoCartesian`` at the controller rate, and every control tick reads the
+TCP pose and wrench, logs the pose and checks the slot's abort criteria (force limit on the
+force norm, workspace box): an abort stops the arm at once. Metrics come from the logged TCP
+trajectory through ``mpreg.sim.metrics.trial_metrics``; in manual mode only the duration is
+measured. Environment: ``MPREG_OPERATOR``, ``MPREG_AUBO_CALIBRATION`` (calibration JSON),
+``MPREG_AUBO_USER`` / ``MPREG_AUBO_PASSWORD``. See docs/real-robot.md.
+"""
+
+from __future__ import annotations
+
+import atexit
+import getpass
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from mpreg.ledger.errors import MpregError
+from mpreg.ledger.vocabulary import METRICS, PHASES
+from mpreg.runner.aubo import AuboBackend, AuboConfig, Camera, ToolIoGripper
+from mpreg.runner.operator import InputFn, OperatorConsole, setup_instructions
+from mpreg.runner.plan import TrialSpec
+from mpreg.runner.sim_trial import load_verified_policy, outcome_record
+from mpreg.sim import spaces
+from mpreg.sim.metrics import trial_metrics
+from mpreg.sim.observation import build_state
+from mpreg.sim.outcome import TrialOutcome
+
+# Defaults of the criteria when a spec does not carry them (those of mpreg.sim.env.EnvConfig).
+DEFAULT_CRITERIA: dict[str, Any] = {
+    "task_budget_s": 25.0, "seat_tolerance_m": 0.003, "dwell_s": 0.5, "force_limit_n": 60.0,
+    "workspace_low": (0.15, -0.45, -0.01), "workspace_high": (0.85, 0.45, 0.60),
+    "policy_hz": 10,
+}  # fmt: skip
+MAX_TARGET_LEAD_M = 0.03  # as EnvConfig.max_target_lead_m / _rad
+MAX_TARGET_LEAD_RAD = 0.3
+
+
+def _now() -> str:
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    c = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
+    ang = math.acos(c)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if ang < 1e-6:
+        return 0.5 * w
+    s = math.sin(ang)
+    if s < 1e-6:
+        return np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0)) * ang
+    return w * (ang / (2.0 * s))
+
+
+def _rotmat(v: np.ndarray) -> np.ndarray:
+    ang = float(np.linalg.norm(v))
+    if ang < 1e-12:
+        return np.eye(3)
+    k = np.asarray(v) / ang
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(ang) * kx + (1 - math.cos(ang)) * kx @ kx
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# ---------------------------------------------------------------------- calibration
+@dataclass
+class Calibration:
+    """The operator's measurements of the cell (JSON; see docs/real-robot.md).
+
+    Socket poses are for the strip at its nominal mark; a trial's offsets (drawn from its seed,
+    placed by the operator) move them rigidly about the strip centre.
+    """
+
+    source_pos: np.ndarray | None = None
+    source_yaw: float = 0.0
+    target_pos: np.ndarray | None = None
+    target_yaw: float = 0.0
+    strip_pos: np.ndarray | None = None  # strip centre at the mark (default: socket midpoint)
+    seated_tcp_offset: np.ndarray | None = None  # TCP minus target socket when fully seated
+    grasp_radius_m: float = 0.05
+    gripper: dict[str, Any] = field(default_factory=dict)
+    camera: dict[str, Any] = field(default_factory=dict)
+    tare_wrench: bool = True
+    path: str | None = None
+
+    @property
+    def has_sockets(self) -> bool:
+        return self.source_pos is not None and self.target_pos is not None
+
+    @classmethod
+    def load(cls, path: str | Path | None) -> Calibration:
+        if path is None:
+            return cls()
+        p = Path(path)
+        try:
+            raw = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise MpregError(f"calibration file not found: {p}") from None
+        except (OSError, ValueError) as exc:
+            raise MpregError(f"cannot read calibration {p}: {exc}") from None
+
+        def vec(d: Any, key: str) -> np.ndarray:
+            v = np.asarray(d, dtype=float).reshape(-1)
+            if v.shape[0] != 3 or not np.all(np.isfinite(v)):
+                raise MpregError(f"calibration {p}: {key} must be 3 finite numbers (m)")
+            return v
+
+        try:
+            out = cls(path=str(p))
+            for name in ("source", "target"):
+                sock = raw.get(f"{name}_socket")
+                if sock is not None:
+                    setattr(out, f"{name}_pos", vec(sock["pos"], f"{name}_socket.pos"))
+                    setattr(out, f"{name}_yaw", float(sock.get("yaw", 0.0)))
+            if raw.get("strip") is not None:
+                out.strip_pos = vec(raw["strip"]["pos"], "strip.pos")
+            if raw.get("seated_tcp_offset") is not None:
+                out.seated_tcp_offset = vec(raw["seated_tcp_offset"], "seated_tcp_offset")
+            out.grasp_radius_m = float(raw.get("grasp_radius_m", out.grasp_radius_m))
+            out.gripper = dict(raw.get("gripper") or {})
+            out.camera = dict(raw.get("camera") or {})
+            out.tare_wrench = bool(raw.get("tare_wrench", True))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise MpregError(f"calibration {p}: bad entry ({exc})") from None
+        return out
+
+    def socket_poses(
+        self, dx: float, dy: float, dyaw: float
+    ) -> tuple[tuple[np.ndarray, float], tuple[np.ndarray, float]]:
+        """(source, target) as (position, yaw) with the strip moved by (dx, dy, dyaw)."""
+        if not self.has_sockets:
+            raise MpregError(
+                "state policies on the real robot need the socket poses: give a "
+                "calibration JSON (MPREG_AUBO_CALIBRATION; docs/real-robot.md)"
+            )
+        centre = (
+            self.strip_pos
+            if self.strip_pos is not None
+            else (0.5 * (self.source_pos + self.target_pos))
+        )
+        rot = _rz(dyaw)
+        shift = np.array([dx, dy, 0.0])
+
+        def move(p: np.ndarray) -> np.ndarray:
+            return centre + shift + rot @ (p - centre)
+
+        return (
+            (move(self.source_pos), self.source_yaw + dyaw),
+            (move(self.target_pos), self.target_yaw + dyaw),
+        )
+
+
+class PlugTracker:
+    """Estimated plug pose (no plug sensor): in the source socket until the gripper closes
+    within ``grasp_radius_m`` of it, then carried rigidly with the TCP until it opens."""
+
+    def __init__(self, source: tuple[np.ndarray, float], radius: float) -> None:
+        self.pos = np.asarray(source[0], dtype=float).copy()
+        self.rot = _rz(source[1])
+        self.source_z = float(self.pos[2])
+        self.radius = radius
+        self.held = False
+        self._rel: tuple[np.ndarray, np.ndarray] | None = None
+
+    def update(self, tcp_pos: np.ndarray, tcp_rot: np.ndarray, closed: bool) -> None:
+        if self.held and self._rel is not None:
+            self.pos = tcp_pos + tcp_rot @ self._rel[0]
+            self.rot = tcp_rot @ self._rel[1]
+        if closed and not self.held and np.linalg.norm(tcp_pos - self.pos) < self.radius:
+            self.held = True
+            self._rel = (tcp_rot.T @ (self.pos - tcp_pos), tcp_rot.T @ self.rot)
+        elif not closed and self.held:
+            self.held = False
+            self._rel = None
+
+
+# ---------------------------------------------------------------------- rollout
+@dataclass
+class RolloutLog:
+    """What a rollout measured."""
+
+    positions: list[np.ndarray] = field(default_factory=list)
+    insertion_forces: list[float] = field(default_factory=list)
+    ticks: int = 0
+    wall_s: float = 0.0
+    max_force_n: float = 0.0
+    abort_reason: str | None = None
+    error: str | None = None
+    seated: bool = False
+    phase_guess: str = "start"
+    stop_errors: list[str] = field(default_factory=list)
+
+
+def rollout(
+    backend: AuboBackend,
+    policy: Any,
+    spec: TrialSpec,
+    gripper: Any,
+    sockets: tuple[tuple[np.ndarray, float], tuple[np.ndarray, float]] | None,
+    calibration: Calibration,
+    camera: Any = None,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
+) -> RolloutLog:
+    """Run one policy episode on the arm; always leaves servo mode (stops the arm on abort)."""
+    crit = {**DEFAULT_CRITERIA, **{k: v for k, v in spec.env.items() if k in DEFAULT_CRITERIA}}
+    obs_mode = spec.env.get("obs_mode", "state")
+    control_hz, policy_hz = int(backend.config.control_hz), int(crit["policy_hz"])
+    if control_hz % policy_hz:
+        raise MpregError(f"control rate {control_hz} Hz is not a multiple of {policy_hz} Hz")
+    n_ctrl, dt = control_hz // policy_hz, 1.0 / control_hz
+    max_ticks = int(round(float(crit["task_budget_s"]) * control_hz))
+    lo, hi = np.asarray(crit["workspace_low"], float), np.asarray(crit["workspace_high"], float)
+    force_limit = float(crit["force_limit_n"])
+    log = RolloutLog()
+    tracker = PlugTracker(sockets[0], calibration.grasp_radius_m) if sockets else None
+    target = sockets[1] if sockets else None
+    seated_for = 0.0
+    phase = 0
+
+    p_now, r_now = backend.tcp_pose()
+    bias = backend.wrench() if calibration.tare_wrench else np.zeros(6)
+    wrench = backend.wrench() - bias
+    p_t, r_t = p_now.copy(), r_now.copy()
+    log.positions.append(p_now.copy())
+    gripper.command(False)
+    policy.reset(seed=spec.seed)
+    t0 = clock()
+    try:
+        backend.start_servo()
+        while log.ticks < max_ticks and log.abort_reason is None and not log.seated:
+            opening = float(gripper.opening())
+            if obs_mode == "state":
+                state = build_state(p_now, r_now, wrench, opening, sockets[0], sockets[1],
+                                    (tracker.pos, tracker.rot))  # fmt: skip
+                obs: dict[str, Any] = {"state": state}
+            else:
+                obs = {"state": build_state(p_now, r_now, wrench, opening),
+                       "image": camera.read()}  # fmt: skip
+            a = np.asarray(policy.act(obs), dtype=float).reshape(-1)
+            if a.shape[0] != spaces.ACTION_DIM or not np.all(np.isfinite(a)):
+                log.abort_reason = "invalid_action"
+                break
+            dp = a[spaces.TRANSLATION]
+            nd = float(np.linalg.norm(dp))
+            if nd > spaces.MAX_TRANSLATION_STEP:
+                dp = dp * (spaces.MAX_TRANSLATION_STEP / nd)
+            drv = _rotvec(spaces.matrix_from_rot6d(a[spaces.ROTATION]))
+            ang = float(np.linalg.norm(drv))
+            if ang > spaces.MAX_ROTATION_STEP:
+                drv = drv * (spaces.MAX_ROTATION_STEP / ang)
+            closed = float(np.clip(a[spaces.GRIPPER], 0, 1)) >= spaces.GRIPPER_CLOSE_THRESHOLD
+            soft = bool(a[spaces.COMPLIANCE] >= spaces.COMPLIANCE_SOFT_THRESHOLD)
+            p1 = p_t + dp
+            lead = p1 - p_now
+            ln = float(np.linalg.norm(lead))
+            if ln > MAX_TARGET_LEAD_M:
+                p1 = p_now + lead * (MAX_TARGET_LEAD_M / ln)
+            r1 = _rotmat(drv) @ r_t
+            rl = _rotvec(r1 @ r_now.T)
+            if float(np.linalg.norm(rl)) > MAX_TARGET_LEAD_RAD:
+                r1 = _rotmat(rl * (MAX_TARGET_LEAD_RAD / float(np.linalg.norm(rl)))) @ r_now
+            rot_total = _rotvec(r1 @ r_t.T)
+            gripper.command(closed)
+            next_t = clock()
+            for k in range(1, n_ctrl + 1):
+                f = k / n_ctrl
+                backend.servo(p_t + f * (p1 - p_t), _rotmat(rot_total * f) @ r_t, soft=soft)
+                next_t += dt
+                pause = next_t - clock()
+                if pause > 0:
+                    sleep(pause)
+                p_now, r_now = backend.tcp_pose()
+                wrench = backend.wrench() - bias
+                log.ticks += 1
+                log.positions.append(p_now.copy())
+                force = float(np.linalg.norm(wrench[:3]))
+                log.max_force_n = max(log.max_force_n, force)
+                if force > force_limit:
+                    log.abort_reason = "force_limit"
+                elif np.any(p_now < lo) or np.any(p_now > hi):
+                    log.abort_reason = "workspace"
+                if tracker is not None:
+                    tracker.update(p_now, r_now, closed)
+                    phase, seated = _phase_update(phase, tracker, target, p_now, calibration,
+                                                  float(crit["seat_tolerance_m"]))  # fmt: skip
+                    if phase >= PHASES.index("transfer"):
+                        log.insertion_forces.append(force)
+                    seated_for = seated_for + dt if seated else 0.0
+                    log.seated = seated_for >= float(crit["dwell_s"])
+                if log.abort_reason or log.seated or log.ticks >= max_ticks:
+                    break
+            p_t, r_t = p1, r1
+    except MpregError as exc:
+        log.abort_reason, log.error = "runner_error", str(exc)
+    except Exception as exc:  # noqa: BLE001 - an SDK error mid-trial: stop, let the operator judge
+        log.abort_reason = "runner_error"
+        log.error = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
+    finally:
+        if log.abort_reason is not None:
+            log.stop_errors = backend.stop()
+        else:
+            try:
+                backend.stop_servo()
+            except Exception as exc:  # noqa: BLE001
+                log.stop_errors = [str(exc)] + backend.stop()
+        log.wall_s = clock() - t0
+    log.phase_guess = PHASES[min(phase, PHASES.index("insert"))]
+    return log
+
+
+def _phase_update(
+    phase: int,
+    tracker: PlugTracker,
+    target: tuple[np.ndarray, float],
+    tcp: np.ndarray,
+    calib: Calibration,
+    seat_tol: float,
+) -> tuple[int, bool]:
+    idx = PHASES.index
+    if tracker.held:
+        phase = max(phase, idx("grasp"))
+        if tracker.pos[2] > tracker.source_z + 0.002:
+            phase = max(phase, idx("unplug"))
+    lateral = float(np.hypot(*(tracker.pos[:2] - target[0][:2])))
+    if phase >= idx("unplug") and lateral < 0.01:
+        phase = max(phase, idx("transfer"))
+    seated = False
+    if calib.seated_tcp_offset is not None and phase >= idx("transfer") and tracker.held:
+        goal = target[0] + calib.seated_tcp_offset
+        lat = float(np.hypot(*(tcp[:2] - goal[:2])))
+        depth_gap = float(tcp[2] - goal[2])
+        if lat < 0.002 and depth_gap < 0.01:
+            phase = max(phase, idx("insert"))
+        seated = lat < 0.002 and abs(depth_gap) <= seat_tol
+    return phase, seated
+
+
+# ---------------------------------------------------------------------- the trial function
+class RealTrialRunner:
+    """The callable ``mpreg run --runner real`` hands to the session (one trial per call)."""
+
+    def __init__(
+        self,
+        host: str,
+        manual: bool = False,
+        blinded: bool = True,
+        input_fn: InputFn = input,
+        client_factory: Callable[[], Any] | None = None,
+        operator: str | None = None,
+        calibration: str | Path | None = None,
+        policy_loader: Callable[[TrialSpec], Any] | None = None,
+        config: AuboConfig | None = None,
+        out: TextIO | None = None,
+        camera_factory: Callable[[dict[str, Any], tuple[int, int]], Any] | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.host, self.manual = host, manual
+        self.console = OperatorConsole(input_fn, out, blinded)
+        self.operator = operator or os.environ.get("MPREG_OPERATOR") or _user()
+        cal_path = (
+            calibration if calibration is not None else os.environ.get("MPREG_AUBO_CALIBRATION")
+        )
+        self.calibration = Calibration.load(cal_path) if cal_path else Calibration()
+        self.policy_loader = policy_loader or (
+            lambda s: load_verified_policy(s.checkpoint_path, s.checkpoint_sha256, s.setting)
+        )
+        self.camera_factory = camera_factory or (lambda c, size: Camera(c.get("device", 0), size))
+        self.sleep, self.clock = sleep, clock
+        self.camera: Any = None
+        self.backend: AuboBackend | None = None
+        self.gripper: Any = None
+        if not manual:
+            cfg = config or AuboConfig(
+                user=os.environ.get("MPREG_AUBO_USER", AuboConfig.user),
+                password=os.environ.get("MPREG_AUBO_PASSWORD", AuboConfig.password),
+            )
+            # Connect now, before the session marks any slot started: an unreachable robot
+            # is a one-line error with nothing logged.
+            self.backend = AuboBackend(host, cfg, client_factory).connect()
+            atexit.register(self.close)
+            g = self.calibration.gripper
+            self.gripper = ToolIoGripper(self.backend, int(g.get("output", 0)),
+                                         bool(g.get("close_value", True)),
+                                         float(g.get("open_m", 0.04)),
+                                         float(g.get("closed_m", 0.02)))  # fmt: skip
+            self.console.say(
+                f"connected to AUBO {self.backend.robot_name} at "
+                f"{self.backend.where}; TCP pose convention check passed"
+            )
+
+    def preflight(self, specs: Sequence[TrialSpec]) -> None:
+        """Check what the specs need (calibration, policies) before any slot starts."""
+        if self.manual:
+            return
+        for spec in specs:
+            if spec.env.get("obs_mode", "state") == "state" and not self.calibration.has_sockets:
+                self.calibration.socket_poses(0.0, 0.0, 0.0)  # raises the explanatory error
+            self.policy_loader(spec)
+
+    def __call__(self, spec: TrialSpec) -> dict[str, Any]:
+        lines, drawn = setup_instructions(spec)
+        self.console.show_slot(spec, lines)
+        realised: dict[str, Any] = {**drawn, "operator_setup": lines, "manual": self.manual}
+        if self.manual:
+            self.console.confirm_reset(manual=True)
+            started, t0 = _now(), self.clock()
+            self.console.wait_end()
+            ended, duration = _now(), self.clock() - t0
+            answer = self.console.ask_outcome()
+            metrics: dict[str, float | None] = dict.fromkeys(METRICS)
+            metrics["duration_s"] = float(duration)
+        else:
+            policy = self.policy_loader(spec)
+            sockets = None
+            if spec.env.get("obs_mode", "state") == "state":
+                sockets = self.calibration.socket_poses(drawn["strip_dx_m"], drawn["strip_dy_m"],
+                                                        drawn["strip_yaw"])  # fmt: skip
+            elif self.camera is None:
+                cfg = getattr(policy, "cfg", None)
+                size = tuple(getattr(cfg, "image_size", None) or (96, 96))
+                self.camera = self.camera_factory(self.calibration.camera, size)
+            self.console.confirm_reset(manual=False)
+            started = _now()
+            log = rollout(self.backend, policy, spec, self.gripper, sockets, self.calibration,
+                          self.camera, self.sleep, self.clock)  # fmt: skip
+            ended = _now()
+            remark = None
+            if log.error:
+                remark = f"controller error: {log.error}"
+            elif log.seated:
+                remark = "the plug looked seated for the dwell time (confirm by eye)"
+            elif log.abort_reason is None:
+                remark = "task budget reached"
+            if log.stop_errors:
+                self.console.say(
+                    "  WARNING: stopping the arm reported errors: "
+                    + "; ".join(log.stop_errors)
+                    + " -- use the emergency stop"
+                )
+            answer = self.console.ask_outcome(
+                runner_abort=log.abort_reason if log.error is None else None,
+                phase_guess=log.phase_guess, remark=remark)  # fmt: skip
+            dt = 1.0 / self.backend.config.control_hz
+            metrics = trial_metrics(np.asarray(log.positions), dt,
+                                    log.insertion_forces or None, log.ticks * dt)  # fmt: skip
+            realised.update(real={
+                "host": self.backend.where, "robot": self.backend.robot_name,
+                "control_hz": self.backend.config.control_hz, "ticks": log.ticks,
+                "wall_s": round(log.wall_s, 4), "max_force_n": round(log.max_force_n, 3),
+                "runner_abort": log.abort_reason, "error": log.error,
+                "seated_detected": log.seated,
+                "calibration": self.calibration.path,
+            })  # fmt: skip
+        outcome = TrialOutcome(success=answer.success, aborted=answer.aborted,
+                               abort_reason=answer.abort_reason,
+                               phase_reached=answer.phase_reached, metrics=metrics,
+                               condition_params=realised)  # fmt: skip
+        kind = "success" if answer.success else "abort" if answer.aborted else "failure"
+        self.console.say(f"  recorded: {kind}")
+        return outcome_record(
+            spec, outcome, started, ended, runner="real", operator=self.operator, note=answer.note
+        )
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+        if self.backend is not None:
+            self.backend.disconnect()
+
+
+def make_real_trial_fn(
+    host: str,
+    manual: bool = False,
+    blinded: bool = True,
+    input_fn: InputFn = input,
+    client_factory: Callable[[], Any] | None = None,
+    **kwargs: Any,
+) -> RealTrialRunner:
+    """The real-robot trial function: ``fn(spec) -> ledger record`` (see `RealTrialRunner`).
+
+    Unless ``manual``, connects to the controller now (MpregError if it is unreachable).
+    Further keyword arguments go to `RealTrialRunner` (operator, calibration, policy_loader,
+    config, out, camera_factory, sleep, clock).
+    """
+    return RealTrialRunner(
+        host,
+        manual=manual,
+        blinded=blinded,
+        input_fn=input_fn,
+        client_factory=client_factory,
+        **kwargs,
+    )
+
+
+def _user() -> str | None:
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001
+        return None

@@ -1,0 +1,129 @@
+"""Run one trial in the MuJoCo cell: load (and verify) the checkpoint, roll out, make a record.
+
+Workers cache the policy per checkpoint file and one env per configuration, so a process
+running many trials pays the load cost once. Everything here runs in worker processes too.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from datetime import UTC, datetime
+from typing import Any
+
+from mpreg.ledger.errors import MpregError
+from mpreg.runner.plan import TrialSpec
+
+_POLICIES: dict[str, Any] = {}
+_ENVS: dict[str, Any] = {}
+_VERIFIED: set[tuple[str, str, int, int]] = set()  # (path, sha256, mtime_ns, size)
+
+
+def _now() -> str:
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def load_verified_policy(path: str, sha256: str, setting: str) -> Any:
+    """Load a checkpoint after checking its file hash and setting against the ledger's."""
+    from mpreg.policy.checkpoint import checkpoint_sha256, load_policy
+
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise MpregError(f"checkpoint file not found: {path}") from None
+    key = (path, sha256, st.st_mtime_ns, st.st_size)
+    if key not in _VERIFIED:  # re-hash whenever the file changed since it was verified
+        actual = checkpoint_sha256(path)
+        if actual != sha256:
+            raise MpregError(
+                f"checkpoint {path} has sha256 {actual[:12]}, the ledger expects {sha256[:12]}"
+            )
+        _VERIFIED.add(key)
+        _POLICIES.pop(path, None)
+    if path not in _POLICIES:
+        policy = load_policy(path)
+        if policy.meta.get("setting") != setting:
+            raise MpregError(
+                f"checkpoint {path} is for setting {policy.meta.get('setting')!r}, "
+                f"the slot needs {setting!r}"
+            )
+        _POLICIES[path] = policy
+    return _POLICIES[path]
+
+
+def _env_for(env_kwargs: dict[str, Any]):
+    import json
+
+    from mpreg.sim.env import EnvConfig, InsertionEnv
+
+    key = json.dumps(env_kwargs, sort_keys=True, default=str)
+    env = _ENVS.get(key)
+    if env is None:
+        if len(_ENVS) > 8:
+            for old in _ENVS.values():
+                old.close()
+            _ENVS.clear()
+        env = _ENVS[key] = InsertionEnv(EnvConfig(**env_kwargs))
+    return env
+
+
+def init_worker(threads: int = 1) -> None:
+    """Process-pool initialiser: one torch thread, ignore SIGINT (the parent handles Ctrl-C)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def run_sim_trial(spec: TrialSpec) -> dict[str, Any]:
+    """Execute one trial in simulation and return the ledger record for it."""
+    policy = load_verified_policy(spec.checkpoint_path, spec.checkpoint_sha256, spec.setting)
+    env = _env_for(spec.env)
+    started = _now()
+    obs, info = env.reset(seed=spec.seed)
+    policy.reset(seed=spec.seed)
+    outcome = None
+    while outcome is None:
+        action = policy.act(obs)
+        obs, _reward, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            outcome = info["outcome"]
+    return outcome_record(spec, outcome, started, _now(), runner="sim")
+
+
+def outcome_record(
+    spec: TrialSpec,
+    outcome: Any,
+    started: str,
+    ended: str,
+    runner: str,
+    operator: str | None = None,
+    note: str | None = None,
+) -> dict[str, Any]:
+    """The ledger record of a finished trial (sim or real)."""
+    metrics = {k: (None if v is None or (isinstance(v, float) and not math.isfinite(v))
+                   else float(v)) for k, v in outcome.metrics.items()}  # fmt: skip
+    run_params = dict(spec.run_params)
+    if outcome.condition_params:
+        run_params["realised"] = outcome.condition_params
+    return {
+        "setting": spec.setting,
+        "condition": spec.condition,
+        "seed": spec.seed,
+        "checkpoint_id": spec.checkpoint_id,
+        "runner": runner,
+        "operator": operator,
+        "started_at": started,
+        "ended_at": ended,
+        "success": bool(outcome.success),
+        "abort": bool(outcome.aborted),
+        "abort_reason": outcome.abort_reason,
+        "note": note,
+        "phase_reached": outcome.phase_reached,
+        "protocol_id": spec.protocol_id,
+        "slot_id": spec.slot_id,
+        "run_params": run_params,
+        **metrics,
+    }

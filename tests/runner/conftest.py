@@ -1,0 +1,62 @@
+"""A tiny but real study for runner tests: sim demos, smoke-trained checkpoints, a schedule."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mpreg.data import data_path
+
+# Trials in runner tests are short: the smoke protocol with a 3 s task budget.
+FAST_BUDGET = 3.0
+
+
+def fast_protocol_text(**replace: str) -> str:
+    text = data_path("protocols", "smoke.toml").read_text()
+    text = text.replace("task_budget_s = 25.0", f"task_budget_s = {FAST_BUDGET}")
+    for old, new in replace.items():
+        text = text.replace(old, new)
+    return text
+
+
+@pytest.fixture
+def fast_protocol():
+    """The smoke protocol's text with a short task budget, as a function."""
+    return fast_protocol_text
+
+
+@pytest.fixture(scope="session")
+def trained_study(tmp_path_factory):
+    """Demos + one smoke checkpoint per setting, registered in a template ledger."""
+    from mpreg.ledger.protocol import load_protocol, lock
+    from mpreg.ledger.store import Ledger
+    from mpreg.runner.study import train_protocol
+    from mpreg.sim.demos import record_demos
+
+    root = tmp_path_factory.mktemp("study")
+    demos = root / "demos"
+    record_demos(demos, n=2, seed=0)
+    url = f"sqlite:///{root / 'template.db'}"
+    with Ledger.init(url) as lg:
+        lock(lg, load_protocol(fast_protocol_text()))
+    train_protocol(url, demos, root / "ckpt", iterations=10, progress=False)
+    return {"root": root, "demos": demos, "template": Path(root / "template.db")}
+
+
+@pytest.fixture
+def study_ledger(trained_study, tmp_path):
+    """A fresh copy of the template ledger with the schedule stored."""
+    import shutil
+
+    from mpreg.ledger.protocol import locked_protocol
+    from mpreg.ledger.schedule import store_schedule
+    from mpreg.ledger.store import Ledger
+
+    db = tmp_path / "ledger.db"
+    shutil.copy(trained_study["template"], db)
+    url = f"sqlite:///{db}"
+    with Ledger.open(url) as lg:
+        locked = locked_protocol(lg)
+        store_schedule(lg, locked.id, locked.protocol)
+    return url

@@ -1,0 +1,226 @@
+"""`mpreg run` in the sim cell: exact slots logged, resumable after SIGKILL, parallel = serial."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from typer.testing import CliRunner
+
+from mpreg.cli.main import app
+from mpreg.ledger.store import Ledger
+from mpreg.runner.executors import ProcessExecutor, SerialExecutor
+from mpreg.runner.plan import plan_schedule
+from mpreg.runner.session import run_plan
+from mpreg.runner.sim_trial import run_sim_trial
+
+runner = CliRunner()
+OUTCOME = ("setting", "condition", "seed", "success", "aborted", "abort_reason",
+           "executed_jerk_rms", "duration_s", "slot_id")  # fmt: skip
+
+
+def _outcomes(url: str) -> list[tuple]:
+    with Ledger.open(url) as lg:
+        return [tuple(t[k] for k in OUTCOME) for t in lg.trials()]
+
+
+def test_serial_run_logs_exactly_the_schedule(study_ledger):
+    res = runner.invoke(app, ["run", "--executor", "serial", "-q", "--ledger", study_ledger])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    with Ledger.open(study_ledger) as lg:
+        slots = lg.slots(lg.latest_protocol()["id"])
+        trials = lg.trials()
+        assert lg.verify().ok
+    assert out["logged"] == len(slots) == len(trials) == 20
+    assert [t["slot_id"] for t in trials] == [s["id"] for s in slots]
+    for t, s in zip(trials, slots, strict=True):
+        assert (t["setting"], t["condition"], t["seed"]) == (
+            s["setting"],
+            s["condition"],
+            s["trial_seed"],
+        )
+        assert t["runner"] == "sim" and t["duration_s"] is not None
+        assert json.loads(t["run_params"])["criteria"]["task_budget_s"] == 3.0
+    # a rerun has nothing left to do
+    again = runner.invoke(app, ["run", "-q", "--ledger", study_ledger])
+    assert again.exit_code == 0 and json.loads(again.stdout)["logged"] == 0
+
+
+def test_parallel_matches_serial(study_ledger, tmp_path):
+    import shutil
+
+    other = tmp_path / "copy.db"
+    shutil.copy(study_ledger.removeprefix("sqlite:///"), other)
+    url2 = f"sqlite:///{other}"
+    with Ledger.open(study_ledger) as lg:
+        run_plan(lg, plan_schedule(lg, limit=6), SerialExecutor(), run_sim_trial)
+    with Ledger.open(url2) as lg:
+        run_plan(lg, plan_schedule(lg, limit=6), ProcessExecutor(2), run_sim_trial)
+        assert lg.verify().ok
+    assert _outcomes(study_ledger) == _outcomes(url2)
+
+
+def test_killed_run_resumes_without_loss_or_duplicates(study_ledger):
+    cmd = [sys.executable, "-m", "mpreg.cli", "run", "--executor", "serial", "-q",
+           "--ledger", study_ledger]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        with Ledger.open(study_ledger) as lg:
+            if lg.count() >= 3:
+                break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    with Ledger.open(study_ledger) as lg:
+        partial = lg.count()
+        assert 3 <= partial < 20 and lg.verify().ok
+    res = runner.invoke(app, ["run", "--executor", "serial", "-q", "--ledger", study_ledger])
+    assert res.exit_code == 0, res.output
+    with Ledger.open(study_ledger) as lg:
+        pid = lg.latest_protocol()["id"]
+        trials = lg.trials()
+        assert lg.verify().ok
+        assert sorted(t["slot_id"] for t in trials) == [s["id"] for s in lg.slots(pid)]
+        assert not lg.pending_slots(pid)
+
+
+def _ledger_with(trained_study, tmp_path, protocol_text: str) -> str:
+    """A copy of the trained template, amended to ``protocol_text`` and scheduled."""
+    import shutil
+
+    from mpreg.ledger.protocol import load_protocol, lock
+    from mpreg.ledger.schedule import store_schedule
+
+    db = tmp_path / "amended.db"
+    shutil.copy(trained_study["template"], db)
+    url = f"sqlite:///{db}"
+    with Ledger.open(url) as lg:
+        head = lg.latest_protocol()["id"]
+        locked = lock(lg, load_protocol(protocol_text), amends_id=head, reason="test rule")
+        store_schedule(lg, locked.id, locked.protocol)
+    return url
+
+
+def test_interruption_rule_record(trained_study, tmp_path, fast_protocol):
+    """With `record`, a slot started but never logged becomes an aborted 'interrupted' trial."""
+    text = fast_protocol() + '\n[interruption]\nrule = "record"\n'
+    url = _ledger_with(trained_study, tmp_path, text)
+    with Ledger.open(url) as lg:
+        pid = lg.latest_protocol()["id"]
+        first, second = lg.slots(pid)[:2]
+        lg.mark_started([first["id"]])  # as if the runner was killed during this trial
+        plan = plan_schedule(lg, limit=2)
+        assert [s.slot_id for s in plan.interrupted] == [first["id"]]
+        assert [s.slot_id for s in plan.specs] == [second["id"], lg.slots(pid)[2]["id"]]
+        summary = run_plan(lg, plan, SerialExecutor(), run_sim_trial)
+        assert summary.interrupted_recorded == 1 and summary.logged == 2
+        rec = lg.trials()[0]
+        assert rec["slot_id"] == first["id"] and rec["aborted"] and not rec["success"]
+        assert rec["abort_reason"] == "interrupted"
+
+
+def test_interruption_rule_rerun(study_ledger):
+    with Ledger.open(study_ledger) as lg:
+        pid = lg.latest_protocol()["id"]
+        first = lg.slots(pid)[0]
+        lg.mark_started([first["id"]])
+        plan = plan_schedule(lg, limit=1)
+        assert not plan.interrupted and plan.specs[0].slot_id == first["id"]
+        run_plan(lg, plan, SerialExecutor(), run_sim_trial)
+        assert lg.slot_start_counts(pid)[first["id"]] == 2
+
+
+def test_bad_checkpoint_hash_refused(study_ledger):
+    with Ledger.open(study_ledger) as lg:
+        plan = plan_schedule(lg, limit=1)
+        path = plan.specs[0].checkpoint_path
+    original = open(path, "rb").read()
+    try:
+        with open(path, "ab") as f:
+            f.write(b"tampered")
+        res = runner.invoke(app, ["run", "--executor", "serial", "-q", "--limit", "1",
+                                  "--ledger", study_ledger])  # fmt: skip
+    finally:
+        with open(path, "wb") as f:  # the checkpoint is shared by the other tests
+            f.write(original)
+    assert res.exit_code == 2 and "the ledger expects" in res.stderr
+    with Ledger.open(study_ledger) as lg:
+        assert lg.count() == 0
+
+
+def test_no_schedule_and_unreachable_ledger(tmp_path):
+    url = f"sqlite:///{tmp_path / 'empty.db'}"
+    Ledger.init(url).close()
+    res = runner.invoke(app, ["run", "-q", "--ledger", url])
+    assert res.exit_code == 2 and "no locked protocol" in res.stderr
+    res = runner.invoke(app, ["run", "-q", "--ledger", f"sqlite:///{tmp_path}/nope.db"])
+    assert res.exit_code == 2 and "no ledger at" in res.stderr
+
+
+def test_ray_matches_serial(study_ledger, tmp_path):
+    """A local Ray instance logs the same outcomes as a serial run for the same seeds."""
+    import shutil
+
+    from mpreg.runner.executors import RayExecutor
+
+    other = tmp_path / "ray.db"
+    shutil.copy(study_ledger.removeprefix("sqlite:///"), other)
+    url2 = f"sqlite:///{other}"
+    with Ledger.open(study_ledger) as lg:
+        run_plan(lg, plan_schedule(lg, limit=4), SerialExecutor(), run_sim_trial)
+    with Ledger.open(url2) as lg:
+        run_plan(lg, plan_schedule(lg, limit=4), RayExecutor(workers=2), run_sim_trial)
+        assert lg.verify().ok
+    assert _outcomes(study_ledger) == _outcomes(url2)
+
+
+def test_adhoc_sweep(study_ledger):
+    with Ledger.open(study_ledger) as lg:
+        ck = next(c for c in lg.checkpoints() if c["setting"] == "neither")
+    args = [
+        "run",
+        "--setting",
+        "neither",
+        "--condition",
+        "pose",
+        "--trials",
+        "2",
+        "--checkpoint",
+        ck["sha256"][:16],
+        "--seed",
+        "40",
+        "-q",
+        "--ledger",
+        study_ledger,
+    ]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    with Ledger.open(study_ledger) as lg:
+        trials = lg.trials()
+    assert [(t["setting"], t["condition"], t["seed"], t["slot_id"]) for t in trials] == [
+        ("neither", "pose", 40, None),
+        ("neither", "pose", 41, None),
+    ]
+    bad = runner.invoke(
+        app,
+        [
+            "run",
+            "--setting",
+            "full",
+            "--condition",
+            "pose",
+            "--trials",
+            "1",
+            "--checkpoint",
+            ck["sha256"],
+            "--ledger",
+            study_ledger,
+        ],
+    )
+    assert bad.exit_code == 2 and "is for setting 'neither'" in bad.stderr

@@ -46,6 +46,16 @@ def run(
         bool, typer.Option(help="Real robot: log outcomes only (robot driven by other means).")
     ] = False,
     robot_host: Annotated[str, typer.Option(help="AUBO controller address.")] = "127.0.0.1",
+    calibration: Annotated[
+        str | None,
+        typer.Option(
+            help="Real robot: calibration JSON (socket poses, gripper, camera); "
+            "default $MPREG_AUBO_CALIBRATION."
+        ),
+    ] = None,
+    operator: Annotated[str | None, typer.Option(help="Who runs the trials (real robot).")] = (
+        None
+    ),
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
@@ -81,9 +91,25 @@ def run(
             from mpreg.runner.real import make_real_trial_fn
 
             ex = SerialExecutor()
-            fn = make_real_trial_fn(robot_host, manual=manual, blinded=plan.blinded)
+            fn = make_real_trial_fn(
+                robot_host,
+                manual=manual,
+                blinded=plan.blinded,
+                calibration=calibration,
+                operator=operator,
+            )
+            # refuse a bad checkpoint or a missing calibration before any slot is marked
+            fn.preflight(plan.specs)
+            quiet = True  # the operator's prompts share stderr with the progress bar
         note(f"running {len(plan.specs)} trials ({runner.value}, {type(ex).__name__})")
-        summary = run_plan(lg, plan, ex, fn, RichProgress(enabled=not quiet), runner=runner.value)
+        try:
+            summary = run_plan(
+                lg, plan, ex, fn, RichProgress(enabled=not quiet), runner=runner.value
+            )
+        finally:
+            close = getattr(fn, "close", None)
+            if close is not None:
+                close()
         head = "{}:{}".format(*lg.head())
     emit_json({
         "logged": summary.logged,

@@ -1,0 +1,59 @@
+"""`mpreg quickstart`: the paper's Fig. 2, then a small preregistered study end to end."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mpreg.cli.common import Format, FormatOpt, emit_json, emit_rows
+
+
+def quickstart(
+    out: Annotated[Path, typer.Option(help="Output directory (its study/ is recreated).")] = (
+        Path("out")
+    ),
+    demos: Annotated[int, typer.Option(min=2, help="Demonstrations to record.")] = 15,
+    iterations: Annotated[
+        int | None,
+        typer.Option(min=1, help="Training iterations per checkpoint (default: preset)."),
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Sim worker processes (0: one per core).")] = 0,
+    protocol: Annotated[
+        Path | None, typer.Option(help="Protocol TOML (default: the shipped smoke protocol).")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    fmt: FormatOpt = Format.table,
+) -> None:
+    """Reproduce Fig. 2 from the paper's counts, then demos -> train -> lock -> schedule -> run
+    -> check -> report -> verdict in a fresh SQLite ledger; prints where everything is."""
+    from mpreg.runner.quickstart import QuickstartConfig, print_summary, run_quickstart
+
+    cfg = QuickstartConfig(
+        out=out, demos=demos, iterations=iterations, workers=workers, progress=not quiet
+    )
+    if protocol is not None:
+        cfg.protocol = protocol
+    result = run_quickstart(cfg)
+    if fmt is Format.json:
+        emit_json(result)
+        return
+    cols = ["setting", "successes", "trials", "rate", "wilson_low", "wilson_high"]
+    emit_rows(result["paper"]["settings"], fmt, cols, title="Paper (Fig. 2): pooled success")
+    f = result["paper"]["factorial"]
+    emit_rows([{"effect": k, "estimate_pp": f[k]["estimate"], "low": f[k]["low"],
+                "high": f[k]["high"]}
+               for k in ("main_effect_jerk", "main_effect_curvature", "interaction")],
+              fmt, title="Paper: 2x2 decomposition (percentage points)")  # fmt: skip
+    emit_rows(result["report"]["settings"], fmt, cols, title="Quickstart study (smoke preset)")
+    emit_rows([{"hypothesis": h.get("name"), "estimate": h.get("estimate"),
+                "low": h.get("low"), "high": h.get("high"), "p_value": h.get("p_value")}
+               for h in result["verdict"].get("hypotheses", [])],
+              fmt, title="Quickstart verdict")  # fmt: skip
+    print_summary(result)
+
+
+def register(app: typer.Typer) -> None:
+    """Attach `mpreg quickstart` to the root app."""
+    app.command("quickstart")(quickstart)

@@ -12,20 +12,33 @@ from mpreg.cli.common import App, note
 
 
 def train_command(
-    setting: Annotated[str, typer.Option("--setting", help="Table I setting: full, jerk_only, "
-                                         "curvature_only, neither, generic.")],
+    setting: Annotated[
+        str,
+        typer.Option(
+            "--setting", help="Table I setting: full, jerk_only, curvature_only, neither, generic."
+        ),
+    ],
     seed: Annotated[int, typer.Option("--seed", help="Training seed.")],
     demos: Annotated[Path, typer.Option("--demos", help="Demonstration dataset directory.")],
     preset: Annotated[str, typer.Option("--preset", help="smoke, cpu or paper.")] = "cpu",
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="Output directory (default runs/<preset>/<setting>/seed<K>); "
-                      "an interrupted run there is resumed.")] = None,
-    ledger: Annotated[str | None, typer.Option(
-        "--ledger", help="Register the checkpoint in this ledger URL.")] = None,
-    iterations: Annotated[int | None, typer.Option(
-        "--iterations", min=1, help="Override the preset's iteration count.")] = None,
-    device: Annotated[str | None, typer.Option(
-        "--device", help="Override the preset's device (cpu, cuda).")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Output directory (default runs/<preset>/<setting>/seed<K>); "
+            "an interrupted run there is resumed.",
+        ),
+    ] = None,
+    ledger: Annotated[
+        str | None, typer.Option("--ledger", help="Register the checkpoint in this ledger URL.")
+    ] = None,
+    iterations: Annotated[
+        int | None,
+        typer.Option("--iterations", min=1, help="Override the preset's iteration count."),
+    ] = None,
+    device: Annotated[
+        str | None, typer.Option("--device", help="Override the preset's device (cpu, cuda).")
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train a diffusion policy; prints the checkpoint path and its sha256 on stdout."""

@@ -154,12 +154,15 @@ class RegularizerConfig:
     curvature_mask: float = 1e-2  # samples with κ̃ below this (rad/step) are masked out
     speed_mask_frac: float = 0.05  # mask samples slower than this fraction of chunk mean speed
     speed_mask_abs: float = 0.05  # ... or slower than this (length units per step)
-    eqv_max_angle_deg: float = 10.0  # bound of the random SE(3) rotation
-    eqv_max_translation_m: float = 0.02  # bound of the random SE(3) translation
+    eqv_axis: str = "z"  # rotation axis of g: "z" (gravity axis) or "any" (uniform random)
+    eqv_max_angle_deg: float = 5.0  # bound of the random SE(3) rotation angle
+    eqv_max_translation_m: float = 0.01  # bound of the random SE(3) translation (ball)
     increment_frame: str = "base"  # action increments expressed in the base frame
     wrench_frame: str = "tool"  # wrench expressed in the tool frame (invariant under g)
 
     def __post_init__(self) -> None:
+        if self.eqv_axis not in ("z", "any"):
+            raise MpregError("eqv_axis must be 'z' or 'any'")
         if self.increment_frame not in ("base", "tool"):
             raise MpregError("increment_frame must be 'base' or 'tool'")
         if self.wrench_frame not in ("base", "tool"):
@@ -255,20 +258,21 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "policy": {
             "obs_mode": "state",
-            "down_dims": [64, 128, 256],
+            "down_dims": [32, 64, 128],
             "kernel_size": 5,
             "n_groups": 8,
-            "diffusion_step_embed_dim": 64,
+            "diffusion_step_embed_dim": 32,
             "state_hidden": [128],
             "state_feature_dim": 64,
         },
-        "iterations": 6000,
-        "batch_size": 64,
+        "iterations": 5000,
+        "batch_size": 32,
         "lr": 1e-3,
         "warmup_steps": 200,
         "checkpoint_every": 500,
         "log_every": 50,
         "ema_max_decay": 0.999,
+        "num_threads": 1,
     },
     # Image observations, ResNet-18 trunk, for a GPU (paper: 100k-200k iterations).
     "paper": {

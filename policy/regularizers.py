@@ -191,12 +191,17 @@ def random_rotation(
     max_angle_rad: float,
     generator: torch.Generator | None = None,
     dtype: torch.dtype = torch.float32,
+    axis: str = "any",
 ) -> Tensor:
-    """n rotations about uniformly random axes with angles uniform in [−max, max]; (n,3,3)."""
-    axis = torch.randn(n, 3, generator=generator, dtype=dtype)
-    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    """n rotations with angles uniform in [−max, max] about uniformly random axes
+    (``axis="any"``) or about the vertical z axis (``axis="z"``); (n,3,3)."""
+    ax = torch.randn(n, 3, generator=generator, dtype=dtype)
+    if axis == "z":
+        ax = torch.zeros_like(ax)
+        ax[:, 2] = 1.0
+    ax = ax / ax.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     angle = (torch.rand(n, generator=generator, dtype=dtype) * 2 - 1) * max_angle_rad
-    return axis_angle_to_matrix(axis * angle.unsqueeze(-1))
+    return axis_angle_to_matrix(ax * angle.unsqueeze(-1))
 
 
 def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
@@ -218,9 +223,10 @@ def random_se3(
     max_translation: float,
     generator: torch.Generator | None = None,
     dtype: torch.dtype = torch.float32,
+    axis: str = "any",
 ) -> tuple[Tensor, Tensor]:
     """Bounded random rigid transforms g = (R, t): angle ≤ max, ‖t‖ ≤ max (uniform in a ball)."""
-    R = random_rotation(n, max_angle_rad, generator, dtype)
+    R = random_rotation(n, max_angle_rad, generator, dtype, axis)
     d = torch.randn(n, 3, generator=generator, dtype=dtype)
     d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     r = torch.rand(n, 1, generator=generator, dtype=dtype).pow(1.0 / 3.0) * max_translation
@@ -257,9 +263,18 @@ def rotate_rot6d_left(x6: Tensor, R: Tensor) -> Tensor:
 
 
 def conjugate_rot6d(x6: Tensor, R: Tensor) -> Tensor:
-    """6-D of R·M·Rᵀ for M encoded by ``x6`` — a base-frame rotation increment seen from g."""
-    M = rot6d_to_matrix(x6)
-    return matrix_to_rot6d(R @ M @ R.transpose(-1, -2))
+    """6-D of R·M·Rᵀ for M encoded by ``x6`` — a base-frame rotation increment seen from g.
+
+    Column j of R·M·Rᵀ is R·Σ_i R_{ji} c_i with c_3 = c_1 × c_2. Written this way it is a
+    smooth polynomial in x6 (no Gram–Schmidt): exact for valid rotations, and it never
+    blows a noisy estimate up into an arbitrary rotation; for rotations about z (R_{13} =
+    R_{23} = 0) it is linear in x6.
+    """
+    c1, c2 = x6[..., 0:3], x6[..., 3:6]
+    c3 = torch.linalg.cross(c1, c2, dim=-1)
+    C = torch.stack([c1, c2, c3], dim=-1)  # (..., 3, 3) columns of M
+    out = R @ C @ R.transpose(-1, -2)[..., :, :2]  # columns 1 and 2 of R M R^T
+    return torch.cat([out[..., :, 0], out[..., :, 1]], dim=-1)
 
 
 def rotate_yaw(cs: Tensor, R: Tensor) -> Tensor:
@@ -287,8 +302,9 @@ def rotate_vectors(x: Tensor, R: Tensor) -> Tensor:
     return (x.reshape(shape[0], -1, 3) @ R.transpose(1, 2)).reshape(shape)
 
 
-def transform_state(state: Tensor, groups: list[tuple[str, list[int]]], R: Tensor,
-                    centre: Tensor, t: Tensor) -> Tensor:
+def transform_state(
+    state: Tensor, groups: list[tuple[str, list[int]]], R: Tensor, centre: Tensor, t: Tensor
+) -> Tensor:
     """Apply g = (R about ``centre``, then t) to raw states (B, To, S) group by group.
 
     ``point`` groups move as points, ``vector`` groups rotate, ``rot6d`` groups are
@@ -352,4 +368,3 @@ __all__ = [
     "transform_actions",
     "consistency_loss",
 ]
-

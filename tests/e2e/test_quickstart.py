@@ -1,4 +1,4 @@
-"""The README's main job at a smaller size: every step's output exists and agrees with the ledger."""
+"""The README's main job at a smaller size: every step's output agrees with the ledger."""
 
 from __future__ import annotations
 

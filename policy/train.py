@@ -1,0 +1,323 @@
+"""Training: `train(cfg, demos_dir, out_dir, setting, seed, ...) -> TrainResult`.
+
+* Deterministic under a seed on the CPU: the network is initialised after
+  ``torch.manual_seed(seed)`` and every random draw of training (batch indices, timesteps,
+  noise, crops, SE(3) transforms) comes from one ``torch.Generator`` seeded with ``seed``,
+  whose state is saved with the training state.
+* Periodic checkpoints: ``out_dir/last.pt`` (model, EMA, optimiser, LR schedule, generator,
+  loss history) every ``checkpoint_every`` iterations, written atomically. A later call with
+  the same run (setting, seed, weights, config, demonstrations) resumes from it; a different
+  run in the same ``out_dir`` is refused.
+* The result is ``out_dir/policy.pt`` (see `mpreg.policy.checkpoint`), optionally
+  registered in the ledger.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpreg.ledger.errors import MpregError
+from mpreg.policy.checkpoint import atomic_save, save_policy, software_version
+from mpreg.policy.config import LossWeights, TrainConfig, check_setting, setting_weights
+from mpreg.policy.data import (
+    ACTION_MIN_HALF_RANGE,
+    STATE_MIN_HALF_RANGE,
+    DemoSet,
+    MinMax,
+    build_windows,
+    check_demo_set,
+    load_demo_set,
+    state_indices,
+    state_layout,
+)
+
+LAST = "last.pt"
+FINAL = "policy.pt"
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path
+    sha256: str
+    iterations: int
+    loss_history: list[dict[str, float]] = field(default_factory=list)
+    resumed_from: int = 0  # iteration the run resumed at (0: fresh)
+    seconds: float = 0.0  # wall time of this call's training loop
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+class _EMA:
+    """EMA of the weights with Diffusion Policy's warm-up: decay = 1 − (1 + step)^−power."""
+
+    def __init__(self, model: Any, power: float, max_decay: float) -> None:
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.power, self.max_decay, self.step = power, max_decay, 0
+
+    def decay(self) -> float:
+        return min(self.max_decay, max(0.0, 1.0 - (1.0 + self.step) ** -self.power))
+
+    def update(self, model: Any) -> None:
+        import torch
+
+        d = self.decay()
+        with torch.no_grad():
+            for pe, p in zip(self.model.parameters(), model.parameters(), strict=True):
+                pe.mul_(d).add_(p.detach(), alpha=1.0 - d)
+            for be, b in zip(self.model.buffers(), model.buffers(), strict=True):
+                be.copy_(b)
+        self.step += 1
+
+
+def _lr_lambda(warmup: int, total: int):
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / max(1, warmup)
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    return f
+
+
+def _as_demo_set(demos: Any) -> DemoSet:
+    if hasattr(demos, "episodes") and hasattr(demos, "meta"):
+        check_demo_set(demos)
+        return demos
+    return load_demo_set(demos)
+
+
+def train(
+    cfg: TrainConfig,
+    demos_dir: str | Path | DemoSet,
+    out_dir: str | Path,
+    setting: str,
+    seed: int,
+    weights: LossWeights | None = None,
+    progress: bool = True,
+    ledger_url: str | None = None,
+    stop_after: int | None = None,
+) -> TrainResult:
+    """Train one policy. ``demos_dir`` may also be an in-memory demonstration set.
+
+    ``weights`` defaults to `setting_weights(setting)`; a protocol passes its own.
+    ``stop_after`` ends the call after that many total iterations, leaving ``last.pt`` as an
+    interruption would (for tests of resuming); no final checkpoint is written then.
+    """
+    import torch
+
+    from mpreg.policy.model import Batch, DiffusionPolicy
+
+    check_setting(setting)
+    if weights is None:
+        weights = setting_weights(setting)
+    if not isinstance(weights, LossWeights):
+        raise MpregError("weights must be a LossWeights")
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    pcfg = cfg.policy
+    if pcfg.pred_horizon % (2 ** (len(pcfg.down_dims) - 1)):
+        raise MpregError("pred_horizon must be divisible by 2**(len(down_dims)-1)")
+    device = cfg.device
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise MpregError(f"device {device!r} requested but CUDA is not available")
+
+    ds = _as_demo_set(demos_dir)
+    meta_ds = dict(getattr(ds, "meta", {}) or {})
+    demos_sha = str(getattr(ds, "sha256", "") or "")
+    s_dim = int(np.asarray(ds.episodes[0]["state"]).shape[1])
+    layout_full = state_layout(meta_ds.get("state_names"), s_dim, cfg.reg.wrench_frame)
+    sel = state_indices(layout_full, pcfg.obs_mode)
+    layout = layout_full.select(sel)
+    has_images = all(ep.get("image") is not None for ep in ds.episodes)
+    if pcfg.obs_mode == "image" and not has_images:
+        raise MpregError(
+            "this preset uses image observations but the demonstrations have none "
+            "(record them with image observations or use the 'cpu' preset)"
+        )
+    win = build_windows(ds, sel, layout_full.ee_pos, pcfg.obs_horizon, pcfg.pred_horizon)
+    state_norm = MinMax.fit(win.obs.reshape(-1, win.obs.shape[-1]), STATE_MIN_HALF_RANGE)
+    action_norm = MinMax.fit(win.action.reshape(-1, win.action.shape[-1]), ACTION_MIN_HALF_RANGE)
+    images = None
+    if pcfg.obs_mode == "image":
+        images = [torch.from_numpy(np.asarray(ep["image"], np.uint8)) for ep in ds.episodes]
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    run_key = {
+        "setting": setting,
+        "seed": int(seed),
+        "weights": weights.to_dict(),
+        "config": cfg.to_dict(),
+        "demos_sha256": demos_sha,
+    }
+
+    torch.manual_seed(seed)
+    model = DiffusionPolicy(pcfg, cfg.reg, layout, state_norm, action_norm).to(device)
+    ema = _EMA(model, cfg.ema_power, cfg.ema_max_decay)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay
+    )
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.warmup_steps, cfg.iterations))
+    gen = torch.Generator().manual_seed(int(seed))
+    history: list[dict[str, float]] = []
+    start = 0
+
+    last = out / LAST
+    if last.exists():
+        st = torch.load(last, map_location="cpu", weights_only=False)
+        if st.get("run_key") != run_key:
+            raise MpregError(
+                f"{out} holds a checkpoint of a different training run "
+                f"(setting/seed/weights/config/demos differ); use another --out"
+            )
+        model.load_state_dict(st["model"])
+        ema.model.load_state_dict(st["ema"])
+        ema.step = st["ema_step"]
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        gen.set_state(st["generator"])
+        history = list(st["history"])
+        start = int(st["iteration"])
+
+    def save_state(iteration: int) -> None:
+        atomic_save(
+            {
+                "run_key": run_key,
+                "iteration": iteration,
+                "model": model.state_dict(),
+                "ema": ema.model.state_dict(),
+                "ema_step": ema.step,
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "generator": gen.get_state(),
+                "history": history,
+            },
+            last,
+        )
+
+    n = len(win.obs)
+    obs_all = torch.from_numpy(win.obs)
+    act_all = torch.from_numpy(win.action)
+    p0_all = torch.from_numpy(win.p0)
+    end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
+
+    bar = None
+    if progress:
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        bar = Progress(
+            TextColumn(f"train {setting} seed {seed}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[loss]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+            transient=False,
+        )
+        task = bar.add_task("train", total=cfg.iterations, completed=start, loss="")
+        bar.start()
+
+    t0 = time.perf_counter()
+    acc: dict[str, float] = {}
+    acc_n = 0
+    model.train()
+    try:
+        for it in range(start, end):
+            idx = torch.randint(0, n, (cfg.batch_size,), generator=gen)
+            img = None
+            if images is not None:
+                fi = win.frame_index[idx.numpy()]
+                img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
+            batch = Batch(obs_all[idx], act_all[idx], p0_all[idx], img)
+            loss, terms = model.compute_loss(batch, weights, gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            ema.update(model)
+            terms["loss"] = float(loss.detach())
+            for k, v in terms.items():
+                acc[k] = acc.get(k, 0.0) + v
+            acc_n += 1
+            done = it + 1
+            if done % cfg.log_every == 0 or done == cfg.iterations:
+                rec = {"iteration": done, **{k: v / acc_n for k, v in acc.items()}}
+                history.append(rec)
+                acc, acc_n = {}, 0
+                if bar is not None:
+                    bar.update(task, loss=f"loss {rec['loss']:.4f}")
+            if bar is not None:
+                bar.update(task, completed=done)
+            if done % cfg.checkpoint_every == 0 or done == end:
+                save_state(done)
+    finally:
+        if bar is not None:
+            bar.stop()
+    seconds = time.perf_counter() - t0
+
+    meta = {
+        "setting": setting,
+        "weights": weights.to_dict(),
+        "training_seed": int(seed),
+        "demos_sha256": demos_sha,
+        "iterations": int(cfg.iterations),
+        "config": cfg.to_dict(),
+        "preset": cfg.preset,
+        "normalization": {"state": state_norm.to_dict(), "action": action_norm.to_dict()},
+        "layout": layout.to_dict(),
+        "state_indices": sel,
+        "state_dim": s_dim,
+        "state_names": list(layout_full.names),
+        "obs_mode": pcfg.obs_mode,
+        "action_names": list(meta_ds.get("action_names") or []),
+        "demos_policy_hz": meta_ds.get("policy_hz"),
+        "software_version": software_version(),
+        "loss_history": history,
+    }
+    if end < cfg.iterations:
+        return TrainResult(last, "", end, history, start, seconds, meta)
+
+    final = out / FINAL
+    sha = save_policy(final, ema.model, meta)
+    result = TrainResult(final, sha, cfg.iterations, history, start, seconds, meta)
+    if ledger_url:
+        register(result, ledger_url)
+    return result
+
+
+def register(result: TrainResult, ledger_url: str) -> int:
+    """Register a finished checkpoint in the ledger; returns the ledger's id."""
+    from mpreg.ledger.store import Ledger
+
+    m = result.meta
+    with Ledger.open(ledger_url) as lg:
+        return lg.register_checkpoint(
+            sha256=result.sha256,
+            setting=m["setting"],
+            training_seed=m["training_seed"],
+            demos_sha256=m["demos_sha256"] or None,
+            weights=m["weights"],
+            config=m["config"],
+            iterations=m["iterations"],
+            path=str(Path(result.checkpoint).resolve()),
+            software_version=m["software_version"],
+        )

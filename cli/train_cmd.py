@@ -12,15 +12,31 @@ from mpreg.cli.common import App, note
 
 
 def train_command(
+    demos: Annotated[Path, typer.Option("--demos", help="Demonstration dataset directory.")],
     setting: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--setting", help="Table I setting: full, jerk_only, curvature_only, neither, generic."
         ),
-    ],
-    seed: Annotated[int, typer.Option("--seed", help="Training seed.")],
-    demos: Annotated[Path, typer.Option("--demos", help="Demonstration dataset directory.")],
-    preset: Annotated[str, typer.Option("--preset", help="smoke, cpu or paper.")] = "cpu",
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Training seed.")] = None,
+    locked: Annotated[
+        bool,
+        typer.Option(
+            "--locked",
+            help="Train every setting x training seed of the ledger's locked protocol, with "
+            "its weights and preset, and register each (needs --ledger).",
+        ),
+    ] = False,
+    workers: Annotated[
+        int, typer.Option("--workers", min=1, help="With --locked: trainings in parallel.")
+    ] = 1,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            "--preset", help="smoke, cpu or paper (default cpu; with --locked, the protocol's)."
+        ),
+    ] = None,
     out: Annotated[
         Path | None,
         typer.Option(
@@ -46,15 +62,35 @@ def train_command(
     from mpreg.policy.config import check_setting
     from mpreg.policy.config import preset as get_preset
 
+    if not demos.exists():
+        raise MpregError(f"demonstrations directory not found: {demos}")
+    if locked:
+        if ledger is None or setting is not None or seed is not None:
+            raise MpregError("--locked needs --ledger and takes no --setting/--seed")
+        from mpreg.runner.study import train_protocol
+
+        ids = train_protocol(
+            ledger,
+            demos,
+            out or Path("runs") / "locked",
+            preset_name=preset,
+            iterations=iterations,
+            progress=not quiet,
+            workers=workers,
+        )
+        note(f"{len(ids)} checkpoints registered in {ledger}")
+        sys.stdout.write("".join(f"{i}\n" for i in ids))
+        return
+    if setting is None or seed is None:
+        raise MpregError("give --setting and --seed (or --locked to train a locked protocol)")
     check_setting(setting)
+    preset = preset or "cpu"
     overrides: dict[str, object] = {}
     if iterations is not None:
         overrides["iterations"] = iterations
     if device is not None:
         overrides["device"] = device
     cfg = get_preset(preset, **overrides)
-    if not demos.exists():
-        raise MpregError(f"demonstrations directory not found: {demos}")
     out_dir = out if out is not None else Path("runs") / preset / setting / f"seed{seed}"
 
     from mpreg.policy.train import train

@@ -53,27 +53,6 @@ def _now() -> str:
     return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
-def _rotvec(r: np.ndarray) -> np.ndarray:
-    c = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
-    ang = math.acos(c)
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if ang < 1e-6:
-        return 0.5 * w
-    s = math.sin(ang)
-    if s < 1e-6:
-        return np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0)) * ang
-    return w * (ang / (2.0 * s))
-
-
-def _rotmat(v: np.ndarray) -> np.ndarray:
-    ang = float(np.linalg.norm(v))
-    if ang < 1e-12:
-        return np.eye(3)
-    k = np.asarray(v) / ang
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(ang) * kx + (1 - math.cos(ang)) * kx @ kx
-
-
 def _rz(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -258,31 +237,18 @@ def rollout(
             if a.shape[0] != spaces.ACTION_DIM or not np.all(np.isfinite(a)):
                 log.abort_reason = "invalid_action"
                 break
-            dp = a[spaces.TRANSLATION]
-            nd = float(np.linalg.norm(dp))
-            if nd > spaces.MAX_TRANSLATION_STEP:
-                dp = dp * (spaces.MAX_TRANSLATION_STEP / nd)
-            drv = _rotvec(spaces.matrix_from_rot6d(a[spaces.ROTATION]))
-            ang = float(np.linalg.norm(drv))
-            if ang > spaces.MAX_ROTATION_STEP:
-                drv = drv * (spaces.MAX_ROTATION_STEP / ang)
-            closed = float(np.clip(a[spaces.GRIPPER], 0, 1)) >= spaces.GRIPPER_CLOSE_THRESHOLD
-            soft = bool(a[spaces.COMPLIANCE] >= spaces.COMPLIANCE_SOFT_THRESHOLD)
-            p1 = p_t + dp
-            lead = p1 - p_now
-            ln = float(np.linalg.norm(lead))
-            if ln > MAX_TARGET_LEAD_M:
-                p1 = p_now + lead * (MAX_TARGET_LEAD_M / ln)
-            r1 = _rotmat(drv) @ r_t
-            rl = _rotvec(r1 @ r_now.T)
-            if float(np.linalg.norm(rl)) > MAX_TARGET_LEAD_RAD:
-                r1 = _rotmat(rl * (MAX_TARGET_LEAD_RAD / float(np.linalg.norm(rl)))) @ r_now
-            rot_total = _rotvec(r1 @ r_t.T)
+            act = spaces.decode_action(a)
+            closed, soft = act.closing, act.soft
+            p1, r1, rot_total = spaces.next_target(
+                p_t, r_t, p_now, r_now, act, MAX_TARGET_LEAD_M, MAX_TARGET_LEAD_RAD
+            )
             gripper.command(closed)
             next_t = clock()
             for k in range(1, n_ctrl + 1):
                 f = k / n_ctrl
-                backend.servo(p_t + f * (p1 - p_t), _rotmat(rot_total * f) @ r_t, soft=soft)
+                backend.servo(
+                    p_t + f * (p1 - p_t), spaces.matrix_from_rotvec(rot_total * f) @ r_t, soft=soft
+                )
                 next_t += dt
                 pause = next_t - clock()
                 if pause > 0:

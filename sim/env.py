@@ -80,29 +80,6 @@ class EnvConfig:
             raise MpregError("image_size must be >= 16")
 
 
-def _rotvec(r: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle) of a rotation matrix."""
-    c = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
-    ang = math.acos(c)
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if ang < 1e-6:
-        return 0.5 * w
-    s = math.sin(ang)
-    if s < 1e-6:  # ~pi: take the axis from the symmetric part
-        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
-        return axis * ang
-    return w * (ang / (2.0 * s))
-
-
-def _rotmat(v: np.ndarray) -> np.ndarray:
-    ang = float(np.linalg.norm(v))
-    if ang < 1e-12:
-        return np.eye(3)
-    k = v / ang
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(ang) * kx + (1 - math.cos(ang)) * kx @ kx
-
-
 def _rotmat_batch(v: np.ndarray, fractions: np.ndarray) -> np.ndarray:
     """Rotation matrices for the rotation vectors ``f * v`` (one per fraction)."""
     ang = float(np.linalg.norm(v))
@@ -202,7 +179,7 @@ class InsertionEnv:
             mujoco.mj_comPos(m, d)
             p = d.site_xpos[self._tcp]
             r = d.site_xmat[self._tcp].reshape(3, 3)
-            err = np.concatenate([HOME_TCP - p, _rotvec(HOME_ROT @ r.T)])
+            err = np.concatenate([HOME_TCP - p, spaces.rotvec_from_matrix(HOME_ROT @ r.T)])
             if np.abs(err).max() < 1e-9:
                 break
             mujoco.mj_jacSite(m, d, jp, jr, self._tcp)
@@ -298,32 +275,16 @@ class InsertionEnv:
         if not np.all(np.isfinite(a)):
             return self._finish(abort="invalid_action")
         cfg = self.config
-        dp = a[spaces.TRANSLATION]
-        n = float(np.linalg.norm(dp))
-        if n > spaces.MAX_TRANSLATION_STEP:
-            dp = dp * (spaces.MAX_TRANSLATION_STEP / n)
-        drv = _rotvec(spaces.matrix_from_rot6d(a[spaces.ROTATION]))
-        ang = float(np.linalg.norm(drv))
-        if ang > spaces.MAX_ROTATION_STEP:
-            drv = drv * (spaces.MAX_ROTATION_STEP / ang)
-        grip = float(np.clip(a[spaces.GRIPPER], 0.0, 1.0))
-        soft = a[spaces.COMPLIANCE] >= spaces.COMPLIANCE_SOFT_THRESHOLD
+        act = spaces.decode_action(a)
+        grip, soft = act.gripper, act.soft
         kp, kr = (cfg.soft_kp, cfg.soft_kr) if soft else (cfg.stiff_kp, cfg.stiff_kr)
         dpos, drot = 2.0 * math.sqrt(kp * 3.0), 2.0 * math.sqrt(kr * 0.05)
 
         p_now, r_now = self._tcp_pose()
         p0, r0 = self._target_p, self._target_r
-        p1 = p0 + dp
-        lead = p1 - p_now
-        ln = float(np.linalg.norm(lead))
-        if ln > cfg.max_target_lead_m:
-            p1 = p_now + lead * (cfg.max_target_lead_m / ln)
-        r1 = _rotmat(drv) @ r0
-        rl = _rotvec(r1 @ r_now.T)
-        rln = float(np.linalg.norm(rl))
-        if rln > cfg.max_target_lead_rad:
-            r1 = _rotmat(rl * (cfg.max_target_lead_rad / rln)) @ r_now
-        rot_total = _rotvec(r1 @ r0.T)
+        p1, r1, rot_total = spaces.next_target(
+            p0, r0, p_now, r_now, act, cfg.max_target_lead_m, cfg.max_target_lead_rad
+        )
         v_ref = (p1 - p0) * cfg.policy_hz
         w_ref = rot_total * cfg.policy_hz
         m, d = self.model, self.data

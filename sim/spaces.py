@@ -13,6 +13,9 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 ACTION_DIM = 11
@@ -75,3 +78,73 @@ def make_action(
     a[GRIPPER] = gripper
     a[COMPLIANCE] = compliance
     return a
+
+
+def rotvec_from_matrix(r: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle) of a rotation matrix."""
+    c = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
+    ang = math.acos(c)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if ang < 1e-6:
+        return 0.5 * w
+    s = math.sin(ang)
+    if s < 1e-6:  # ~pi: take the axis from the symmetric part
+        return np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0)) * ang
+    return w * (ang / (2.0 * s))
+
+
+def matrix_from_rotvec(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    ang = float(np.linalg.norm(v))
+    if ang < 1e-12:
+        return np.eye(3)
+    k = np.asarray(v, dtype=float) / ang
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(ang) * kx + (1 - math.cos(ang)) * kx @ kx
+
+
+@dataclass(frozen=True)
+class DecodedAction:
+    """An 11-D action as the controllers use it: clamped increments and the two switches."""
+
+    translation: np.ndarray  # m, norm <= MAX_TRANSLATION_STEP
+    rotation: np.ndarray  # rotation vector, norm <= MAX_ROTATION_STEP
+    gripper: float  # in [0, 1]
+    soft: bool
+
+    @property
+    def closing(self) -> bool:
+        return self.gripper >= GRIPPER_CLOSE_THRESHOLD
+
+
+def decode_action(a: np.ndarray) -> DecodedAction:
+    """Clamp an (already finite, 11-D) action the same way in the sim and on the robot."""
+    dp = a[TRANSLATION]
+    n = float(np.linalg.norm(dp))
+    if n > MAX_TRANSLATION_STEP:
+        dp = dp * (MAX_TRANSLATION_STEP / n)
+    drv = rotvec_from_matrix(matrix_from_rot6d(a[ROTATION]))
+    ang = float(np.linalg.norm(drv))
+    if ang > MAX_ROTATION_STEP:
+        drv = drv * (MAX_ROTATION_STEP / ang)
+    return DecodedAction(dp, drv, float(np.clip(a[GRIPPER], 0.0, 1.0)),
+                         bool(a[COMPLIANCE] >= COMPLIANCE_SOFT_THRESHOLD))  # fmt: skip
+
+
+def next_target(p0: np.ndarray, r0: np.ndarray, p_now: np.ndarray, r_now: np.ndarray,
+                act: DecodedAction, max_lead_m: float, max_lead_rad: float,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The commanded pose after one action: the increment applied to the previous target, never
+    leading the measured TCP by more than the given distance and angle. Returns the new target
+    position, its orientation, and the rotation vector from the previous target's."""
+    p1 = p0 + act.translation
+    lead = p1 - p_now
+    ln = float(np.linalg.norm(lead))
+    if ln > max_lead_m:
+        p1 = p_now + lead * (max_lead_m / ln)
+    r1 = matrix_from_rotvec(act.rotation) @ r0
+    rl = rotvec_from_matrix(r1 @ r_now.T)
+    rln = float(np.linalg.norm(rl))
+    if rln > max_lead_rad:
+        r1 = matrix_from_rotvec(rl * (max_lead_rad / rln)) @ r_now
+    return p1, r1, rotvec_from_matrix(r1 @ r0.T)

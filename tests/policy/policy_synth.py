@@ -8,26 +8,11 @@ from typing import Any
 
 import numpy as np
 
-PROPRIO = (
-    "ee_x",
-    "ee_y",
-    "ee_z",
-    "ee_r11",
-    "ee_r21",
-    "ee_r31",
-    "ee_r12",
-    "ee_r22",
-    "ee_r32",
-    "wrench_fx",
-    "wrench_fy",
-    "wrench_fz",
-    "wrench_tx",
-    "wrench_ty",
-    "wrench_tz",
-    "gripper_opening",
-)
+from mpreg.sim.observation import PROPRIO_NAMES as PROPRIO  # the sim's real state layout
+from mpreg.sim.spaces import ACTION_NAMES
+
+# A reduced privileged part (the target socket only) keeps the synthetic task small.
 PRIVILEGED = ("target_x", "target_y", "target_z", "target_cos_yaw", "target_sin_yaw")
-ACTION_NAMES = ("dx", "dy", "dz", "r11", "r21", "r31", "r12", "r22", "r32", "gripper", "compliance")
 
 
 @dataclass

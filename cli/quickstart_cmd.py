@@ -26,8 +26,11 @@ def quickstart(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
     fmt: FormatOpt = Format.table,
 ) -> None:
-    """Reproduce Fig. 2 from the paper's counts, then demos -> train -> lock -> schedule -> run
-    -> check -> report -> verdict in a fresh SQLite ledger; prints where everything is."""
+    """Reproduce Fig. 2, then run a small preregistered study end to end in a fresh ledger.
+
+    Steps: the paper's counts -> Fig. 2; sample ledger; demos -> train -> lock -> schedule ->
+    run -> check -> report -> verdict; prints where everything is and the ledger head.
+    """
     from mpreg.runner.quickstart import QuickstartConfig, print_summary, run_quickstart
 
     cfg = QuickstartConfig(

@@ -1,6 +1,6 @@
 """One engine factory from a URL, with the durability settings each backend needs.
 
-SQLite: WAL journal, ``synchronous=FULL``, a busy timeout, foreign keys on, and every
+SQLite: WAL journal, ``synchronous=FULL``, a busy timeout, foreign keys on, and every write
 transaction opened with ``BEGIN IMMEDIATE`` so concurrent writers queue instead of failing.
 PostgreSQL: plain engine; writers serialise on an advisory lock (see ``store``).
 """
@@ -18,6 +18,7 @@ from mpreg.ledger.errors import LedgerError
 
 DEFAULT_URL = "sqlite:///mpreg.db"
 BUSY_TIMEOUT_MS = 60_000
+WRITE_OPTION = "mpreg_write"  # execution option marking a write transaction
 
 
 def resolve_url(url: str | None) -> str:
@@ -44,7 +45,10 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
 
 
 def _sqlite_begin(conn) -> None:
-    conn.exec_driver_sql("BEGIN IMMEDIATE")
+    # Writers take the write lock at BEGIN (so they queue on the busy timeout instead of
+    # failing at their first write); readers use a deferred BEGIN and never block writers.
+    write = conn.get_execution_options().get(WRITE_OPTION, False)
+    conn.connection.driver_connection.execute("BEGIN IMMEDIATE" if write else "BEGIN")
 
 
 def make_engine(url: str | None = None) -> Engine:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _pkg_version
+from operator import itemgetter
 from typing import Any
 
 from sqlalchemy import case, column, func, inspect, select, table, text, true
@@ -24,7 +25,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
 
 from mpreg.ledger import schema as S
 from mpreg.ledger.chain import GENESIS, trial_hash
-from mpreg.ledger.engine import make_engine, resolve_url, sqlite_path
+from mpreg.ledger.engine import WRITE_OPTION, make_engine, resolve_url, sqlite_path
 from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.vocabulary import CONDITIONS, METRICS, PHASES, RUNNERS, SETTINGS
 
@@ -36,6 +37,12 @@ _TRIAL_FIELDS = frozenset({
     "phase_reached", "software_version", "protocol_id", "slot_id", "run_params", *METRICS,
 })  # fmt: skip
 _TRIAL_COLUMNS = tuple(c.name for c in S.trials.columns)
+_STATE_SQL = (
+    "SELECT (SELECT id FROM trials ORDER BY id DESC LIMIT 1), "
+    "(SELECT hash FROM trials ORDER BY id DESC LIMIT 1), "
+    "(SELECT settings_json FROM protocols ORDER BY id DESC LIMIT 1), "
+    "(SELECT conditions_json FROM protocols ORDER BY id DESC LIMIT 1)"
+)
 
 
 def utcnow() -> str:
@@ -251,7 +258,10 @@ class Ledger:
     def _write(self) -> Iterator[Connection]:
         """One serialised write transaction, committed on exit (or rolled back whole)."""
         try:
-            with self.engine.begin() as conn:
+            with (
+                self.engine.connect() as conn,
+                conn.execution_options(**{WRITE_OPTION: True}).begin(),
+            ):
                 if self.dialect == "postgresql":
                     conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK_KEY})
                 yield conn
@@ -277,9 +287,15 @@ class Ledger:
         else:
             with self.engine.connect() as c:
                 row = c.execute(stmt).first()
-        if row is None:
+        return self._vocab_from(*row) if row is not None else self._vocab_from(None, None)
+
+    @staticmethod
+    @functools.lru_cache(maxsize=32)
+    def _vocab_from(settings_json: str | None, conditions_json: str | None) -> Vocabulary:
+        """The vocabulary of a protocol's stored name lists (canonical names without one)."""
+        if settings_json is None:
             return Vocabulary(tuple(SETTINGS), CONDITIONS)
-        return Vocabulary(tuple(json.loads(row[0])), tuple(json.loads(row[1])))
+        return Vocabulary(tuple(json.loads(settings_json)), tuple(json.loads(conditions_json)))
 
     # ------------------------------------------------------------ checkpoints
     def register_checkpoint(
@@ -451,7 +467,11 @@ class Ledger:
     def append_trials(self, records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         """Validate all records, then append them in one transaction: all or none."""
         with self._write() as conn:
-            vocab = self.vocabulary(conn)
+            # one round trip for the chain head and the names in force
+            cur = conn.connection.driver_connection.cursor()
+            cur.execute(_STATE_SQL)
+            head_id, head_hash, settings_json, conditions_json = cur.fetchone()
+            vocab = self._vocab_from(settings_json, conditions_json)
             clean = []
             for i, r in enumerate(records):
                 try:
@@ -459,38 +479,40 @@ class Ledger:
                 except LedgerError as exc:
                     where = f"row {i + 1}: " if len(records) > 1 else ""
                     raise LedgerError(f"{where}{exc}") from None
-            added, resolved = self._insert_trials(conn, clean)
+            head = (int(head_id), head_hash) if head_id is not None else None
+            added, resolved = self._insert_trials(conn, clean, head)
         # cache checkpoint ids only once the transaction that may have registered them commits
         self._ckpt_ids.update(resolved)
         return added
 
     def _insert_trials(
-        self, conn: Connection, clean: list[dict[str, Any]]
+        self, conn: Connection, clean: list[dict[str, Any]], head: tuple[int, str] | None = ...
     ) -> tuple[list[dict[str, Any]], dict[tuple[str, str], int]]:
-        """Chain and insert validated records; returns them and the checkpoint ids resolved."""
+        """Chain and insert validated records after ``head`` (read now if not given); returns
+        them and the checkpoint ids resolved."""
         resolved: dict[tuple[str, str], int] = {}
-        head = conn.execute(
-            select(S.trials.c.id, S.trials.c.hash).order_by(S.trials.c.id.desc()).limit(1)
-        ).first()
+        if head is ...:
+            head = conn.execute(
+                select(S.trials.c.id, S.trials.c.hash).order_by(S.trials.c.id.desc()).limit(1)
+            ).first()
         next_id, prev = (int(head[0]) + 1, head[1]) if head else (1, GENESIS)
         rows = []
         now = utcnow()
+        hashed = itemgetter(*S.HASHED_COLUMNS)
         for rec in clean:
-            key = (str(rec["_checkpoint_ref"]).strip().lower(), rec["setting"])
+            key = (rec.pop("_checkpoint_ref"), rec["setting"])
             cached = self._ckpt_ids.get(key) or resolved.get(key)
-            if cached is not None:
-                rec.pop("_checkpoint_ref")
-                rec["checkpoint_id"] = cached
-            else:
-                rec["checkpoint_id"] = self._resolve_checkpoint(conn, rec)
-                resolved[key] = rec["checkpoint_id"]
+            if cached is None:
+                rec["_checkpoint_ref"] = key[0]
+                cached = resolved[key] = self._resolve_checkpoint(conn, rec)
+            rec["checkpoint_id"] = cached
             rec["id"] = next_id
             rec["recorded_at"] = now
+            values = hashed(rec)
             rec["prev_hash"] = prev
-            values = [rec.get(c) for c in _TRIAL_COLUMNS[:-1]]
-            values.append(trial_hash(prev, values[:-1]))
-            rec["hash"] = prev = values[-1]
-            rows.append(tuple(values))
+            rec["hash"] = h = trial_hash(prev, values)
+            rows.append((*values, prev, h))
+            prev = h
             next_id += 1
         if rows:
             mark = "?" if self.engine.dialect.paramstyle == "qmark" else "%s"
@@ -498,7 +520,8 @@ class Ledger:
                 f"INSERT INTO trials ({', '.join(_TRIAL_COLUMNS)}) "
                 f"VALUES ({', '.join([mark] * len(_TRIAL_COLUMNS))})"
             )
-            conn.exec_driver_sql(sql, rows)
+            # straight to the driver: this is the hot path of every logged trial
+            conn.connection.driver_connection.cursor().executemany(sql, rows)
         added = [{"id": r["id"], "hash": r["hash"], "slot_id": r["slot_id"]} for r in clean]
         return added, resolved
 

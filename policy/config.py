@@ -256,21 +256,24 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # State observations; about 10 minutes per setting on 2 CPU cores.
     "cpu": {
+        # Measured (docs/policy.md): 12k iterations take ~8 min on one core (two trainings
+        # side by side on 2 cores); the 3-level [32, 64, 128] U-Net at batch 32 fitted the 15
+        # demonstrations too slowly for that budget.
         "policy": {
             "obs_mode": "state",
-            "down_dims": [32, 64, 128],
+            "down_dims": [32, 64],
             "kernel_size": 5,
             "n_groups": 8,
             "diffusion_step_embed_dim": 32,
             "state_hidden": [128],
             "state_feature_dim": 64,
         },
-        "iterations": 5000,
-        "batch_size": 32,
+        "iterations": 12000,
+        "batch_size": 64,
         "lr": 1e-3,
         "warmup_steps": 200,
-        "checkpoint_every": 500,
-        "log_every": 50,
+        "checkpoint_every": 2000,
+        "log_every": 100,
         "ema_max_decay": 0.999,
         "num_threads": 1,
     },

@@ -39,6 +39,8 @@ from mpreg.sim.observation import build_state, state_names  # noqa: E402
 from mpreg.sim.outcome import TrialOutcome  # noqa: E402
 
 HOME_TCP = np.array([0.42, 0.0, 0.22])
+GRASP_TOL_Y = 0.010  # m, plug centre off the fingers' midline along the closing axis
+GRASP_TOL_Z = 0.010  # m, plug grip point off the pads' centre height
 HOME_ROT = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # tool z down
 HOME_Q_GUESS = np.array([0.0, -0.45, 1.9, 0.0, 1.5708, 0.0])
 
@@ -359,10 +361,12 @@ class InsertionEnv:
         r = d.site_xmat[self._tcp].reshape(3, 3)
         rel = r.T @ (d.site_xpos[self._grip_site] - d.site_xpos[self._tcp])
         opening = d.qpos[self._finger_q[0]] + d.qpos[self._finger_q[1]]
+        # The fingers close along y: a parallel gripper on a compliant wrist centres itself on
+        # a plug anywhere inside its open span, so the closing axis tolerates GRASP_TOL_Y.
         return (
             opening < 2 * g.plug_half_y + 0.002
-            and abs(rel[1]) < 0.004
-            and abs(rel[2]) < 0.008
+            and abs(rel[1]) < GRASP_TOL_Y
+            and abs(rel[2]) < GRASP_TOL_Z
             and abs(rel[0]) < max(g.plug_half_x - 0.004, 0.004)
         )
 

@@ -8,8 +8,6 @@ logistic model uses, plus the corrections that were applied.
 
 from __future__ import annotations
 
-import csv
-import io
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -132,36 +130,16 @@ def _order_conditions(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 # ------------------------------------------------------------------ CSV input
 def read_counts_csv(path: str | Path) -> list[dict[str, Any]]:
     """Raw rows of a counts CSV (``#`` lines are comments); header checked, values not yet."""
-    path = Path(path)
-    if not path.is_file():
-        raise MpregError(f"no such counts file: {path}")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise MpregError(f"{path} is not a UTF-8 CSV file") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise MpregError(f"{path} is empty")
-    reader = csv.DictReader(io.StringIO("\n".join(lines)))
-    header = [h.strip() for h in (reader.fieldnames or [])]
-    reader.fieldnames = header
-    dups = sorted({h for h in header if header.count(h) > 1})
-    if dups:
-        raise MpregError(f"{path}: duplicate column(s): {', '.join(dups)}")
-    missing = [c for c in COUNT_COLUMNS if c not in header]
-    if missing:
-        raise MpregError(
-            f"{path}: missing column(s): {', '.join(missing)} "
-            f"(need setting,successes,trials and optionally condition)"
-        )
-    rows = []
-    for i, row in enumerate(reader, start=2):
-        if None in row:
-            raise MpregError(f"{path} line {i}: more fields than columns")
-        rows.append({**row, "_where": f"{path.name} row {i - 1}"})
-    if not rows:
-        raise MpregError(f"{path} has a header but no rows")
-    return rows
+    from mpreg.ledger.csvio import read_csv_table
+
+    table = read_csv_table(
+        path,
+        COUNT_COLUMNS,
+        comments=True,
+        hint=" (need setting,successes,trials and optionally condition)",
+    )
+    name = Path(path).name
+    return [{**row, "_where": f"{name} line {n}"} for n, row in table]
 
 
 def from_counts_csv(path: str | Path) -> Dataset:

@@ -21,8 +21,19 @@ OPTIONAL_COLUMNS = (
 EXPORT_COLUMNS = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
 
 
-def read_trial_csv(path: str | Path) -> list[dict[str, Any]]:
-    """Read a trial CSV, checking its header; rows are validated by the ledger on import."""
+def read_csv_table(
+    path: str | Path,
+    required: Sequence[str],
+    allowed: Sequence[str] | None = None,
+    comments: bool = False,
+    hint: str = "",
+) -> list[tuple[int, dict[str, str]]]:
+    """Rows of a UTF-8 CSV with a checked header, each with its line number.
+
+    Refused with one clear message: a missing or non-UTF-8 file, no header, duplicate,
+    missing or (when ``allowed`` is given) unknown columns, a row longer than the header,
+    no rows. ``comments`` skips ``#`` lines and blank lines.
+    """
     path = Path(path)
     if not path.is_file():
         raise LedgerError(f"no such file: {path}")
@@ -30,29 +41,38 @@ def read_trial_csv(path: str | Path) -> list[dict[str, Any]]:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise LedgerError(f"{path} is not a UTF-8 CSV file") from None
-    reader = csv.DictReader(io.StringIO(text))
-    header = reader.fieldnames or []
-    if not header:
+    numbered = list(enumerate(text.splitlines(), start=1))
+    if comments:
+        numbered = [(n, ln) for n, ln in numbered if ln.strip() and not ln.lstrip().startswith("#")]
+    if not numbered:
         raise LedgerError(f"{path} is empty")
-    header = [h.strip() for h in header]
-    reader.fieldnames = header
+    reader = csv.reader(ln for _, ln in numbered)
+    header = [h.strip() for h in next(reader)]
     dups = sorted({h for h in header if header.count(h) > 1})
     if dups:
-        raise LedgerError(f"duplicate column(s): {', '.join(dups)}")
-    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+        raise LedgerError(f"{path}: duplicate column(s): {', '.join(dups)}")
+    missing = [c for c in required if c not in header]
     if missing:
-        raise LedgerError(f"missing column(s): {', '.join(missing)}")
-    extra = [c for c in header if c not in EXPORT_COLUMNS]
-    if extra:
-        raise LedgerError(f"unknown column(s): {', '.join(extra)}")
+        raise LedgerError(f"{path}: missing column(s): {', '.join(missing)}{hint}")
+    if allowed is not None:
+        extra = [c for c in header if c not in allowed]
+        if extra:
+            raise LedgerError(f"{path}: unknown column(s): {', '.join(extra)}")
     rows = []
-    for i, row in enumerate(reader, start=2):
-        if None in row:
-            raise LedgerError(f"line {i}: more fields than columns")
-        rows.append({k: (v if v != "" else None) for k, v in row.items()})
+    for (line_no, _), fields in zip(numbered[1:], reader, strict=False):
+        if len(fields) > len(header):
+            raise LedgerError(f"{path} line {line_no}: more fields than columns")
+        rows.append((line_no, dict(zip(header, fields + [""] * (len(header) - len(fields)),
+                                       strict=True))))  # fmt: skip
     if not rows:
-        raise LedgerError(f"{path} has a header but no trials")
+        raise LedgerError(f"{path} has a header but no rows")
     return rows
+
+
+def read_trial_csv(path: str | Path) -> list[dict[str, Any]]:
+    """Read a trial CSV, checking its header; rows are validated by the ledger on import."""
+    table = read_csv_table(path, REQUIRED_COLUMNS, EXPORT_COLUMNS)
+    return [{k: (v if v != "" else None) for k, v in row.items()} for _, row in table]
 
 
 def import_csv(ledger: Ledger, path: str | Path) -> list[dict[str, Any]]:

@@ -108,6 +108,7 @@ class InsertionEnv:
         self.config = cfg
         self.condition = make_condition(cfg.condition, cfg.condition_overrides)
         self.geometry = self.condition.geometry()
+        self._geometry_dict = asdict(self.geometry)  # fixed per condition: built once
         self.model = build_model(self.geometry, cfg.physics_hz)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -210,7 +211,7 @@ class InsertionEnv:
         raw_t = d.sensordata[self._t_adr : self._t_adr + 3]
         # Static: the sensor carries the weight; its moment about the site from the COM.
         com = d.subtree_com[self._gripper] - d.site_xpos[self._ft_site]
-        t_static = np.cross(r.T @ com, g_sensor)
+        t_static = spaces.cross3(r.T @ com, g_sensor)
         return np.concatenate([raw_f + g_sensor, raw_t + t_static])
 
     # ------------------------------------------------------------------ API
@@ -468,7 +469,7 @@ class InsertionEnv:
             "plug_rot": d.xmat[self._plug].reshape(3, 3).copy(),
             "plug_tip": d.site_xpos[self._tip_site].copy(),
             "grasped": self._grasped,
-            "geometry": asdict(self.geometry),
+            "geometry": dict(self._geometry_dict),
         }
 
     def _obs(self) -> dict[str, np.ndarray]:

@@ -62,7 +62,7 @@ def matrix_from_rot6d(v: np.ndarray) -> np.ndarray:
     if nb < 1e-9:
         return np.eye(3)
     y = b / nb
-    return np.stack([x, y, np.cross(x, y)], axis=1)
+    return np.stack([x, y, cross3(x, y)], axis=1)
 
 
 def make_action(
@@ -78,6 +78,12 @@ def make_action(
     a[GRIPPER] = gripper
     a[COMPLIANCE] = compliance
     return a
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross is several times slower on this hot path)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])  # fmt: skip
 
 
 def rotvec_from_matrix(r: np.ndarray) -> np.ndarray:

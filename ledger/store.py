@@ -115,11 +115,11 @@ def _int(value: Any, field: str) -> int:
         return value
     if isinstance(value, float) and value.is_integer():
         return int(value)
-    if isinstance(value, str):
-        try:
+    try:
+        if isinstance(value, str):
             return int(value.strip())
-        except ValueError:
-            pass
+    except ValueError:
+        raise LedgerError(f"{field} must be an integer, got {value!r}") from None
     raise LedgerError(f"{field} must be an integer, got {value!r}")
 
 

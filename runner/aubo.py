@@ -22,6 +22,7 @@ use :mod:`mpreg.runner.fake_aubo`. See ``docs/real-robot.md``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -428,7 +429,6 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _quiet(fn: Callable[[], Any]) -> None:
-    try:
+    """Best-effort cleanup call: a failure here must not mask the error being reported."""
+    with contextlib.suppress(Exception):
         fn()
-    except Exception:  # noqa: BLE001, S110 - best-effort cleanup
-        pass

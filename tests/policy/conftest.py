@@ -9,7 +9,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-torch = pytest.importorskip("torch")
+import torch  # noqa: E402
+
 torch.set_num_threads(1)
 
 

@@ -121,7 +121,8 @@ def test_bad_input(demos, tmp_path):
 
 
 def test_ledger_registration(demos, tmp_path):
-    store = pytest.importorskip("mpreg.ledger.store")
+    from mpreg.ledger import store
+
     url = f"sqlite:///{tmp_path / 'ledger.db'}"
     store.Ledger.init(url).close()
     res = train(
@@ -141,63 +142,34 @@ def test_ledger_registration(demos, tmp_path):
 
 
 def test_cli_train(tmp_path):
-    demos_mod = pytest.importorskip("mpreg.sim.demos")
     from typer.testing import CliRunner
 
     from mpreg.cli.main import app
+    from mpreg.sim import demos as demos_mod
 
     d = tmp_path / "demos"
     demos_mod.record_demos(d, 2, seed=0)
     runner = CliRunner()
-    r = runner.invoke(
-        app, ["train", "--setting", "bogus", "--seed", "0", "--preset", "smoke", "--demos", str(d)]
-    )
+
+    def train(setting="full", preset="smoke", demos=d, *extra):
+        args = ["train", "--setting", setting, "--seed", "0", "--preset", preset,
+                "--demos", str(demos), *extra]  # fmt: skip
+        return runner.invoke(app, args)
+
+    r = train(setting="bogus")
     assert r.exit_code == 2 and "unknown setting" in r.output
-    r = runner.invoke(
-        app, ["train", "--setting", "full", "--seed", "0", "--preset", "nope", "--demos", str(d)]
-    )
+    r = train(preset="nope")
     assert r.exit_code == 2 and "unknown preset" in r.output
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "--setting",
-            "full",
-            "--seed",
-            "0",
-            "--preset",
-            "smoke",
-            "--demos",
-            str(tmp_path / "missing"),
-        ],
-    )
+    r = train("full", "smoke", tmp_path / "missing")
     assert r.exit_code == 2 and "not found" in r.output
-    out = tmp_path / "run"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "--setting",
-            "full",
-            "--seed",
-            "0",
-            "--preset",
-            "smoke",
-            "--demos",
-            str(d),
-            "--out",
-            str(out),
-            "--iterations",
-            "5",
-            "-q",
-        ],
-    )
+    r = train("full", "smoke", d, "--out", str(tmp_path / "run"), "--iterations", "5", "-q")
     assert r.exit_code == 0, r.output
     path, sha = r.stdout.strip().splitlines()[-1].split("\t")
     assert checkpoint_sha256(path) == sha
     # integration: a policy trained on recorded sim demos acts on a sim observation
-    env_mod = pytest.importorskip("mpreg.sim.env")
-    env = env_mod.InsertionEnv(env_mod.EnvConfig())
+    from mpreg.sim.env import EnvConfig, InsertionEnv
+
+    env = InsertionEnv(EnvConfig())
     obs, _ = env.reset(0)
     pol = load_policy(path)
     pol.reset(seed=0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import re
+import sys
 
 import numpy as np
 import pytest
@@ -144,13 +145,8 @@ def test_backend_refuses_tcp_pose_that_disagrees_with_fk():
         AuboBackend(HOST, client_factory=lambda: fake).connect()
 
 
-def test_missing_sdk_says_how_to_install():
-    try:
-        import pyaubo_sdk  # noqa: F401
-    except ImportError:
-        pass
-    else:  # pragma: no cover
-        pytest.skip("pyaubo_sdk is installed here")
+def test_missing_sdk_says_how_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyaubo_sdk", None)  # import fails, installed or not
     with pytest.raises(MpregError, match=re.escape("pip install 'mpreg[aubo]'")):
         AuboBackend(HOST).connect()
 

@@ -103,10 +103,7 @@ def test_config_validation():
 
 def test_image_mode_renders():
     env = InsertionEnv(obs_mode="image", image_size=48)
-    try:
-        obs, _ = env.reset(0)
-    except Exception as exc:  # pragma: no cover - depends on the GL stack
-        pytest.skip(f"rendering unavailable: {exc}")
+    obs, _ = env.reset(0)  # headless EGL (MUJOCO_GL=egl) must work where mpreg runs
     assert obs["image"].shape == (48, 48, 3) and obs["image"].dtype == np.uint8
     assert obs["image"].std() > 1.0
     assert env.metadata["privileged_state"] is False

@@ -123,6 +123,9 @@ class PolicyConfig:
     # state encoder (MLP, per observation step)
     state_hidden: tuple[int, ...] = (128,)
     state_feature_dim: int = 64
+    # Length scales (m) of the squashed pairwise point differences added to the state
+    # encoder's input (DiffusionPolicy.state_features); empty = none.
+    relative_scales_m: tuple[float, ...] = ()
     # image encoder (ResNet-18 with GroupNorm and spatial softmax)
     image_size: tuple[int, int] = (96, 96)  # expected input (H, W)
     image_crop: tuple[int, int] = (84, 84)
@@ -141,6 +144,9 @@ class PolicyConfig:
             raise MpregError("only the squaredcos_cap_v2 beta schedule is implemented")
         self.down_dims = tuple(self.down_dims)
         self.state_hidden = tuple(self.state_hidden)
+        self.relative_scales_m = tuple(float(x) for x in self.relative_scales_m)
+        if any(x <= 0 for x in self.relative_scales_m):
+            raise MpregError("relative_scales_m must be positive length scales (m)")
         self.image_size = tuple(self.image_size)
         self.image_crop = tuple(self.image_crop)
 
@@ -256,9 +262,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # State observations; about 10 minutes per setting on 2 CPU cores.
     "cpu": {
-        # Measured (docs/policy.md): 12k iterations take ~8 min on one core (two trainings
+        # Measured (docs/policy.md): 12k iterations take ~7.5 min on one core (two trainings
         # side by side on 2 cores); the 3-level [32, 64, 128] U-Net at batch 32 fitted the 15
-        # demonstrations too slowly for that budget.
+        # demonstrations too slowly for that budget. The squashed point differences at 1 and
+        # 5 cm took `seen` success from 4/20 to 11/20 at the same budget (the failures had
+        # stopped 3-7 mm beside the bore).
         "policy": {
             "obs_mode": "state",
             "down_dims": [32, 64],
@@ -267,6 +275,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "diffusion_step_embed_dim": 32,
             "state_hidden": [128],
             "state_feature_dim": 64,
+            "relative_scales_m": [0.01, 0.05],
         },
         "iterations": 12000,
         "batch_size": 64,

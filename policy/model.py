@@ -37,6 +37,20 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.cfg, self.reg, self.layout = cfg, reg, layout
         s_dim = len(layout.names)
+        points = [ix for kind, ix in layout.groups if kind == "point"]
+        pairs = [(a, b) for i, a in enumerate(points) for b in points[i + 1 :]]
+        self.register_buffer(
+            "pair_a", torch.tensor([a for a, _ in pairs], dtype=torch.long), persistent=False
+        )
+        self.register_buffer(
+            "pair_b", torch.tensor([b for _, b in pairs], dtype=torch.long), persistent=False
+        )
+        self.register_buffer(
+            "rel_scales",
+            torch.tensor(list(cfg.relative_scales_m), dtype=torch.float32),
+            persistent=False,
+        )
+        s_dim += len(pairs) * 3 * len(cfg.relative_scales_m)
         self.register_buffer("s_centre", torch.tensor(state_norm.centre, dtype=torch.float32))
         self.register_buffer("s_half", torch.tensor(state_norm.half_range, dtype=torch.float32))
         self.register_buffer("a_centre", torch.tensor(action_norm.centre, dtype=torch.float32))
@@ -97,10 +111,30 @@ class DiffusionPolicy(nn.Module):
             ]
         )
 
-    def encode(self, state_n: Tensor, images: Tensor | None = None) -> Tensor:
-        """Global condition: per observation step [state MLP feature, image feature], flattened."""
-        b, to, _ = state_n.shape
-        feats = [self.state_enc(state_n)]
+    def state_features(self, obs: Tensor) -> Tensor:
+        """Raw state (B, To, S) -> the state encoder's input.
+
+        The min–max normalised state, followed (when ``relative_scales_m`` is set) by the
+        pairwise differences of the state's named points squashed as tanh(d / scale) at each
+        scale. Min–max ranges span whole trajectories (tens of cm), so a millimetre offset
+        between the plug and a bore is ~0.01 in normalised units; the squashed differences
+        resolve it near zero while staying bounded far away. Computed from the raw state,
+        they follow the SE(3) consistency transform automatically.
+        """
+        x = self.norm_state(obs)
+        if self.pair_a.numel() == 0 or self.rel_scales.numel() == 0:
+            return x
+        d = obs[..., self.pair_b] - obs[..., self.pair_a]  # (B, To, P, 3)
+        rel = torch.tanh(d.unsqueeze(-1) / self.rel_scales)  # (B, To, P, 3, K)
+        return torch.cat([x, rel.flatten(start_dim=2)], dim=-1)
+
+    def encode(self, obs: Tensor, images: Tensor | None = None) -> Tensor:
+        """Global condition: per observation step [state MLP feature, image feature], flattened.
+
+        ``obs`` is the raw state (B, To, S).
+        """
+        b, to, _ = obs.shape
+        feats = [self.state_enc(self.state_features(obs))]
         if self.image_enc is not None:
             if images is None:
                 raise ValueError("this policy needs image observations")
@@ -133,7 +167,7 @@ class DiffusionPolicy(nn.Module):
         t = torch.randint(0, self.schedule.num_steps, (bsz,), generator=generator).to(dev)
         noise = torch.randn(x0.shape, generator=generator).to(dev)
         x_t = self.schedule.add_noise(x0, noise, t)
-        cond = self.encode(self.norm_state(obs), images)
+        cond = self.encode(obs, images)
         eps_hat = self.unet(x_t, t, cond)
         l_diff = (eps_hat - noise).pow(2).mean()
         total = l_diff
@@ -206,7 +240,7 @@ class DiffusionPolicy(nn.Module):
         obs_g = R.transform_state(obs, self.layout.groups, Rm, p0, tr)
         act_g = R.transform_actions(act, Rm, reg.increment_frame)
         x_t_g = self.schedule.add_noise(self.norm_action(act_g), noise, t)
-        eps_g = self.unet(x_t_g, t, self.encode(self.norm_state(obs_g), images))
+        eps_g = self.unet(x_t_g, t, self.encode(obs_g, images))
         ab = self.schedule.alpha_bar(t)
         x0_hat_g = R.x0_from_eps(x_t_g, eps_g, ab)
         with torch.no_grad():
@@ -231,7 +265,7 @@ class DiffusionPolicy(nn.Module):
             if image is None:
                 raise ValueError("this policy needs image observations")
             images = self.prepare_images(image, False).to(dev)
-        cond = self.encode(self.norm_state(obs.to(dev)), images)
+        cond = self.encode(obs.to(dev), images)
         shape = (obs.shape[0], self.cfg.pred_horizon, ACTION_DIM)
         x = self.schedule.ddim_sample(
             lambda x, t: self.unet(x, t, cond),

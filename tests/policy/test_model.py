@@ -159,3 +159,33 @@ def test_windows_start_at_current_step(demos):
     tail = win.action[T - 1]
     np.testing.assert_array_equal(tail[1:, :3], 0.0)  # hold: no translation past the end
     np.testing.assert_array_equal(tail[1:, 3:], np.repeat(ep["action"][-1:, 3:], 15, 0))
+
+
+def test_relative_point_features(demos):
+    """The squashed pairwise point differences equal tanh((b − a)/scale) for every named pair."""
+    cfg = preset("smoke")
+    cfg = cfg.replace(
+        policy=type(cfg.policy)(**{**cfg.policy.__dict__, "relative_scales_m": (0.01, 0.05)})
+    )
+    model, batch, _ = _model(demos, cfg)
+    points = [ix for kind, ix in model.layout.groups if kind == "point"]
+    assert len(points) >= 2
+    feats = model.state_features(batch.obs)
+    n_pairs = len(points) * (len(points) - 1) // 2
+    s_dim = batch.obs.shape[-1]
+    assert feats.shape[-1] == s_dim + n_pairs * 3 * 2
+    assert torch.allclose(feats[..., :s_dim], model.norm_state(batch.obs))
+    a, b = points[0], points[1]
+    d = batch.obs[..., b] - batch.obs[..., a]
+    rel = feats[..., s_dim:].reshape(*batch.obs.shape[:2], n_pairs, 3, 2)
+    assert torch.allclose(rel[..., 0, :, 0], torch.tanh(d / 0.01), atol=1e-6)
+    assert torch.allclose(rel[..., 0, :, 1], torch.tanh(d / 0.05), atol=1e-6)
+    # A common translation of every point leaves the differences unchanged.
+    shifted = batch.obs.clone()
+    for ix in points:
+        shifted[..., ix] += torch.tensor([0.03, -0.02, 0.01])
+    assert torch.allclose(model.state_features(shifted)[..., s_dim:], feats[..., s_dim:], atol=1e-5)
+    loss, _ = model.compute_loss(batch, setting_weights("full"), torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss)
+    with pytest.raises(MpregError):
+        type(cfg.policy)(relative_scales_m=(0.0,))

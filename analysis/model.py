@@ -12,8 +12,9 @@ checkpoint (independent training run): every cell lies inside one checkpoint, so
 score sums equal the trial-level ones. The small-sample factor is G/(G-1) * (N-1)/(N-K) with N
 the number of trials (as a trial-level fit would use), not the number of cells.
 
-When the maximum-likelihood estimate does not exist (a setting or condition with all successes
-or all failures: separation), the model is not fitted and the reason is given.
+A condition with all successes or all failures (separation) is left out of the fit and named in
+``dropped_conditions`` and the notes: the other coefficients' MLE is the fit without it. When a
+setting is separated, the model is not fitted and the reason is given.
 """
 
 from __future__ import annotations
@@ -34,21 +35,27 @@ def _not_fitted(reason: str, **extra: Any) -> dict[str, Any]:
     return {"fitted": False, "coefficients": None, "reason": reason, **extra}
 
 
+def _degenerate(cells: Sequence[Mapping[str, Any]], key: str) -> dict[str, tuple[int, int]]:
+    """Levels of ``key`` whose trials all failed or all succeeded: name -> (successes, trials)."""
+    acc: dict[str, list[int]] = {}
+    for c in cells:
+        a = acc.setdefault(c[key], [0, 0])
+        a[0] += c["successes"]
+        a[1] += c["trials"]
+    return {name: (k, n) for name, (k, n) in acc.items() if k == 0 or k == n}
+
+
+def _outcome(k: int) -> str:
+    return "every trial failed" if k == 0 else "every trial succeeded"
+
+
 def _separation(cells: Sequence[Mapping[str, Any]]) -> str | None:
-    """A reason why the MLE does not exist, found from the margins (None if none found)."""
-    for key, what in (("setting", "setting"), ("condition", "condition")):
-        acc: dict[str, list[int]] = {}
-        for c in cells:
-            a = acc.setdefault(c[key], [0, 0])
-            a[0] += c["successes"]
-            a[1] += c["trials"]
-        for name, (k, n) in acc.items():
-            if k == 0 or k == n:
-                outcome = "every trial failed" if k == 0 else "every trial succeeded"
-                return (
-                    f"perfect prediction: in {what} {name!r} {outcome} ({k}/{n}), so the "
-                    "logistic coefficients are infinite (separation); no model is reported"
-                )
+    """Why the MLE of the setting coefficients does not exist (None if it may)."""
+    for name, (k, n) in _degenerate(cells, "setting").items():
+        return (
+            f"perfect prediction: in setting {name!r} {_outcome(k)} ({k}/{n}), so the "
+            "logistic coefficients are infinite (separation); no model is reported"
+        )
     return None
 
 
@@ -60,6 +67,19 @@ def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95)
     missing = [s for s in FACTORIAL if s not in present]
     if missing:
         return _not_fitted(f"component setting(s) without trials: {', '.join(missing)}")
+    # A condition whose trials all failed (or all succeeded) has an infinite fixed effect and
+    # adds nothing to the likelihood of the other coefficients in the limit, so the MLE of
+    # those is the fit without its cells: drop it and say so. A separated setting is the
+    # effect of interest itself, so then nothing is reported.
+    dropped = _degenerate(cells, "condition")
+    kept = [c for c in cells if c["condition"] not in dropped]
+    if dropped and not kept:
+        name, (k, n) = next(iter(dropped.items()))
+        return _not_fitted(
+            f"perfect prediction: in condition {name!r} {_outcome(k)} ({k}/{n}) and no other "
+            "condition has both outcomes (separation); no model is reported"
+        )
+    cells = kept
     reason = _separation(cells)
     if reason:
         return _not_fitted(reason)
@@ -152,6 +172,12 @@ def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95)
         f"condition is a covariate with reference level {conds[0]!r}.",
         "Wald intervals and p-values (normal reference); descriptive, not preregistered tests.",
     ]
+    for name, (k, n) in dropped.items():
+        notes.append(
+            f"Condition {name!r} is left out of the fit: {_outcome(k)} ({k}/{n}), so its "
+            "coefficient is infinite (separation); the other coefficients are the limit of "
+            "the maximum-likelihood fit, i.e. the fit on the remaining conditions."
+        )
     if clustered and n_clusters < MIN_CLUSTERS_NOTE:
         notes.append(
             f"Only {n_clusters} clusters: cluster-robust standard errors are unreliable with "
@@ -168,6 +194,9 @@ def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95)
         "n_cells": len(cells),
         "n_clusters": n_clusters,
         "reference_condition": conds[0],
+        "dropped_conditions": [
+            {"condition": name, "successes": k, "trials": n} for name, (k, n) in dropped.items()
+        ],
         "coefficients": coefs,
         "notes": notes,
     }

@@ -302,6 +302,9 @@ def power(
             p1=P.DEFAULT_P1 if p1 is None else p1,
             alpha=0.05 if alpha is None else alpha,
             n=80 if n is None else n,
+            source="defaults (the original's 82.5% -> 87.5%)"
+            if p0 is None and p1 is None
+            else "given on the command line",
         )
     if fmt is Fmt.json:
         emit_json(res)

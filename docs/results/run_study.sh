@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerates docs/results/ from scratch: the simulated replication mpreg ran.
-# About an hour on 2 CPU cores (training 10 checkpoints ~35 min, 400 trials ~15 min).
+# About 45 minutes on 2 CPU cores (10 trainings of ~7.5 min, two at a time; 400 trials).
 # Usage: bash docs/results/run_study.sh   (from the repository root, after `make demo`)
 set -euo pipefail
 MPREG=${MPREG:-.venv/bin/mpreg}
@@ -8,8 +8,9 @@ OUT=${OUT:-runs/study}
 RESULTS=docs/results
 PROTOCOL=data/protocols/sim-replication-cpu.toml
 LEDGER="sqlite:///$OUT/ledger.db"
+# A fresh start: no demonstrations, checkpoints or ledger from an earlier run are reused.
+rm -rf -- "$OUT/demos" "$OUT/checkpoints" "$OUT/ledger.db" "$OUT/ledger.db-wal" "$OUT/ledger.db-shm"
 mkdir -p "$OUT" "$RESULTS"
-rm -f "$OUT/ledger.db" "$OUT/ledger.db-wal" "$OUT/ledger.db-shm"
 
 $MPREG ledger init --ledger "$LEDGER"
 # 1. the 15 demonstrations (deterministic: the protocol pins their sha256)

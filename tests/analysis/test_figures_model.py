@@ -125,6 +125,39 @@ def test_model_separation_reports_null():
     assert m["fitted"] is False and "neither" in m["reason"]
 
 
+def test_model_drops_a_separated_condition_and_says_so():
+    rng = np.random.default_rng(2)
+    cells = [
+        {"setting": s, "condition": c, "checkpoint_id": i, "trials": 20,
+         "successes": 0 if c == "pose" else int(rng.integers(4, 17))}
+        for i, s in enumerate(("full", "jerk_only", "curvature_only", "neither"))
+        for c in ("seen", "geometry", "pose")
+    ]  # fmt: skip
+    m = logistic_model(cells)
+    assert m["fitted"] is True
+    assert m["dropped_conditions"] == [{"condition": "pose", "successes": 0, "trials": 80}]
+    assert any("'pose' is left out" in n for n in m["notes"])
+    assert [c["term"] for c in m["coefficients"]][4:] == ["condition[geometry]"]
+    assert m["n_trials"] == 160
+    # The kept coefficients approach the fit with pose included as pose's rate goes to 0.
+    import statsmodels.api as sm
+
+    from mpreg.ledger.vocabulary import FACTORIAL
+
+    rows, ys = [], []
+    for c in cells:
+        j, k = FACTORIAL[c["setting"]]
+        succ = c["successes"] if c["condition"] != "pose" else 1e-7 * c["trials"]
+        rows.append([1, j, k, j * k, c["condition"] == "geometry", c["condition"] == "pose"])
+        ys.append([succ, c["trials"] - succ])
+    res = sm.GLM(np.array(ys), np.array(rows, dtype=float), family=sm.families.Binomial()).fit()
+    est = [c["estimate"] for c in m["coefficients"]]
+    assert est == pytest.approx(list(res.params[:5]), abs=1e-4)
+    only_pose = [c for c in cells if c["condition"] == "pose"]
+    m = logistic_model(only_pose)
+    assert m["fitted"] is False and "pose" in m["reason"]
+
+
 def test_single_checkpoint_uses_model_based_se():
     rng = np.random.default_rng(1)
     cells = [

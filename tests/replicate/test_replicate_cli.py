@@ -126,3 +126,4 @@ def test_power_cli(runner, tmp_path):
     r = _run(runner, "power", "--p0", "0.5", "--p1", "0.6", "--n", "100", "--format", "json")
     res = json.loads(r.stdout)
     assert res["trials_per_arm"] == 100 and res["p0"] == 0.5
+    assert res["source"] == "given on the command line"

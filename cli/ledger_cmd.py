@@ -51,10 +51,11 @@ def init(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
     from mpreg.ledger.store import Ledger
 
     with Ledger.init(ledger) as lg:
-        n, head = lg.head()
+        n, _ = lg.head()
+        quoted = lg.quoted_head()
         meta = lg.meta()
     note(f"ledger {ledger}: schema version {meta['schema_version']}, {n} trials")
-    typer.echo(f"{n}:{head}")
+    typer.echo(quoted)
 
 
 @app.command("import")
@@ -67,9 +68,9 @@ def import_(
 
     with _open(ledger) as lg:
         added = import_csv(lg, file)
-        n, head = lg.head()
+        quoted = lg.quoted_head()
     note(f"imported {len(added)} trials from {file}")
-    typer.echo(f"{n}:{head}")
+    typer.echo(quoted)
 
 
 @app.command("export")
@@ -131,26 +132,28 @@ def correct(
 @app.command("verify")
 def verify(
     expect: Annotated[
-        str | None, typer.Option(help="COUNT:HASH from `head`, to detect truncation.")
+        str | None,
+        typer.Option(help="What `head` printed (COUNT:HASH[+COUNT:HASH]), to detect truncation."),
     ] = None,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
-    """Recompute the hash chain; exit 1 and name the first bad row if it does not hold."""
+    """Recompute the hash chains; exit 1 and name the first bad row if they do not hold."""
     with _open(ledger) as lg:
         res = lg.verify(expect=expect)
+        quoted = lg.quoted_head()
     if not res.ok:
         where = f" (first bad trial: {res.first_bad_id})" if res.first_bad_id else ""
         sys.stderr.write(f"mpreg: ledger verify FAILED: {res.message}{where}\n")
         raise typer.Exit(1)
-    typer.echo(f"ok {res.count}:{res.head}")
+    typer.echo(f"ok {quoted}")
 
 
 @app.command("head")
 def head(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
-    """Print COUNT:HASH, the trial count and head hash a paper or commit can quote."""
+    """Print COUNT:HASH (trials) a paper or commit can quote; +COUNT:HASH of the
+    corrections' chain is appended when the ledger has corrections."""
     with _open(ledger) as lg:
-        n, h = lg.head()
-    typer.echo(f"{n}:{h}")
+        typer.echo(lg.quoted_head())
 
 
 @app.command("summary")

@@ -77,7 +77,7 @@ def run(
             plan = plan_schedule(lg, limit=limit)
         if not plan.specs and not plan.interrupted:
             note("nothing to run: every scheduled slot is logged")
-            emit_json({"logged": 0, "head": "{}:{}".format(*lg.head())})
+            emit_json({"logged": 0, "head": lg.quoted_head()})
             return
         if runner is RunnerKind.sim:
             from mpreg.runner.executors import make_executor
@@ -110,7 +110,7 @@ def run(
             close = getattr(fn, "close", None)
             if close is not None:
                 close()
-        head = "{}:{}".format(*lg.head())
+        head = lg.quoted_head()
     emit_json({
         "logged": summary.logged,
         "interrupted_recorded": summary.interrupted_recorded,

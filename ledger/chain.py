@@ -1,4 +1,5 @@
-"""The hash chain: each trial's hash covers its canonical content and the previous hash."""
+"""The hash chains: each trial's (and each correction's) hash covers its canonical content and
+the previous hash; a correction's also covers the hash of the trial it corrects."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from mpreg.ledger.schema import HASHED_COLUMNS
+from mpreg.ledger.schema import CORRECTION_HASHED_COLUMNS, HASHED_COLUMNS
 
 GENESIS = "0" * 64
 
@@ -37,4 +38,19 @@ def trial_hash(prev_hash: str, row: Mapping[str, Any] | Sequence[Any]) -> str:
     h = hashlib.sha256(prev_hash.encode("ascii"))
     h.update(b"\n")
     h.update(canonical_bytes(row))
+    return h.hexdigest()
+
+
+_CORR_BOOL = CORRECTION_HASHED_COLUMNS.index("new_success")
+
+
+def correction_hash(prev_hash: str, row: Mapping[str, Any], trial_hash_: str) -> str:
+    """sha256 over the previous correction hash, the correction's canonical content and the
+    hash of the trial it corrects (so it names exactly that record)."""
+    values = [row.get(n) for n in CORRECTION_HASHED_COLUMNS]
+    if values[_CORR_BOOL] is not None:
+        values[_CORR_BOOL] = bool(values[_CORR_BOOL])
+    h = hashlib.sha256(prev_hash.encode("ascii"))
+    h.update(b"\ncorrection\n")
+    h.update(_dumps([*values, trial_hash_]).encode())
     return h.hexdigest()

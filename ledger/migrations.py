@@ -1,7 +1,9 @@
 """Schema migrations, applied in order at start-up when a ledger is older than this mpreg.
 
 Each entry maps a version N to the function that takes a ledger from N to N + 1. Migrations
-may add tables, columns, views or triggers; they never rewrite recorded trials.
+may add tables, columns, views or triggers; they never rewrite recorded trials (1 -> 2 fills
+the corrections' new hash columns, the only write to an existing row, inside the same
+transaction that lifts and restores that table's append-only trigger).
 """
 
 from __future__ import annotations
@@ -16,7 +18,41 @@ from mpreg.ledger.errors import LedgerError
 
 Migration = Callable[[Connection], None]
 
-MIGRATIONS: dict[int, Migration] = {}
+
+def _v1_to_v2(conn: Connection) -> None:
+    """Corrections gain a hash chain: add ``prev_hash``/``hash`` and chain existing rows."""
+    from sqlalchemy import select
+
+    from mpreg.ledger.chain import GENESIS, correction_hash
+
+    sqlite = conn.dialect.name == "sqlite"
+    for col in ("prev_hash", "hash"):
+        conn.exec_driver_sql(f"ALTER TABLE corrections ADD COLUMN {col} VARCHAR(64)")
+    c, t = S.corrections, S.trials
+    rows = conn.execute(
+        select(c, t.c.hash.label("trial_hash"))
+        .select_from(c.join(t, t.c.id == c.c.trial_id))
+        .order_by(c.c.id)
+    ).fetchall()  # fmt: skip
+    if rows:
+        if sqlite:
+            conn.exec_driver_sql("DROP TRIGGER corrections_no_update")
+        else:
+            conn.exec_driver_sql("ALTER TABLE corrections DISABLE TRIGGER corrections_append_only")
+        prev = GENESIS
+        for r in rows:
+            m = r._mapping
+            h = correction_hash(prev, m, m["trial_hash"])
+            conn.execute(update(c).where(c.c.id == m["id"]).values(prev_hash=prev, hash=h))
+            prev = h
+        if sqlite:
+            (stmt,) = [x for x in S.sqlite_trigger_sql() if "corrections_no_update" in x]
+            conn.exec_driver_sql(stmt)
+        else:
+            conn.exec_driver_sql("ALTER TABLE corrections ENABLE TRIGGER corrections_append_only")
+
+
+MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2}
 
 
 def migrate(

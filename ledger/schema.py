@@ -22,7 +22,7 @@ from sqlalchemy import (
 
 from mpreg.ledger.vocabulary import METRICS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: corrections carry their own hash chain (prev_hash, hash)
 
 metadata = MetaData()
 
@@ -136,6 +136,9 @@ corrections = Table(
     Column("operator", String(128), nullable=False),
     Column("reason", Text, nullable=False),
     Column("created_at", String(32), nullable=False),
+    # Nullable only because version-1 ledgers gain them by ALTER TABLE; always written.
+    Column("prev_hash", String(64), nullable=True),
+    Column("hash", String(64), nullable=True),
 )
 
 Index("ix_corrections_trial", corrections.c.trial_id)
@@ -145,6 +148,9 @@ IMMUTABLE_TABLES = ("protocols", "checkpoints", "slots", "slot_starts", "trials"
 
 # Columns of a trial that its hash covers, in canonical order.
 HASHED_COLUMNS = tuple(c.name for c in trials.columns if c.name not in ("prev_hash", "hash"))
+CORRECTION_HASHED_COLUMNS = tuple(
+    c.name for c in corrections.columns if c.name not in ("prev_hash", "hash")
+)
 
 # Trials as readers should see them: corrections applied, originals untouched.
 EFFECTIVE_VIEW = "trials_effective"

@@ -24,7 +24,7 @@ from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
 
 from mpreg.ledger import schema as S
-from mpreg.ledger.chain import GENESIS, trial_hash
+from mpreg.ledger.chain import GENESIS, correction_hash, trial_hash
 from mpreg.ledger.engine import WRITE_OPTION, make_engine, resolve_url, sqlite_path
 from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.vocabulary import CONDITIONS, METRICS, PHASES, RUNNERS, SETTINGS
@@ -625,19 +625,25 @@ class Ledger:
             raise LedgerError("exclude takes no outcome")
         with self._write() as conn:
             trial = conn.execute(
-                select(S.trials.c.id, S.trials.c.aborted).where(S.trials.c.id == trial_id)
-            ).first()
+                select(S.trials.c.id, S.trials.c.aborted, S.trials.c.hash)
+                .where(S.trials.c.id == trial_id)
+            ).first()  # fmt: skip
             if trial is None:
                 raise LedgerError(f"no trial with id {trial_id}")
             if action == "relabel" and new_success and trial[1]:
                 raise LedgerError(f"trial {trial_id} aborted; an aborted trial cannot succeed")
             new_id = self._next_id(conn, S.corrections)
-            conn.execute(
-                S.corrections.insert().values(
-                    id=new_id, trial_id=trial_id, action=action, new_success=new_success,
-                    operator=operator.strip(), reason=reason.strip(), created_at=utcnow(),
-                )
-            )  # fmt: skip
+            last = conn.execute(
+                select(S.corrections.c.hash).order_by(S.corrections.c.id.desc()).limit(1)
+            ).first()
+            prev = last[0] if last is not None and last[0] else GENESIS
+            row = {
+                "id": new_id, "trial_id": trial_id, "action": action,
+                "new_success": new_success, "operator": operator.strip(),
+                "reason": reason.strip(), "created_at": utcnow(),
+            }  # fmt: skip
+            h = correction_hash(prev, row, trial[2])
+            conn.execute(S.corrections.insert().values(**row, prev_hash=prev, hash=h))
         return new_id
 
     def corrections(self) -> list[dict[str, Any]]:
@@ -649,11 +655,25 @@ class Ledger:
     # -------------------------------------------------------------- integrity
     def head(self) -> tuple[int, str]:
         """Trial count and head hash (the genesis hash for an empty ledger)."""
+        return self._head(S.trials)
+
+    def corrections_head(self) -> tuple[int, str]:
+        """Correction count and the head of the corrections' chain (genesis when none)."""
+        return self._head(S.corrections)
+
+    def quoted_head(self) -> str:
+        """What to quote: ``COUNT:HASH`` of the trials, plus ``+COUNT:HASH`` of the
+        corrections when there are any (``verify --expect`` accepts both forms)."""
+        n, h = self.head()
+        c, ch = self.corrections_head()
+        return f"{n}:{h}" + (f"+{c}:{ch}" if c else "")
+
+    def _head(self, tbl: Any) -> tuple[int, str]:
         with self.engine.connect() as conn:
             row = conn.execute(
-                select(S.trials.c.id, S.trials.c.hash).order_by(S.trials.c.id.desc()).limit(1)
+                select(tbl.c.id, tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)
             ).first()
-            n = conn.execute(select(func.count()).select_from(S.trials)).scalar_one()
+            n = conn.execute(select(func.count()).select_from(tbl)).scalar_one()
         return int(n), (row[1] if row else GENESIS)
 
     def verify(self, expect: str | None = None, batch: int = 20_000) -> VerifyResult:
@@ -662,7 +682,7 @@ class Ledger:
         ``expect`` is ``COUNT:HASH`` as printed by ``head``: a ledger shorter than it, or whose
         row at COUNT does not carry HASH, has been truncated or rewritten.
         """
-        exp_count, exp_hash = _parse_expect(expect) if expect else (None, None)
+        exp_count, exp_hash, exp_corr = _parse_expect(expect) if expect else (None, None, None)
         prev, n, expected_id = GENESIS, 0, 1
         seen_at_expected: str | None = None
         with self.engine.connect() as conn:
@@ -720,7 +740,44 @@ class Ledger:
                     exp_count,
                     f"trial {exp_count} does not carry the expected head hash",
                 )
+        bad = self._verify_corrections(exp_corr)
+        if bad is not None:
+            return VerifyResult(False, n, prev, None, bad)
         return VerifyResult(True, n, prev)
+
+    def _verify_corrections(self, expect: tuple[int, str] | None) -> str | None:
+        """Recompute the corrections' chain; a message naming the first bad one, or None."""
+        c, t = S.corrections, S.trials
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(c, t.c.hash.label("trial_hash"))
+                .select_from(c.outerjoin(t, t.c.id == c.c.trial_id))
+                .order_by(c.c.id)
+            ).fetchall()  # fmt: skip
+        prev, at_expected = GENESIS, None
+        for i, r in enumerate(rows, start=1):
+            m = r._mapping
+            cid = int(m["id"])
+            if cid != i:
+                return f"correction {i} is missing (next id is {cid})"
+            if m["prev_hash"] != prev:
+                return f"correction {cid}: previous-hash link broken"
+            if m["trial_hash"] is None:
+                return f"correction {cid}: the trial it corrects ({m['trial_id']}) is missing"
+            h = correction_hash(prev, m, m["trial_hash"])
+            if h != m["hash"]:
+                return f"correction {cid}: content does not match its hash"
+            prev = h
+            if expect is not None and i == expect[0]:
+                at_expected = h
+        if expect is not None:
+            if len(rows) < expect[0]:
+                return (
+                    f"ledger has {len(rows)} corrections, expected at least {expect[0]}: truncated"
+                )
+            if at_expected != expect[1]:
+                return f"correction {expect[0]} does not carry the expected head hash"
+        return None
 
     def _trigger_count(self, conn: Connection) -> int:
         if self.dialect == "sqlite":
@@ -866,13 +923,21 @@ def _checkpoint_dict(row) -> dict[str, Any]:
     return d
 
 
-def _parse_expect(expect: str) -> tuple[int, str]:
+def _parse_expect(expect: str) -> tuple[int, str, tuple[int, str] | None]:
+    """``COUNT:HASH`` or ``COUNT:HASH+CCOUNT:CHASH`` (trials, then corrections)."""
+    parts = expect.strip().split("+")
     try:
-        count_s, hash_s = expect.split(":", 1)
-        count = int(count_s)
+        if len(parts) > 2:
+            raise ValueError
+        pairs = []
+        for part in parts:
+            count_s, hash_s = part.split(":", 1)
+            pairs.append((int(count_s), hash_s.strip().lower()))
     except ValueError:
-        raise LedgerError(f"--expect must be COUNT:HASH, got {expect!r}") from None
-    return count, hash_s.strip().lower()
+        raise LedgerError(
+            f"--expect must be COUNT:HASH or COUNT:HASH+COUNT:HASH, got {expect!r}"
+        ) from None
+    return pairs[0][0], pairs[0][1], (pairs[1] if len(pairs) == 2 else None)
 
 
 def _db_message(exc: Exception) -> str:

@@ -14,7 +14,7 @@ def test_init_empty_head(ledger_url):
     with Ledger.init(ledger_url) as lg:
         assert lg.head() == (0, GENESIS)
         assert lg.verify().ok
-        assert lg.meta()["schema_version"] == "1"
+        assert lg.meta()["schema_version"] == "2"
 
 
 def test_append_chain_and_verify(ledger_url, make_trial):
@@ -169,6 +169,103 @@ def test_expect_passes_on_growth(ledger_url, make_trial):
         assert lg.verify(expect=quoted).ok
 
 
+def _corrected_ledger(lg, make_trial):
+    for seed in range(4):
+        lg.append_trial(make_trial(seed=seed, success=False))
+    lg.correct(1, "exclude", "camera cable unplugged", "alice")
+    lg.correct(3, "relabel", "plug was seated", "bob", new_success=True)
+    lg.correct(2, "exclude", "operator bumped the strip", "carol")
+
+
+def _behind_corrections_trigger(lg, sql):
+    with lg.engine.begin() as conn:
+        if lg.dialect == "sqlite":
+            conn.exec_driver_sql("DROP TRIGGER corrections_no_update")
+            conn.exec_driver_sql("DROP TRIGGER corrections_no_delete")
+            conn.exec_driver_sql(sql)
+            from mpreg.ledger.schema import sqlite_trigger_sql
+
+            for stmt in sqlite_trigger_sql():
+                if " ON corrections " in stmt:
+                    conn.exec_driver_sql(stmt)
+        else:
+            conn.exec_driver_sql("ALTER TABLE corrections DISABLE TRIGGER USER")
+            conn.exec_driver_sql(sql)
+            conn.exec_driver_sql("ALTER TABLE corrections ENABLE TRIGGER USER")
+
+
+def test_corrections_are_chained_and_quoted(ledger_url, make_trial):
+    with Ledger.init(ledger_url) as lg:
+        assert lg.corrections_head() == (0, GENESIS)
+        assert lg.quoted_head() == "{}:{}".format(*lg.head())
+        _corrected_ledger(lg, make_trial)
+        rows = lg.corrections()
+        assert rows[0]["prev_hash"] == GENESIS
+        assert [r["prev_hash"] for r in rows[1:]] == [r["hash"] for r in rows[:-1]]
+        c, ch = lg.corrections_head()
+        assert (c, ch) == (3, rows[-1]["hash"])
+        quoted = lg.quoted_head()
+        assert quoted == "{}:{}+3:{}".format(*lg.head(), ch)
+        assert lg.verify(expect=quoted).ok
+        lg.correct(4, "exclude", "later", "dave")
+        assert lg.verify(expect=quoted).ok  # growth keeps the quoted position
+        with pytest.raises(LedgerError, match="COUNT:HASH"):
+            lg.verify(expect="4:ab+1:cd+2:ef")
+
+
+@pytest.mark.parametrize(
+    ("sql", "message"),
+    [
+        (
+            "UPDATE corrections SET reason = 'nothing happened' WHERE id = 2",
+            "correction 2: content",
+        ),
+        ("UPDATE corrections SET trial_id = 4 WHERE id = 1", "correction 1: content"),
+        ("DELETE FROM corrections WHERE id = 2", "correction 2 is missing"),
+    ],
+)
+def test_correction_edit_behind_triggers_is_found(ledger_url, make_trial, sql, message):
+    with Ledger.init(ledger_url) as lg:
+        _corrected_ledger(lg, make_trial)
+        assert lg.verify().ok
+        _behind_corrections_trigger(lg, sql)
+        res = lg.verify()
+        assert not res.ok and message in res.message
+
+
+def test_correction_truncation_found_against_head(ledger_url, make_trial):
+    with Ledger.init(ledger_url) as lg:
+        _corrected_ledger(lg, make_trial)
+        quoted = lg.quoted_head()
+        _behind_corrections_trigger(lg, "DELETE FROM corrections WHERE id = 3")
+        assert lg.verify().ok  # a clean tail cut is only visible against a quoted head
+        res = lg.verify(expect=quoted)
+        assert not res.ok and "3 corrections" not in res.message and "truncated" in res.message
+
+
+def test_migration_1_to_2_chains_existing_corrections(ledger_url, make_trial):
+    """A version-1 ledger (corrections without hash columns) is brought to version 2 at open;
+    the chain it gets equals the one written by version 2 itself."""
+    with Ledger.init(ledger_url) as lg:
+        _corrected_ledger(lg, make_trial)
+        want = [(r["prev_hash"], r["hash"]) for r in lg.corrections()]
+        with lg.engine.begin() as conn:  # make it a version-1 ledger
+            for col in ("prev_hash", "hash"):
+                conn.exec_driver_sql(f"ALTER TABLE corrections DROP COLUMN {col}")
+            conn.exec_driver_sql("UPDATE ledger_meta SET value = '1' WHERE key = 'schema_version'")
+    with Ledger.open(ledger_url) as lg:
+        assert lg.meta()["schema_version"] == "2"
+        assert [(r["prev_hash"], r["hash"]) for r in lg.corrections()] == want
+        assert lg.verify().ok
+        from sqlalchemy.exc import DBAPIError
+
+        with pytest.raises(DBAPIError, match="append-only"):
+            with lg.engine.begin() as conn:
+                conn.exec_driver_sql("UPDATE corrections SET reason = 'x' WHERE id = 1")
+        lg.correct(4, "exclude", "after the migration", "erin")
+        assert lg.verify().ok and lg.corrections_head()[0] == 4
+
+
 def test_dropped_triggers_fail_verify(sqlite_url, make_trial):
     with Ledger.init(sqlite_url) as lg:
         lg.append_trial(make_trial())
@@ -221,8 +318,10 @@ def test_schema_versions(sqlite_url):
     with lg.engine.begin() as conn:
         conn.exec_driver_sql("UPDATE ledger_meta SET value = '0' WHERE key = 'schema_version'")
     applied = []
-    migrate(lg.engine, 0, {0: lambda conn: applied.append("0->1")})
-    assert applied == ["0->1"] and lg.meta()["schema_version"] == str(schema.SCHEMA_VERSION)
+    steps = {v: (lambda conn, v=v: applied.append(f"{v}->{v + 1}")) for v in (0, 1)}
+    migrate(lg.engine, 0, steps)
+    assert applied == ["0->1", "1->2"]
+    assert lg.meta()["schema_version"] == str(schema.SCHEMA_VERSION)
     with pytest.raises(LedgerError, match="no migration"):
         migrate(lg.engine, 0, {})
     lg.close()

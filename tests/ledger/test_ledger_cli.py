@@ -118,6 +118,14 @@ def test_trials_listing_and_correct(tmp_path):
     assert [str(r["id"]) for r in excluded] == [tid]
     res = invoke("ledger", "correct", tid, "--reason", "r", "--operator", "o", "--ledger", url)
     assert res.exit_code == 2 and "exactly one" in res.stderr
+    # with a correction, `head` quotes both chains and `verify --expect` checks both
+    quoted = invoke("ledger", "head", "--ledger", url).stdout.strip()
+    trials_part, corr_part = quoted.split("+")
+    assert corr_part.startswith("1:") and len(corr_part) == 2 + 64
+    res = invoke("ledger", "verify", "--expect", quoted, "--ledger", url)
+    assert res.exit_code == 0 and res.stdout.strip() == f"ok {quoted}"
+    res = invoke("ledger", "verify", "--expect", f"{trials_part}+2:{'0' * 64}", "--ledger", url)
+    assert res.exit_code == 1 and "expected at least 2" in res.stderr
 
 
 def _csv(tmp_path, header: str, *rows: str):

@@ -226,7 +226,10 @@ def test_correction_without_reason_behind_triggers(study):
     study.ledger.correct(ids[0]["id"], "exclude", "hardware_fault: sensor dropout", "alice")
     assert study.kinds(VIOLATION) == set()
     study.sql("UPDATE corrections SET reason = '   ' WHERE id = 1")
-    assert study.kinds(VIOLATION) == {"correction_reason"}
+    # caught twice: the reason rule, and the corrections' hash chain
+    assert study.kinds(VIOLATION) == {"correction_reason", "chain"}
+    (chain,) = [d for d in study.check() if d.kind == "chain"]
+    assert "correction 1: content" in chain.message
 
 
 def test_unlisted_exclusion_reason_and_relabel_are_warnings(study):

@@ -17,16 +17,13 @@ import json
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "policy"))
-
 
 def _demos(image: bool):
-    from policy_synth import make_demos
+    from mpreg.policy.synthetic import make_demos
 
     return make_demos(n_episodes=4, length=60, seed=0, image=image, image_size=96)
 

@@ -86,7 +86,7 @@ def test_resume_after_interruption_matches_uninterrupted(demos, tmp_path):
 
 
 def test_image_observations_train_and_act(tmp_path):
-    from policy_synth import make_demos
+    from mpreg.policy.synthetic import make_demos
 
     ds = make_demos(n_episodes=2, length=20, seed=1, image=True, image_size=40)
     cfg = preset("smoke", iterations=3).replace(

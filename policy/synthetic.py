@@ -1,4 +1,8 @@
-"""Synthetic in-memory demonstration sets with the shape of `mpreg.sim.demos.load_demos`."""
+"""Synthetic in-memory demonstration sets with the shape of `mpreg.sim.demos.load_demos`.
+
+For tests and benchmarks of the policy room: a minimum-jerk reach on the sim's real state
+layout, small enough to train in seconds. Not a stand-in for recorded demonstrations.
+"""
 
 from __future__ import annotations
 

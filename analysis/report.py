@@ -96,6 +96,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         "pairwise": pairwise(settings, confidence),
         "conditions": conditions,
         "model": None,
+        "training_runs": None,
         "motion": None,
         "corrections": _corrections(ds),
         "system_comparison": None,
@@ -117,8 +118,14 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
     if ds.kind == "ledger":
         from mpreg.analysis.model import logistic_model
         from mpreg.analysis.motion import motion_summary
+        from mpreg.analysis.runs import training_runs
 
         doc["model"] = logistic_model(ds.cells, confidence)
+        if ds.ledger is not None:
+            ckpts = {int(c["id"]): c for c in ds.ledger.checkpoints()}
+            doc["training_runs"] = training_runs(
+                ds.cells, ckpts, [r["setting"] for r in settings], confidence
+            )
         if ds.ledger is not None and ds.metric_counts:
             present = [m for m, n in ds.metric_counts.items() if n]
             doc["motion"] = motion_summary(
@@ -194,6 +201,38 @@ def condition_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]
     return cols, rows
 
 
+def _seed(x: Any) -> str:
+    return "" if x is None else str(x)
+
+
+def runs_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    tr = doc.get("training_runs")
+    if not tr or not tr["runs"]:
+        return None
+    cols = ["setting", "checkpoint", "training seed", "successes/trials", "rate %",
+            f"Wilson {_c(doc)}% CI"]  # fmt: skip
+    rows = [
+        [r["setting"], r["checkpoint"], _seed(r["training_seed"]),
+         f"{r['successes']}/{r['trials']}", pct(r["rate"]),
+         f"{pct(r['wilson_low'])} to {pct(r['wilson_high'])}"]
+        for r in tr["runs"]
+    ]  # fmt: skip
+    return cols, rows
+
+
+def between_runs_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    tr = doc.get("training_runs")
+    if not tr or not tr["between_runs"]:
+        return None
+    cols = ["setting", "runs", "rate % (lowest to highest run)", "p (equal success across runs)"]
+    rows = [
+        [t["setting"], str(t["runs"]), f"{pct(t['min_rate'])} to {pct(t['max_rate'])}",
+         num(t["p_value"])]
+        for t in tr["between_runs"]
+    ]  # fmt: skip
+    return cols, rows
+
+
 def model_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
     m = doc["model"]
     if not m or not m.get("fitted"):
@@ -244,6 +283,8 @@ def sections(doc: Mapping[str, Any]) -> list[tuple[str, tuple[list[str], list[li
         ("2 x 2 component decomposition (percentage points)", factorial_table(doc)),
         ("Pairwise differences (descriptive)", pairwise_table(doc)),
         ("Success by setting and condition", condition_table(doc)),
+        ("Success by training run (checkpoint)", runs_table(doc)),
+        ("Do a setting's training runs differ?", between_runs_table(doc)),
         ("Logistic model", model_table(doc)),
         ("Executed-motion metrics", motion_table(doc)),
         (
@@ -276,6 +317,14 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
             + ([f"Factorial: {m['factorial_interval']}."] if doc["factorial"] else []),
         )
     )
+    tr = doc.get("training_runs")
+    if tr and tr["between_runs"]:
+        tests = sorted({t["test"] for t in tr["between_runs"]})
+        out.append(("Training runs", [
+            "Each checkpoint is one independent training run; its counts pool every condition "
+            "it was evaluated in. Between-run test: " + "; ".join(tests) + ". Descriptive, "
+            "not preregistered; a large p-value does not show that the runs agree.",
+        ]))  # fmt: skip
     model = doc["model"]
     if model:
         if model.get("fitted"):
@@ -415,6 +464,10 @@ def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
         tables.append(("factorial.csv", effects, EFFECT_COLUMNS))
     if doc["conditions"]:
         tables.append(("conditions.csv", doc["conditions"], ["condition", *SETTING_COLUMNS]))
+    if doc.get("training_runs") and doc["training_runs"]["runs"]:
+        tables.append(("training_runs.csv", doc["training_runs"]["runs"],
+                       ["setting", "checkpoint_id", "checkpoint", "training_seed", "successes",
+                        "trials", "rate", "wilson_low", "wilson_high"]))  # fmt: skip
     if doc["model"] and doc["model"].get("fitted"):
         tables.append(
             (

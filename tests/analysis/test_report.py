@@ -196,6 +196,7 @@ def test_ledger_report_applies_and_lists_corrections(ledger_path, tmp_path):
         "conditions.csv",
         "model.csv",
         "corrections.csv",
+        "training_runs.csv",
     } <= names
     assert (out / "fig2_success.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "fig2_success.pdf").read_bytes()[:5] == b"%PDF-"

@@ -161,11 +161,19 @@ def save(fig, out_dir: str | Path, stem: str) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for ext in ("png", "pdf", "svg"):
-        p = out_dir / f"{stem}.{ext}"
-        fig.savefig(p, dpi=150 if ext == "png" else None, metadata=_metadata(ext))
-        paths.append(p)
+    import matplotlib
+
+    with matplotlib.rc_context(_REPRODUCIBLE):
+        for ext in ("png", "pdf", "svg"):
+            p = out_dir / f"{stem}.{ext}"
+            fig.savefig(p, dpi=150 if ext == "png" else None, metadata=_metadata(ext))
+            paths.append(p)
     return paths
+
+
+# A fixed salt for the SVG element ids (random per process otherwise), so the same figure
+# gives the same bytes on every run and a reviewer's rerun can be compared with `cmp`.
+_REPRODUCIBLE = {"svg.hashsalt": "mpreg"}
 
 
 def _metadata(ext: str) -> dict[str, Any] | None:
@@ -179,8 +187,11 @@ def _metadata(ext: str) -> dict[str, Any] | None:
 
 def svg_text(fig) -> str:
     """The figure as SVG markup (XML prolog and DOCTYPE stripped, for inlining in HTML)."""
+    import matplotlib
+
     buf = io.StringIO()
-    fig.savefig(buf, format="svg", metadata={"Date": None})
+    with matplotlib.rc_context(_REPRODUCIBLE):
+        fig.savefig(buf, format="svg", metadata={"Date": None})
     text = buf.getvalue()
     start = text.find("<svg")
     return text[start:] if start >= 0 else text

@@ -204,3 +204,24 @@ def test_ledger_report_applies_and_lists_corrections(ledger_path, tmp_path):
     assert page.count("<svg") == 3 and "<img" not in page and "camera dropped frames" in page
     assert json.loads((out / "report.json").read_text()) == doc
     assert "Corrections" in (out / "report.md").read_text()
+
+
+def test_report_files_are_byte_identical_across_runs(ledger_path, tmp_path):
+    """Two `mpreg report` processes over the same ledger write the same bytes (a reviewer's
+    rerun can be compared with `cmp`): no dates, no per-process SVG id salt."""
+    import subprocess
+    import sys
+
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"r{k}"
+        subprocess.run(
+            [sys.executable, "-m", "mpreg.cli", "report", "--ledger",
+             f"sqlite:///{ledger_path}", "--out", str(out), "--format", "json"],
+            check=True, capture_output=True,
+        )  # fmt: skip
+        outs.append(out)
+    names = sorted(p.name for p in outs[0].iterdir())
+    assert names == sorted(p.name for p in outs[1].iterdir()) and "fig2_success.svg" in names
+    for name in names:
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name

@@ -266,7 +266,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # side by side on 2 cores); the 3-level [32, 64, 128] U-Net at batch 32 fitted the 15
         # demonstrations too slowly for that budget. The squashed point differences at 1 and
         # 5 cm took `seen` success from 4/20 to 11/20 at the same budget (the failures had
-        # stopped 3-7 mm beside the bore).
+        # stopped 3-7 mm beside the bore); 10/20 for each study checkpoint (docs/policy.md).
         "policy": {
             "obs_mode": "state",
             "down_dims": [32, 64],

@@ -106,22 +106,22 @@ def test_database_refuses_update_and_delete(ledger_url, make_trial, table, state
         assert lg.verify().ok
 
 
-def _behind_the_triggers(lg: Ledger, sql: str) -> None:
-    """Edit the trials table with its triggers removed, then put them back."""
+def _behind_the_triggers(lg: Ledger, sql: str, table: str = "trials") -> None:
+    """Edit a record table with its triggers removed, then put them back."""
     with lg.engine.begin() as conn:
         if lg.dialect == "sqlite":
-            conn.exec_driver_sql("DROP TRIGGER trials_no_update")
-            conn.exec_driver_sql("DROP TRIGGER trials_no_delete")
+            conn.exec_driver_sql(f"DROP TRIGGER {table}_no_update")
+            conn.exec_driver_sql(f"DROP TRIGGER {table}_no_delete")
             conn.exec_driver_sql(sql)
             from mpreg.ledger.schema import sqlite_trigger_sql
 
             for stmt in sqlite_trigger_sql():
-                if " ON trials " in stmt:
+                if f" ON {table} " in stmt:
                     conn.exec_driver_sql(stmt)
         else:
-            conn.exec_driver_sql("ALTER TABLE trials DISABLE TRIGGER USER")
+            conn.exec_driver_sql(f"ALTER TABLE {table} DISABLE TRIGGER USER")
             conn.exec_driver_sql(sql)
-            conn.exec_driver_sql("ALTER TABLE trials ENABLE TRIGGER USER")
+            conn.exec_driver_sql(f"ALTER TABLE {table} ENABLE TRIGGER USER")
 
 
 def test_edit_behind_triggers_is_found(ledger_url, make_trial):
@@ -177,23 +177,6 @@ def _corrected_ledger(lg, make_trial):
     lg.correct(2, "exclude", "operator bumped the strip", "carol")
 
 
-def _behind_corrections_trigger(lg, sql):
-    with lg.engine.begin() as conn:
-        if lg.dialect == "sqlite":
-            conn.exec_driver_sql("DROP TRIGGER corrections_no_update")
-            conn.exec_driver_sql("DROP TRIGGER corrections_no_delete")
-            conn.exec_driver_sql(sql)
-            from mpreg.ledger.schema import sqlite_trigger_sql
-
-            for stmt in sqlite_trigger_sql():
-                if " ON corrections " in stmt:
-                    conn.exec_driver_sql(stmt)
-        else:
-            conn.exec_driver_sql("ALTER TABLE corrections DISABLE TRIGGER USER")
-            conn.exec_driver_sql(sql)
-            conn.exec_driver_sql("ALTER TABLE corrections ENABLE TRIGGER USER")
-
-
 def test_corrections_are_chained_and_quoted(ledger_url, make_trial):
     with Ledger.init(ledger_url) as lg:
         assert lg.corrections_head() == (0, GENESIS)
@@ -228,7 +211,7 @@ def test_correction_edit_behind_triggers_is_found(ledger_url, make_trial, sql, m
     with Ledger.init(ledger_url) as lg:
         _corrected_ledger(lg, make_trial)
         assert lg.verify().ok
-        _behind_corrections_trigger(lg, sql)
+        _behind_the_triggers(lg, sql, "corrections")
         res = lg.verify()
         assert not res.ok and message in res.message
 
@@ -237,7 +220,7 @@ def test_correction_truncation_found_against_head(ledger_url, make_trial):
     with Ledger.init(ledger_url) as lg:
         _corrected_ledger(lg, make_trial)
         quoted = lg.quoted_head()
-        _behind_corrections_trigger(lg, "DELETE FROM corrections WHERE id = 3")
+        _behind_the_triggers(lg, "DELETE FROM corrections WHERE id = 3", "corrections")
         assert lg.verify().ok  # a clean tail cut is only visible against a quoted head
         res = lg.verify(expect=quoted)
         assert not res.ok and "3 corrections" not in res.message and "truncated" in res.message

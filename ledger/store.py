@@ -677,10 +677,11 @@ class Ledger:
         return int(n), (row[1] if row else GENESIS)
 
     def verify(self, expect: str | None = None, batch: int = 20_000) -> VerifyResult:
-        """Recompute the chain from genesis; name the first row that does not match.
+        """Recompute both chains from genesis; name the first row that does not match.
 
-        ``expect`` is ``COUNT:HASH`` as printed by ``head``: a ledger shorter than it, or whose
-        row at COUNT does not carry HASH, has been truncated or rewritten.
+        ``expect`` is what ``quoted_head`` printed, ``COUNT:HASH`` (trials) optionally followed
+        by ``+COUNT:HASH`` (corrections): a chain shorter than its count, or whose row at COUNT
+        does not carry HASH, has been truncated or rewritten.
         """
         exp_count, exp_hash, exp_corr = _parse_expect(expect) if expect else (None, None, None)
         prev, n, expected_id = GENESIS, 0, 1

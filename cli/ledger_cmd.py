@@ -108,6 +108,21 @@ def trials(
     emit_rows(rows, fmt, TRIAL_COLUMNS if fmt is Format.table else None, title="trials")
 
 
+CORRECTION_COLUMNS = ["id", "trial_id", "action", "new_success", "operator", "created_at",
+                      "reason", "hash"]  # fmt: skip
+
+
+@app.command("corrections")
+def corrections(fmt: FormatOpt = Format.table, ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+    """List every correction, oldest first, with its place in the corrections' hash chain."""
+    with _open(ledger) as lg:
+        rows = lg.corrections()
+    if fmt is Format.table:
+        for r in rows:
+            r["hash"] = r["hash"][:12] if r["hash"] else ""
+    emit_rows(rows, fmt, CORRECTION_COLUMNS if fmt is Format.table else None, title="corrections")
+
+
 @app.command("correct")
 def correct(
     trial_id: Annotated[int, typer.Argument(help="Trial id.")],

@@ -126,6 +126,14 @@ def test_trials_listing_and_correct(tmp_path):
     assert res.exit_code == 0 and res.stdout.strip() == f"ok {quoted}"
     res = invoke("ledger", "verify", "--expect", f"{trials_part}+2:{'0' * 64}", "--ledger", url)
     assert res.exit_code == 1 and "expected at least 2" in res.stderr
+    res = invoke("ledger", "corrections", "--format", "json", "--ledger", url)
+    (corr,) = json.loads(res.stdout)
+    assert corr["trial_id"] == int(tid) and corr["action"] == "exclude"
+    assert corr["reason"] == "fixture slipped" and corr["hash"] == corr_part.split(":")[1]
+    res = invoke("ledger", "corrections", "--format", "csv", "--ledger", url)
+    (row,) = list(csv.DictReader(io.StringIO(res.stdout)))
+    assert row["reason"] == "fixture slipped" and row["prev_hash"] == "0" * 64
+    assert invoke("ledger", "corrections", "--ledger", url).exit_code == 0
 
 
 def _csv(tmp_path, header: str, *rows: str):

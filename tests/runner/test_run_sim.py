@@ -51,18 +51,23 @@ def test_serial_run_logs_exactly_the_schedule(study_ledger):
     assert again.exit_code == 0 and json.loads(again.stdout)["logged"] == 0
 
 
-def test_parallel_matches_serial(study_ledger, tmp_path):
+def _matches_serial(study_ledger: str, tmp_path, executor, limit: int) -> None:
+    """Run the same first slots serially and with ``executor`` on a copy; same outcomes."""
     import shutil
 
     other = tmp_path / "copy.db"
     shutil.copy(study_ledger.removeprefix("sqlite:///"), other)
     url2 = f"sqlite:///{other}"
     with Ledger.open(study_ledger) as lg:
-        run_plan(lg, plan_schedule(lg, limit=6), SerialExecutor(), run_sim_trial)
+        run_plan(lg, plan_schedule(lg, limit=limit), SerialExecutor(), run_sim_trial)
     with Ledger.open(url2) as lg:
-        run_plan(lg, plan_schedule(lg, limit=6), ProcessExecutor(2), run_sim_trial)
+        run_plan(lg, plan_schedule(lg, limit=limit), executor, run_sim_trial)
         assert lg.verify().ok
     assert _outcomes(study_ledger) == _outcomes(url2)
+
+
+def test_parallel_matches_serial(study_ledger, tmp_path):
+    _matches_serial(study_ledger, tmp_path, ProcessExecutor(2), limit=6)
 
 
 def test_killed_run_resumes_without_loss_or_duplicates(study_ledger):
@@ -165,19 +170,9 @@ def test_no_schedule_and_unreachable_ledger(tmp_path):
 
 def test_ray_matches_serial(study_ledger, tmp_path):
     """A local Ray instance logs the same outcomes as a serial run for the same seeds."""
-    import shutil
-
     from mpreg.runner.executors import RayExecutor
 
-    other = tmp_path / "ray.db"
-    shutil.copy(study_ledger.removeprefix("sqlite:///"), other)
-    url2 = f"sqlite:///{other}"
-    with Ledger.open(study_ledger) as lg:
-        run_plan(lg, plan_schedule(lg, limit=4), SerialExecutor(), run_sim_trial)
-    with Ledger.open(url2) as lg:
-        run_plan(lg, plan_schedule(lg, limit=4), RayExecutor(workers=2), run_sim_trial)
-        assert lg.verify().ok
-    assert _outcomes(study_ledger) == _outcomes(url2)
+    _matches_serial(study_ledger, tmp_path, RayExecutor(workers=2), limit=4)
 
 
 def test_adhoc_sweep(study_ledger):

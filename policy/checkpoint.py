@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -70,16 +71,45 @@ def save_policy(path: Path, model: Any, meta: dict[str, Any]) -> str:
     return checkpoint_sha256(path)
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (torch's unpickling errors span paragraphs)."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+def load_plain(path: str | Path, what: str = "checkpoint") -> Any:
+    """``torch.load`` that only ever rebuilds tensors and plain data (``weights_only=True``).
+
+    The one way the project reads a torch file: a file whose pickle names any other callable
+    (a crafted ``__reduce__``) is refused before anything in it runs, with one line naming it.
+    """
+    import pickle
+
     import torch
 
     p = Path(path)
     if not p.is_file():
-        raise MpregError(f"checkpoint not found: {p}")
+        raise MpregError(f"{what} not found: {p}")
     try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"GLOBAL (\S+)", str(exc))
+        if found:
+            raise MpregError(
+                f"refused to load {what} {p}: it asks to call {found.group(1)}, not only to "
+                "rebuild tensors and plain data; nothing in it was executed"
+            ) from None
+        raise MpregError(
+            f"cannot read {what} {p}: not a torch file of tensors and plain data"
+        ) from None
     except Exception as exc:  # noqa: BLE001 - any unreadable file is bad input
-        raise MpregError(f"cannot read checkpoint {p}: {exc}") from None
+        raise MpregError(f"cannot read {what} {p}: {_one_line(exc)}") from None
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A policy checkpoint's dict (format checked); see `load_plain` for what is refused."""
+    p = Path(path)
+    ck = load_plain(p, "checkpoint")
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise MpregError(f"{p} is not an mpreg policy checkpoint")
     return ck

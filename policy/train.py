@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from mpreg.ledger.errors import MpregError
-from mpreg.policy.checkpoint import atomic_save, save_policy, software_version
+from mpreg.policy.checkpoint import atomic_save, load_plain, save_policy, software_version
 from mpreg.policy.config import LossWeights, TrainConfig, check_setting, setting_weights
 from mpreg.policy.data import (
     ACTION_MIN_HALF_RANGE,
@@ -85,6 +85,33 @@ def _lr_lambda(warmup: int, total: int):
         return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
     return f
+
+
+# What `last.pt` holds: tensors, dicts, lists, numbers and strings only (the generator's
+# state is a uint8 tensor), so it loads with ``weights_only=True``.
+_STATE_KEYS = (
+    "run_key",
+    "iteration",
+    "model",
+    "ema",
+    "ema_step",
+    "optimizer",
+    "scheduler",
+    "generator",
+    "history",
+)
+
+
+def _read_state(path: Path) -> dict[str, Any]:
+    """The training state in ``path``, loaded as plain data (nothing in the file is run)."""
+    st = load_plain(path, "training state")
+    missing = [k for k in _STATE_KEYS if not isinstance(st, dict) or k not in st]
+    if missing:
+        raise MpregError(
+            f"{path} is not an mpreg training state (missing {', '.join(missing)}); "
+            "delete it to start over or use another --out"
+        )
+    return st
 
 
 def _as_demo_set(demos: Any) -> DemoSet:
@@ -172,8 +199,8 @@ def train(
 
     last = out / LAST
     if last.exists():
-        st = torch.load(last, map_location="cpu", weights_only=False)
-        if st.get("run_key") != run_key:
+        st = _read_state(last)
+        if st["run_key"] != run_key:
             raise MpregError(
                 f"{out} holds a checkpoint of a different training run "
                 f"(setting/seed/weights/config/demos differ); use another --out"

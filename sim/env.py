@@ -290,14 +290,11 @@ class InsertionEnv:
         )
         v_ref = (p1 - p0) * cfg.policy_hz
         w_ref = rot_total * cfg.policy_hz
-        m, d = self.model, self.data
+        d = self.data
         d.ctrl[6:8] = FINGER_MAX_OPEN * (1.0 - grip)
         closing = grip >= spaces.GRIPPER_CLOSE_THRESHOLD
         if not closing and self._grasped:
             self._set_grasp(False)
-        jac = self._jac
-        jp, jr = jac[:3], jac[3:]
-        tcp = self._tcp
         n = self._n_ctrl
         # Interpolated targets for all control steps of this policy step (vectorised).
         fr = np.arange(1, n + 1) / n
@@ -306,36 +303,10 @@ class InsertionEnv:
         gain = np.array([kp, kp, kp, kr, kr, kr])
         damp = np.array([dpos, dpos, dpos, drot, drot, drot])
         vref = np.concatenate([v_ref, w_ref])
-        lo, hi = -self._tau_lim, self._tau_lim
-        vlim = self._vel_lim * 0.9
-        err = np.empty(6)
         abort = None
         contact_force = 0.0
-        wrench = self._last_wrench
         for k in range(n):
-            mujoco.mj_jacSite(m, d, jp, jr, tcp)
-            j6 = jac[:, :6]
-            qd = d.qvel[:6]
-            e = rts[k] @ d.site_xmat[tcp].reshape(3, 3).T
-            err[:3] = pts[k] - d.site_xpos[tcp]
-            err[3] = 0.5 * (e[2, 1] - e[1, 2])
-            err[4] = 0.5 * (e[0, 2] - e[2, 0])
-            err[5] = 0.5 * (e[1, 0] - e[0, 1])
-            tau = j6.T @ (gain * err - damp * (j6 @ qd - vref))
-            over = np.abs(qd) - vlim
-            if over.max() > 0:
-                tau -= 40.0 * np.sign(qd) * np.maximum(over, 0.0)
-            d.ctrl[:6] = np.minimum(np.maximum(tau, lo), hi)
-            mujoco.mj_step(m, d, self._n_sub)
-            self._ee_log.append(d.site_xpos[tcp].copy())
-            if closing and not self._grasped and self._grasp_ok():
-                self._set_grasp(True)
-            force = self._force()
-            contact_force = float(math.sqrt(force @ force))
-            if contact_force > self._max_force:
-                self._max_force = contact_force
-            abort = self._check_abort(contact_force)
-            self._update_phase(contact_force)
+            contact_force, abort = self.control_tick(pts[k], rts[k], vref, gain, damp, closing)
             if abort or self._seated_time >= cfg.dwell_s:
                 break
         wrench = self._wrench()
@@ -350,6 +321,54 @@ class InsertionEnv:
         if d.time >= cfg.task_budget_s - 1e-9:
             return self._finish(truncated=True, contact_force=contact_force)
         return self._obs(), 0.0, False, False, self._info(contact_force)
+
+    def gains(self, soft: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(stiffness, damping) 6-vectors of the impedance controller for a compliance mode."""
+        cfg = self.config
+        kp, kr = (cfg.soft_kp, cfg.soft_kr) if soft else (cfg.stiff_kp, cfg.stiff_kr)
+        dpos, drot = 2.0 * math.sqrt(kp * 3.0), 2.0 * math.sqrt(kr * 0.05)
+        return np.array([kp, kp, kp, kr, kr, kr]), np.array([dpos, dpos, dpos, drot, drot, drot])
+
+    def control_tick(
+        self,
+        p_target: np.ndarray,
+        r_target: np.ndarray,
+        vref: np.ndarray,
+        gain: np.ndarray,
+        damp: np.ndarray,
+        closing: bool,
+    ) -> tuple[float, str | None]:
+        """One controller period toward one target: impedance torques, physics substeps, grasp,
+        phase and abort bookkeeping. Returns (wrist force norm, abort reason or None).
+
+        Shared by :meth:`step` and the AUBO simulator stand-in (``mpreg.runner.sim_aubo``), so
+        both track a target with the same controller."""
+        m, d, tcp, jac = self.model, self.data, self._tcp, self._jac
+        mujoco.mj_jacSite(m, d, jac[:3], jac[3:], tcp)
+        j6 = jac[:, :6]
+        qd = d.qvel[:6]
+        e = r_target @ d.site_xmat[tcp].reshape(3, 3).T
+        err = np.empty(6)
+        err[:3] = p_target - d.site_xpos[tcp]
+        err[3] = 0.5 * (e[2, 1] - e[1, 2])
+        err[4] = 0.5 * (e[0, 2] - e[2, 0])
+        err[5] = 0.5 * (e[1, 0] - e[0, 1])
+        tau = j6.T @ (gain * err - damp * (j6 @ qd - vref))
+        over = np.abs(qd) - self._vel_lim * 0.9
+        if over.max() > 0:
+            tau -= 40.0 * np.sign(qd) * np.maximum(over, 0.0)
+        d.ctrl[:6] = np.minimum(np.maximum(tau, -self._tau_lim), self._tau_lim)
+        mujoco.mj_step(m, d, self._n_sub)
+        self._ee_log.append(d.site_xpos[tcp].copy())
+        if closing and not self._grasped and self._grasp_ok():
+            self._set_grasp(True)
+        force = self._force()
+        contact_force = float(math.sqrt(force @ force))
+        if contact_force > self._max_force:
+            self._max_force = contact_force
+        abort = self._check_abort(contact_force)
+        self._update_phase(contact_force)
+        return contact_force, abort
 
     def close(self) -> None:
         if self._renderer is not None:

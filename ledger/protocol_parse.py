@@ -1,0 +1,562 @@
+"""Parsing a protocol: TOML text or file -> a validated ``Protocol``.
+
+Every error is an ``MpregError`` that names the offending key
+(``settings.full.weights.jerk: must be a number >= 0``); a key the schema does not know is an
+error too. Omitted optional keys take the defaults of the dataclasses in ``protocol_model``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from mpreg.ledger.errors import MpregError
+from mpreg.ledger.protocol_model import (
+    ACTS_ON,
+    ADJUSTMENTS,
+    ALTERNATIVES,
+    ANY_DEMOS,
+    DEFAULT_ACTS_ON,
+    INTERRUPTION_RULES,
+    INTERVALS,
+    OBSERVATIONS,
+    REGULARIZERS,
+    STOPPING_RULES,
+    TESTS,
+    WEIGHT_KEYS,
+    Analysis,
+    Blinding,
+    Condition,
+    Conventions,
+    Criteria,
+    Design,
+    Exclusions,
+    Hypothesis,
+    Identity,
+    Interruption,
+    Protocol,
+    Randomisation,
+    SampleSize,
+    Setting,
+    Stopping,
+)
+
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+_NAME = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
+
+
+def _err(key: str, message: str) -> MpregError:
+    return MpregError(f"{key}: {message}")
+
+
+class _Table:
+    """A TOML table being read: typed getters, and every key not read is an error."""
+
+    def __init__(self, data: Any, path: str) -> None:
+        if not isinstance(data, Mapping):
+            raise _err(path, "must be a table")
+        self.data = dict(data)
+        self.path = path
+        self.seen: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def raw(self, name: str, default: Any = ..., required: bool = True) -> Any:
+        self.seen.add(name)
+        if name in self.data:
+            return self.data[name]
+        if default is not ...:
+            return default
+        raise _err(self.key(name), "missing")
+
+    def table(self, name: str, required: bool = True) -> _Table:
+        value = self.raw(name, default=... if required else {})
+        return _Table(value, self.key(name))
+
+    def str(self, name: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
+        v = self.raw(name, default)
+        if not isinstance(v, str):
+            raise _err(self.key(name), "must be a string")
+        if choices is not None and v not in choices:
+            raise _err(self.key(name), f"must be one of {', '.join(choices)}, got {v!r}")
+        return v
+
+    def text(self, name: str, default: Any = ...) -> str:
+        v = self.str(name, default)
+        if default is ... and not v.strip():
+            raise _err(self.key(name), "must not be empty")
+        return v
+
+    def int(self, name: str, default: Any = ..., minimum: int | None = None) -> int:
+        v = self.raw(name, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise _err(self.key(name), "must be an integer")
+        if minimum is not None and v < minimum:
+            raise _err(self.key(name), f"must be an integer >= {minimum}")
+        return v
+
+    def num(
+        self,
+        name: str,
+        default: Any = ...,
+        minimum: float | None = None,
+        positive: bool = False,
+        below: float | None = None,
+    ) -> float:
+        v = self.raw(name, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            what = "> 0" if positive else (f">= {minimum:g}" if minimum is not None else "")
+            raise _err(self.key(name), f"must be a number{' ' + what if what else ''}")
+        if positive and v <= 0:
+            raise _err(self.key(name), "must be a number > 0")
+        if minimum is not None and v < minimum:
+            raise _err(self.key(name), f"must be a number >= {minimum:g}")
+        if below is not None and v >= below:
+            raise _err(self.key(name), f"must be a number < {below:g}")
+        return float(v)
+
+    def bool(self, name: str, default: Any = ...) -> bool:
+        v = self.raw(name, default)
+        if not isinstance(v, bool):
+            raise _err(self.key(name), "must be true or false")
+        return v
+
+    def strs(self, name: str, default: Any = ..., choices: tuple[str, ...] | None = None):
+        v = self.raw(name, default)
+        if not isinstance(v, list | tuple) or not all(isinstance(x, str) for x in v):
+            raise _err(self.key(name), "must be a list of strings")
+        if choices is not None:
+            for x in v:
+                if x not in choices:
+                    raise _err(self.key(name), f"{x!r} is not one of {', '.join(choices)}")
+        if len(set(v)) != len(v):
+            raise _err(self.key(name), "has duplicates")
+        return tuple(v)
+
+    def vec3(self, name: str) -> tuple[float, float, float]:
+        v = self.raw(name)
+        if (
+            not isinstance(v, list)
+            or len(v) != 3
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+            or not all(math.isfinite(x) for x in v)
+        ):
+            raise _err(self.key(name), "must be a list of 3 numbers (x, y, z in metres)")
+        return tuple(float(x) for x in v)  # type: ignore[return-value]
+
+    def done(self) -> None:
+        extra = [k for k in self.data if k not in self.seen]
+        if extra:
+            raise _err(self.key(extra[0]), "unknown key")
+
+
+def _hypothesis(t: _Table, settings: tuple[str, ...], default_name: str) -> Hypothesis:
+    h = Hypothesis(
+        name=t.str("name", default_name),
+        treatment=t.str("treatment"),
+        control=t.str("control"),
+        alternative=t.str("alternative", "larger", ALTERNATIVES),
+        alpha=t.num("alpha", 0.05, positive=True, below=0.5),
+        test=t.str("test", "score", TESTS),
+        interval=t.str("interval", "newcombe", INTERVALS),
+        confidence=t.num("confidence", 0.95, positive=True, below=1.0),
+        statement=t.str("statement", ""),
+    )
+    for k in ("treatment", "control"):
+        if getattr(h, k) not in settings:
+            raise _err(t.key(k), f"unknown setting {getattr(h, k)!r}")
+    if h.treatment == h.control:
+        raise _err(t.key("control"), "must differ from treatment")
+    t.done()
+    return h
+
+
+def _magnitudes(value: Any, key: str) -> dict[str, Any]:
+    if not isinstance(value, Mapping):
+        raise _err(key, "must be a table of named magnitudes")
+
+    def ok(v: Any) -> bool:
+        if isinstance(v, bool | str):
+            return True
+        if isinstance(v, int | float):
+            return math.isfinite(v)
+        if isinstance(v, list):
+            return all(ok(x) for x in v)
+        return False
+
+    for k, v in value.items():
+        if not ok(v):
+            raise _err(f"{key}.{k}", "must be a number, string, boolean or list of them")
+    return dict(value)
+
+
+def _identity(root: _Table) -> Identity:
+    """The ``[identity]`` table."""
+    ident_t = root.table("identity")
+    identity = Identity(
+        title=ident_t.text("title"),
+        version=ident_t.text("version"),
+        authors=ident_t.strs("authors", []),
+        replicates=ident_t.str("replicates", ""),
+        description=ident_t.str("description", ""),
+    )
+    ident_t.done()
+    return identity
+
+
+def _settings(root: _Table) -> tuple[Setting, ...]:
+    """The ``[settings.*]`` tables: weights, the regularizers they switch on, shared terms."""
+    settings_t = root.table("settings")
+    if not settings_t.data:
+        raise _err("settings", "must declare at least two settings")
+    settings: list[Setting] = []
+    for name in list(settings_t.data):
+        key = settings_t.key(name)
+        if not _NAME.match(name):
+            raise _err(key, "setting names are lower-case identifiers")
+        st = settings_t.table(name)
+        wt = st.table("weights")
+        weights = {k: wt.num(k, minimum=0.0) for k in WEIGHT_KEYS}
+        wt.done()
+        regs = st.strs("regularizers", choices=REGULARIZERS)
+        for r in REGULARIZERS:
+            on = weights[r] > 0
+            if on and r not in regs:
+                raise _err(st.key("regularizers"), f"omits {r} but weights.{r} is {weights[r]:g}")
+            if not on and r in regs:
+                raise _err(wt.key(r), f"must be > 0 because regularizers lists {r}")
+        settings.append(
+            Setting(
+                name=name,
+                regularizers=tuple(r for r in REGULARIZERS if r in regs),
+                weights=weights,
+                label=st.str("label", ""),
+                description=st.str("description", ""),
+            )
+        )
+        st.done()
+    settings_t.done()
+    if len(settings) < 2:
+        raise _err("settings", "must declare at least two settings")
+    # The shared terms are held fixed across settings (the paper: supporting components fixed).
+    for k in ("bc", "eqv"):
+        ref = settings[0].weights[k]
+        for s in settings[1:]:
+            if s.weights[k] != ref:
+                raise _err(
+                    f"settings.{s.name}.weights.{k}",
+                    f"must equal settings.{settings[0].name}.weights.{k} ({ref:g}): the shared "
+                    "terms are held fixed across settings",
+                )
+    return tuple(settings)
+
+
+def _hypotheses(root: _Table, names: tuple[str, ...]) -> tuple[Hypothesis, tuple[Hypothesis, ...]]:
+    """The primary hypothesis (default: jerk_only > neither) and the secondary ones."""
+    hyp_t = root.table("hypotheses", required=False)
+    if hyp_t.has("primary"):
+        primary = _hypothesis(hyp_t.table("primary"), names, "primary")
+    else:
+        hyp_t.seen.add("primary")
+        if "jerk_only" not in names or "neither" not in names:
+            raise _err("hypotheses.primary", "missing (the default needs jerk_only and neither)")
+        primary = Hypothesis(
+            name="primary",
+            treatment="jerk_only",
+            control="neither",
+            statement="jerk only has a higher success rate than neither",
+        )
+    sec_raw = hyp_t.raw("secondary", [])
+    if not isinstance(sec_raw, list):
+        raise _err("hypotheses.secondary", "must be an array of tables ([[hypotheses.secondary]])")
+    secondary = tuple(
+        _hypothesis(_Table(x, f"hypotheses.secondary[{i}]"), names, f"secondary_{i + 1}")
+        for i, x in enumerate(sec_raw)
+    )
+    hyp_t.done()
+    hnames = [h.name for h in (primary, *secondary)]
+    if len(set(hnames)) != len(hnames):
+        raise _err("hypotheses", "hypothesis names must be unique")
+    return primary, secondary
+
+
+def _conventions(root: _Table) -> Conventions:
+    """The ``[conventions]`` table (defaults: ``Conventions()``)."""
+    conv_t = root.table("conventions", required=False)
+    d = Conventions()
+    conventions = Conventions(
+        length_unit_m=conv_t.num("length_unit_m", d.length_unit_m, positive=True),
+        speed_normalisation=conv_t.str("speed_normalisation", d.speed_normalisation),
+        curvature_normalisation=conv_t.str("curvature_normalisation", d.curvature_normalisation),
+        near_zero_curvature=conv_t.str("near_zero_curvature", d.near_zero_curvature),
+        curvature_floor=conv_t.num("curvature_floor", d.curvature_floor, positive=True),
+        curvature_mask=conv_t.num("curvature_mask", d.curvature_mask, minimum=0.0),
+        speed_mask_frac=conv_t.num("speed_mask_frac", d.speed_mask_frac, minimum=0.0),
+        speed_mask_abs=conv_t.num("speed_mask_abs", d.speed_mask_abs, minimum=0.0),
+        alpha_fit=conv_t.str("alpha_fit", d.alpha_fit),
+        generic_penalty=conv_t.str("generic_penalty", d.generic_penalty),
+    )
+    conv_t.done()
+    return conventions
+
+
+def _conditions(root: _Table) -> tuple[Condition, ...]:
+    """The ``[conditions.*]`` tables: what each perturbs and its magnitudes."""
+    cond_t = root.table("conditions")
+    conditions: list[Condition] = []
+    for name in list(cond_t.data):
+        if not _NAME.match(name):
+            raise _err(cond_t.key(name), "condition names are lower-case identifiers")
+        ct = cond_t.table(name)
+        if ct.has("acts_on"):
+            acts = ct.strs("acts_on", choices=ACTS_ON)
+        elif name in DEFAULT_ACTS_ON:
+            acts = DEFAULT_ACTS_ON[name]
+        else:
+            acts = ct.strs("acts_on", choices=ACTS_ON)  # raises "missing"
+        conditions.append(
+            Condition(
+                name=name,
+                acts_on=acts,
+                magnitudes=_magnitudes(ct.raw("magnitudes", {}), ct.key("magnitudes")),
+                description=ct.str("description", ""),
+            )
+        )
+        ct.done()
+    cond_t.done()
+    if not conditions:
+        raise _err("conditions", "must declare at least one condition")
+    return tuple(conditions)
+
+
+def _design(root: _Table) -> Design:
+    """The ``[design]`` table: sample size per cell, training runs and seeds, demonstrations."""
+    des_t = root.table("design")
+    runs = des_t.int("training_runs_per_setting", minimum=1)
+    seeds = des_t.raw("training_seeds", list(range(runs)))
+    if (
+        not isinstance(seeds, list)
+        or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)
+        or len(seeds) != runs
+        or len(set(seeds)) != len(seeds)
+    ):
+        raise _err(
+            des_t.key("training_seeds"),
+            f"must be {runs} distinct integers (one per independent training run)",
+        )
+    demos_hash = des_t.str("demos_sha256", ANY_DEMOS).strip().lower() or ANY_DEMOS
+    if demos_hash != ANY_DEMOS and not _HEX64.match(demos_hash):
+        raise _err(des_t.key("demos_sha256"), 'must be 64 hex digits or "any"')
+    design = Design(
+        trials_per_cell=des_t.int("trials_per_cell", minimum=1),
+        training_runs_per_setting=runs,
+        training_seeds=tuple(seeds),
+        demonstrations=des_t.int("demonstrations", minimum=1),
+        demos_sha256=demos_hash,
+        observation=des_t.str("observation", choices=OBSERVATIONS),
+        policy_preset=des_t.str("policy_preset"),
+    )
+    des_t.done()
+    return design
+
+
+def _criteria(root: _Table) -> Criteria:
+    """The ``[criteria.success]`` and ``[criteria.abort]`` tables."""
+    crit_t = root.table("criteria")
+    succ_t, abort_t = crit_t.table("success"), crit_t.table("abort")
+    criteria = Criteria(
+        task_budget_s=succ_t.num("task_budget_s", positive=True),
+        seat_tolerance_m=succ_t.num("seat_tolerance_m", positive=True),
+        dwell_s=succ_t.num("dwell_s", minimum=0.0),
+        force_limit_n=abort_t.num("force_limit_n", positive=True),
+        workspace_low=abort_t.vec3("workspace_low"),
+        workspace_high=abort_t.vec3("workspace_high"),
+    )
+    if any(
+        lo >= hi for lo, hi in zip(criteria.workspace_low, criteria.workspace_high, strict=True)
+    ):
+        raise _err(abort_t.key("workspace_high"), "must exceed workspace_low on every axis")
+    succ_t.done()
+    abort_t.done()
+    crit_t.done()
+    return criteria
+
+
+def _randomisation(root: _Table) -> Randomisation:
+    """The ``[randomisation]`` table."""
+    rnd_t = root.table("randomisation")
+    randomisation = Randomisation(
+        seed=rnd_t.int("seed", minimum=0), scheme=rnd_t.str("scheme", "blocked", ("blocked",))
+    )
+    rnd_t.done()
+    return randomisation
+
+
+def _blinding(root: _Table) -> Blinding:
+    """The optional ``[blinding]`` table."""
+    bl_t = root.table("blinding", required=False)
+    db = Blinding()
+    blinding = Blinding(
+        enabled=bl_t.bool("enabled", db.enabled),
+        code_length=bl_t.int("code_length", db.code_length, minimum=3),
+        description=bl_t.str("description", db.description),
+    )
+    bl_t.done()
+    return blinding
+
+
+def _stopping(root: _Table) -> Stopping:
+    """The optional ``[stopping]`` table."""
+    sp_t = root.table("stopping", required=False)
+    ds = Stopping()
+    stopping = Stopping(
+        rule=sp_t.str("rule", ds.rule, STOPPING_RULES),
+        description=sp_t.str("description", ds.description),
+    )
+    sp_t.done()
+    return stopping
+
+
+def _exclusions(root: _Table) -> Exclusions:
+    """The optional ``[exclusions]`` table."""
+    ex_t = root.table("exclusions", required=False)
+    exclusions = Exclusions(
+        reasons=ex_t.strs("reasons", []), description=ex_t.str("description", "")
+    )
+    ex_t.done()
+    return exclusions
+
+
+def _interruption(root: _Table) -> Interruption:
+    """The optional ``[interruption]`` table."""
+    in_t = root.table("interruption", required=False)
+    interruption = Interruption(
+        rule=in_t.str("rule", "rerun", INTERRUPTION_RULES),
+        description=in_t.str("description", ""),
+    )
+    in_t.done()
+    return interruption
+
+
+def _sample_size(root: _Table) -> SampleSize | None:
+    """The optional ``[sample_size]`` table (None when absent)."""
+    sample_size = None
+    if root.has("sample_size"):
+        ss_t = root.table("sample_size")
+        sample_size = SampleSize(
+            p0=ss_t.num("p0", positive=True, below=1.0),
+            p1=ss_t.num("p1", positive=True, below=1.0),
+            target_power=ss_t.num("target_power", 0.8, positive=True, below=1.0),
+            rationale=ss_t.str("rationale", ""),
+        )
+        if sample_size.p0 == sample_size.p1:
+            raise _err(ss_t.key("p1"), "must differ from p0")
+        ss_t.done()
+    else:
+        root.seen.add("sample_size")
+    return sample_size
+
+
+def _analysis(root: _Table) -> Analysis:
+    """The optional ``[analysis]`` table."""
+    an_t = root.table("analysis", required=False)
+    da = Analysis()
+    analysis = Analysis(
+        secondary_adjustment=an_t.str("secondary_adjustment", da.secondary_adjustment, ADJUSTMENTS),
+        consistency_alpha=an_t.num(
+            "consistency_alpha", da.consistency_alpha, positive=True, below=0.5
+        ),
+        original_counts=an_t.str("original_counts", da.original_counts),
+    )
+    an_t.done()
+    return analysis
+
+
+def _our_choices(root: _Table) -> tuple[str, ...]:
+    """``provenance.our_choices``: the keys that are our choices, not the paper's."""
+    prov_t = root.table("provenance", required=False)
+    our_choices = prov_t.strs("our_choices", [])
+    prov_t.done()
+    return our_choices
+
+
+def _parse(data: Mapping[str, Any]) -> Protocol:
+    """A validated Protocol from TOML data; tables are read in this order, so the first error
+    reported is the same whatever the order of the file."""
+    root = _Table(data, "")
+    identity = _identity(root)
+    settings = _settings(root)  # first: hypotheses refer to them
+    names = tuple(s.name for s in settings)
+    primary, secondary = _hypotheses(root, names)
+    conventions = _conventions(root)
+    conditions = _conditions(root)
+    design = _design(root)
+    criteria = _criteria(root)
+    randomisation = _randomisation(root)
+    blinding = _blinding(root)
+    stopping = _stopping(root)
+    exclusions = _exclusions(root)
+    interruption = _interruption(root)
+    sample_size = _sample_size(root)
+    analysis = _analysis(root)
+    our_choices = _our_choices(root)
+    root.done()
+
+    protocol = Protocol(
+        identity=identity,
+        primary=primary,
+        secondary=secondary,
+        conventions=conventions,
+        settings=settings,
+        conditions=conditions,
+        design=design,
+        criteria=criteria,
+        randomisation=randomisation,
+        blinding=blinding,
+        stopping=stopping,
+        exclusions=exclusions,
+        interruption=interruption,
+        sample_size=sample_size,
+        analysis=analysis,
+        our_choices=our_choices,
+    )
+    canon = protocol.to_dict()
+    for i, path in enumerate(our_choices):
+        if not _has_path(canon, path):
+            raise _err(f"provenance.our_choices[{i}]", f"{path!r} is not a key of this protocol")
+    return protocol
+
+
+def _has_path(d: Any, dotted: str) -> bool:
+    for part in dotted.split("."):
+        if not isinstance(d, Mapping) or part not in d:
+            return False
+        d = d[part]
+    return True
+
+
+def load_protocol(source: str | Path) -> Protocol:
+    """Parse and validate a protocol from a path or from TOML text."""
+    if isinstance(source, Path) or ("\n" not in source and source.endswith(".toml")):
+        path = Path(source)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise MpregError(f"protocol file not found: {path}") from None
+        except UnicodeDecodeError:
+            raise MpregError(f"{path}: not UTF-8 text") from None
+    else:
+        text = source
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MpregError(f"protocol is not valid TOML: {exc}") from None
+    return _parse(data)

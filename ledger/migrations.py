@@ -1,9 +1,10 @@
 """Schema migrations, applied in order at start-up when a ledger is older than this mpreg.
 
 Each entry maps a version N to the function that takes a ledger from N to N + 1. Migrations
-may add tables, columns, views or triggers; they never rewrite recorded trials (1 -> 2 fills
-the corrections' new hash columns, the only write to an existing row, inside the same
-transaction that lifts and restores that table's append-only trigger).
+may add tables, columns, views or triggers, or widen a column's type; they never rewrite
+recorded trials (1 -> 2 fills the corrections' new hash columns, the only write to an existing
+row, inside the same transaction that lifts and restores that table's append-only trigger;
+2 -> 3 widens the seed columns to 64 bits on PostgreSQL).
 """
 
 from __future__ import annotations
@@ -52,7 +53,18 @@ def _v1_to_v2(conn: Connection) -> None:
             conn.exec_driver_sql("ALTER TABLE corrections ENABLE TRIGGER corrections_append_only")
 
 
-MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2}
+def _v2_to_v3(conn: Connection) -> None:
+    """Seeds widen to 64 bits on PostgreSQL (``schema.SEED_MAX``; SQLite's INTEGER already
+    holds them): the view over ``trials`` is rebuilt around the ALTER, no row is rewritten."""
+    if conn.dialect.name == "sqlite":
+        return
+    conn.exec_driver_sql(f"DROP VIEW {S.EFFECTIVE_VIEW}")
+    conn.exec_driver_sql("ALTER TABLE trials ALTER COLUMN seed TYPE BIGINT")
+    conn.exec_driver_sql("ALTER TABLE checkpoints ALTER COLUMN training_seed TYPE BIGINT")
+    conn.exec_driver_sql(S.EFFECTIVE_VIEW_SQL)
+
+
+MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2, 2: _v2_to_v3}
 
 
 def migrate(

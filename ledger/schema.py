@@ -7,6 +7,7 @@ content, and hence its hash, is byte-identical on SQLite and PostgreSQL.
 from __future__ import annotations
 
 from sqlalchemy import (
+    BigInteger,
     Boolean,
     Column,
     Float,
@@ -22,7 +23,25 @@ from sqlalchemy import (
 
 from mpreg.ledger.vocabulary import METRICS
 
-SCHEMA_VERSION = 2  # 2: corrections carry their own hash chain (prev_hash, hash)
+# 2: corrections carry their own hash chain (prev_hash, hash); 3: 64-bit seeds on PostgreSQL
+SCHEMA_VERSION = 3
+
+# ------------------------------------------------------------------------------- limits
+# What a stored value may be, declared once here and checked in Python (``ledger/records.py``)
+# before any write, so that SQLite and PostgreSQL accept exactly the same rows: PostgreSQL's
+# INTEGER is 32-bit (SQLite's 64), it enforces VARCHAR(n) lengths (SQLite does not), and its
+# text cannot hold NUL (SQLite's can). The lengths of short text columns are their String(n).
+INT32_MAX = 2**31 - 1
+INT64_MAX = 2**63 - 1
+ID_MAX = INT32_MAX  # ids and references to them (INTEGER columns)
+SEED_MAX = INT64_MAX  # environment and training seeds are 0..SEED_MAX (BIGINT columns)
+TEXT_MAX_CHARS = 1_000_000  # any TEXT column: notes, reasons, run parameters, paths
+CSV_FIELD_MAX_CHARS = TEXT_MAX_CHARS  # one field of an imported CSV file (csv.field_size_limit)
+FORBIDDEN_CHARS = "\x00"  # NUL: PostgreSQL text cannot hold it (nor lone surrogates: not UTF-8)
+# Metrics that are magnitudes: a negative value is a recording error, not a measurement.
+NONNEGATIVE_METRICS = (
+    "executed_jerk_rms", "peak_contact_force", "mean_contact_force", "duration_s", "path_length",
+)  # fmt: skip
 
 metadata = MetaData()
 
@@ -54,7 +73,7 @@ checkpoints = Table(
     Column("id", Integer, primary_key=True, autoincrement=False),
     Column("sha256", String(64), nullable=False, unique=True),
     Column("setting", String(64), nullable=False),
-    Column("training_seed", Integer, nullable=True),
+    Column("training_seed", BigInteger, nullable=True),
     Column("demos_sha256", String(64), nullable=True),
     Column("weights_json", Text, nullable=True),
     Column("config_json", Text, nullable=True),
@@ -102,7 +121,7 @@ trials = Table(
     Column("id", Integer, primary_key=True, autoincrement=False),
     Column("setting", String(64), nullable=False),
     Column("condition", String(64), nullable=False),
-    Column("seed", Integer, nullable=False),
+    Column("seed", BigInteger, nullable=False),
     Column("checkpoint_id", Integer, ForeignKey("checkpoints.id"), nullable=False),
     Column("runner", String(16), nullable=False),
     Column("operator", String(128), nullable=True),

@@ -7,6 +7,7 @@ from sqlalchemy import text
 
 from mpreg.ledger.chain import GENESIS
 from mpreg.ledger.errors import LedgerError
+from mpreg.ledger.schema import SCHEMA_VERSION
 from mpreg.ledger.store import Ledger
 
 
@@ -14,7 +15,7 @@ def test_init_empty_head(ledger_url):
     with Ledger.init(ledger_url) as lg:
         assert lg.head() == (0, GENESIS)
         assert lg.verify().ok
-        assert lg.meta()["schema_version"] == "2"
+        assert lg.meta()["schema_version"] == str(SCHEMA_VERSION)
 
 
 def test_append_chain_and_verify(ledger_url, make_trial):
@@ -237,7 +238,7 @@ def test_migration_1_to_2_chains_existing_corrections(ledger_url, make_trial):
                 conn.exec_driver_sql(f"ALTER TABLE corrections DROP COLUMN {col}")
             conn.exec_driver_sql("UPDATE ledger_meta SET value = '1' WHERE key = 'schema_version'")
     with Ledger.open(ledger_url) as lg:
-        assert lg.meta()["schema_version"] == "2"
+        assert lg.meta()["schema_version"] == str(SCHEMA_VERSION)
         assert [(r["prev_hash"], r["hash"]) for r in lg.corrections()] == want
         assert lg.verify().ok
         from sqlalchemy.exc import DBAPIError
@@ -301,9 +302,10 @@ def test_schema_versions(sqlite_url):
     with lg.engine.begin() as conn:
         conn.exec_driver_sql("UPDATE ledger_meta SET value = '0' WHERE key = 'schema_version'")
     applied = []
-    steps = {v: (lambda conn, v=v: applied.append(f"{v}->{v + 1}")) for v in (0, 1)}
+    versions = range(schema.SCHEMA_VERSION)
+    steps = {v: (lambda conn, v=v: applied.append(f"{v}->{v + 1}")) for v in versions}
     migrate(lg.engine, 0, steps)
-    assert applied == ["0->1", "1->2"]
+    assert applied == [f"{v}->{v + 1}" for v in versions]
     assert lg.meta()["schema_version"] == str(schema.SCHEMA_VERSION)
     with pytest.raises(LedgerError, match="no migration"):
         migrate(lg.engine, 0, {})

@@ -73,6 +73,7 @@ class Calibration:
     target_yaw: float = 0.0
     strip_pos: np.ndarray | None = None  # strip centre at the mark (default: socket midpoint)
     seated_tcp_offset: np.ndarray | None = None  # TCP minus target socket when fully seated
+    seat_lateral_m: float = 0.0085  # tracked plug off the target axis still "in the bore"
     grasp_radius_m: float = 0.05
     gripper: dict[str, Any] = field(default_factory=dict)
     camera: dict[str, Any] = field(default_factory=dict)
@@ -113,6 +114,7 @@ class Calibration:
             if raw.get("seated_tcp_offset") is not None:
                 out.seated_tcp_offset = vec(raw["seated_tcp_offset"], "seated_tcp_offset")
             out.grasp_radius_m = float(raw.get("grasp_radius_m", out.grasp_radius_m))
+            out.seat_lateral_m = float(raw.get("seat_lateral_m", out.seat_lateral_m))
             out.gripper = dict(raw.get("gripper") or {})
             out.camera = dict(raw.get("camera") or {})
             out.tare_wrench = bool(raw.get("tare_wrench", True))
@@ -309,13 +311,19 @@ def _phase_update(
     if phase >= idx("unplug") and lateral < 0.01:
         phase = max(phase, idx("transfer"))
     seated = False
-    if calib.seated_tcp_offset is not None and phase >= idx("transfer") and tracker.held:
-        goal = target[0] + calib.seated_tcp_offset
-        lat = float(np.hypot(*(tcp[:2] - goal[:2])))
-        depth_gap = float(tcp[2] - goal[2])
-        if lat < 0.002 and depth_gap < 0.01:
+    if phase >= idx("transfer") and tracker.held:
+        if calib.seated_tcp_offset is not None:  # the TCP where a seated plug puts it
+            goal = target[0] + calib.seated_tcp_offset
+            lat = float(np.hypot(*(tcp[:2] - goal[:2])))
+            depth_gap = float(tcp[2] - goal[2])
+            lat_ok = lat < 0.002
+        else:  # the tracked plug: its origin sits on the socket site when fully seated
+            lat = float(np.hypot(*(tracker.pos[:2] - target[0][:2])))
+            depth_gap = float(tracker.pos[2] - target[0][2])
+            lat_ok = lat < calib.seat_lateral_m and tracker.rot[2, 2] > math.cos(math.radians(10))
+        if lat_ok and depth_gap < 0.01:
             phase = max(phase, idx("insert"))
-        seated = lat < 0.002 and abs(depth_gap) <= seat_tol
+        seated = lat_ok and abs(depth_gap) <= seat_tol
     return phase, seated
 
 
@@ -338,9 +346,16 @@ class RealTrialRunner:
         camera_factory: Callable[[dict[str, Any], tuple[int, int]], Any] | None = None,
         sleep: Callable[[float], None] = time.sleep,
         clock: Callable[[], float] = time.monotonic,
+        console: OperatorConsole | None = None,
+        on_reset: Callable[[TrialSpec, dict[str, Any]], None] | None = None,
+        runner: str = "real",
     ) -> None:
         self.host, self.manual = host, manual
-        self.console = OperatorConsole(input_fn, out, blinded)
+        self.console = console or OperatorConsole(input_fn, out, blinded)
+        # on_reset(spec, drawn): called once the operator confirmed the reset (the simulator
+        # stand-in places its cell there); runner: the trials' runner value ("rehearsal"
+        # against the simulator, so a rehearsal can never pass for robot data).
+        self.on_reset, self.runner = on_reset, runner
         self.operator = operator or os.environ.get("MPREG_OPERATOR") or _user()
         cal_path = (
             calibration if calibration is not None else os.environ.get("MPREG_AUBO_CALIBRATION")
@@ -405,6 +420,8 @@ class RealTrialRunner:
                 size = tuple(getattr(cfg, "image_size", None) or (96, 96))
                 self.camera = self.camera_factory(self.calibration.camera, size)
             self.console.confirm_reset(manual=False)
+            if self.on_reset is not None:
+                self.on_reset(spec, drawn)
             started = _now()
             log = rollout(self.backend, policy, spec, self.gripper, sockets, self.calibration,
                           self.camera, self.sleep, self.clock)  # fmt: skip
@@ -443,7 +460,13 @@ class RealTrialRunner:
         kind = "success" if answer.success else "abort" if answer.aborted else "failure"
         self.console.say(f"  recorded: {kind}")
         return outcome_record(
-            spec, outcome, started, ended, runner="real", operator=self.operator, note=answer.note
+            spec,
+            outcome,
+            started,
+            ended,
+            runner=self.runner,
+            operator=self.operator,
+            note=answer.note,
         )
 
     def close(self) -> None:
@@ -466,7 +489,7 @@ def make_real_trial_fn(
 
     Unless ``manual``, connects to the controller now (MpregError if it is unreachable).
     Further keyword arguments go to `RealTrialRunner` (operator, calibration, policy_loader,
-    config, out, camera_factory, sleep, clock).
+    config, out, camera_factory, sleep, clock, console, on_reset, runner).
     """
     return RealTrialRunner(
         host,

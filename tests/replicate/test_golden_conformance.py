@@ -251,16 +251,23 @@ SCENARIOS: dict[str, tuple[dict[str, Any] | None, bool, Callable[[Study], None]]
 }
 
 
-def _run(tmp: Path, name: str) -> list[dict[str, Any]]:
+def _run(tmp: Path, name: str) -> tuple[list[dict[str, Any]], Any]:
+    """check's deviations on the scenario's ledger, and what ``ledger.verify`` says of it."""
     from mpreg.analysis.conformance import check
 
     changes, schedule, build = SCENARIOS[name]
     st = Study(tmp, protocol_text(**changes) if changes else None, schedule)
     try:
         build(st)
-        return [d.to_dict() for d in check(st.ledger)]
+        return [d.to_dict() for d in check(st.ledger)], st.ledger.verify()
     finally:
         st.ledger.close()
+
+
+def _own(devs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The deviations check derives itself (``chain`` relays ``ledger.verify``, whose coverage
+    and messages the ledger's own tests pin)."""
+    return [d for d in devs if d["kind"] != "chain"]
 
 
 def _expected() -> dict[str, list[dict[str, Any]]]:
@@ -273,7 +280,24 @@ def test_every_scenario_is_pinned():
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_check_output_unchanged(name, tmp_path):
-    assert _run(tmp_path, name) == _expected()[name]
+    devs, vr = _run(tmp_path, name)
+    assert _own(devs) == _own(_expected()[name])
+    chain = [d for d in devs if d["kind"] == "chain"]
+    if vr.ok:
+        assert chain == []
+    else:
+        bad = [vr.first_bad_id] if vr.first_bad_id else []
+        msg = f"hash chain broken: {vr.message}"
+        assert chain == [{"kind": "chain", "severity": "violation", "message": msg, "trials": bad}]
+
+
+def test_chain_scenarios_were_caught(tmp_path):
+    """The tampering scenarios the chain covered when the pins were made still break it."""
+    for name in ("chain", "corrections"):
+        assert any(d["kind"] == "chain" for d in _expected()[name])
+        (tmp_path / name).mkdir()
+        _, vr = _run(tmp_path / name, name)
+        assert not vr.ok
 
 
 def test_scenarios_cover_every_kind():
@@ -293,7 +317,7 @@ def _write() -> None:
     out = {}
     for name in sorted(SCENARIOS):
         with tempfile.TemporaryDirectory() as d:
-            out[name] = _run(Path(d), name)
+            out[name] = _run(Path(d), name)[0]
     GOLDEN.write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
     print(f"wrote {GOLDEN}: {sum(len(v) for v in out.values())} deviations")
 

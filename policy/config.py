@@ -115,6 +115,10 @@ class PolicyConfig:
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     num_inference_steps: int = 10
+    # DDIM variant (policy/diffusion.py): False = Chi et al.'s configuration (diffusers'
+    # use_clipped_model_output=False). The default True is what checkpoints written before
+    # this field existed sampled with, so they still act as they did; presets set False.
+    ddim_clipped_eps: bool = True
     # temporal U-Net
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
@@ -126,6 +130,10 @@ class PolicyConfig:
     # Length scales (m) of the squashed pairwise point differences added to the state
     # encoder's input (DiffusionPolicy.state_features); empty = none.
     relative_scales_m: tuple[float, ...] = ()
+    # Object-centric observations (policy/frames.py): express states and actions in the frame
+    # of the state object with this name prefix (e.g. "source_": the strip's source socket);
+    # "" = the robot's base frame.
+    task_frame: str = ""
     # image encoder (ResNet-18 with GroupNorm and spatial softmax)
     image_size: tuple[int, int] = (96, 96)  # expected input (H, W)
     image_crop: tuple[int, int] = (84, 84)
@@ -246,6 +254,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": {
         "policy": {
             "obs_mode": "state",
+            "ddim_clipped_eps": False,
             "down_dims": [16, 32],
             "kernel_size": 3,
             "n_groups": 4,
@@ -269,6 +278,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # stopped 3-7 mm beside the bore); 10/20 for each study checkpoint (docs/policy.md).
         "policy": {
             "obs_mode": "state",
+            "ddim_clipped_eps": False,
             "down_dims": [32, 64],
             "kernel_size": 5,
             "n_groups": 8,
@@ -290,6 +300,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "policy": {
             "obs_mode": "image",
+            "ddim_clipped_eps": False,
             "down_dims": [256, 512, 1024],
             "kernel_size": 5,
             "n_groups": 8,

@@ -1,9 +1,13 @@
 """DDPM noise schedule (training) and DDIM sampling (inference), written for this project.
 
-Matches the conventions of Diffusion Policy's diffusers configuration: ``squaredcos_cap_v2``
-betas (Nichol & Dhariwal 2021, β capped at 0.999), ε-prediction, DDIM with η = 0,
-``set_alpha_to_one=True``, ``steps_offset=0`` and clipping of the x₀ estimate to [−1, 1]
-(with ε recomputed from the clipped x₀).
+Matches Diffusion Policy's diffusers configuration (Chi et al.'s DDIM workspaces:
+``DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon")``, stepped with η = 0 and
+diffusers' default ``use_clipped_model_output=False``): the x₀ estimate is clipped to
+[−1, 1] and the *unclipped* ε̂ is used for the direction to x_{t−1}. ``clipped_eps=True`` is
+the other diffusers variant (``use_clipped_model_output=True``: ε recomputed from the
+clipped x₀), which checkpoints written before `PolicyConfig.ddim_clipped_eps` existed used.
+Both are tested step for step against diffusers' DDIMScheduler.
 """
 
 from __future__ import annotations
@@ -60,6 +64,7 @@ class NoiseSchedule:
         device: torch.device | str = "cpu",
         clip: bool = True,
         noise: Tensor | None = None,
+        clipped_eps: bool = False,
     ) -> Tensor:
         """Deterministic DDIM (η = 0) from x_T ~ N(0, I); ``eps_fn(x_t, t_batch) -> ε̂``."""
         if noise is None:
@@ -77,6 +82,7 @@ class NoiseSchedule:
             x0 = (x - (1 - a_t).sqrt() * eps) / a_t.sqrt()
             if clip:
                 x0 = x0.clamp(-1.0, 1.0)
-                eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
+                if clipped_eps:
+                    eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
             x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
         return x

@@ -72,6 +72,11 @@ class DiffusionPolicy(nn.Module):
             cfg.diffusion_step_embed_dim,
         )
         self.schedule = NoiseSchedule(cfg.num_train_timesteps)
+        self.frame_ix: list[int] | None = None
+        if cfg.task_frame:
+            from mpreg.policy.frames import frame_indices
+
+            self.frame_ix = frame_indices(layout, cfg.task_frame)
 
     # ------------------------------------------------------------------ normalisation
     def norm_state(self, x: Tensor) -> Tensor:
@@ -159,6 +164,10 @@ class DiffusionPolicy(nn.Module):
         obs = batch.obs.to(dev)
         act = batch.action.to(dev)
         p0 = batch.p0.to(dev)
+        if self.frame_ix is not None:
+            from mpreg.policy.frames import to_task
+
+            obs, act, p0, _ = to_task(obs, self.layout.groups, self.frame_ix, act, p0)
         bsz = act.shape[0]
         images = None
         if self.image_enc is not None and batch.image is not None:
@@ -265,7 +274,13 @@ class DiffusionPolicy(nn.Module):
             if image is None:
                 raise ValueError("this policy needs image observations")
             images = self.prepare_images(image, False).to(dev)
-        cond = self.encode(obs.to(dev), images)
+        obs = obs.to(dev)
+        frame_r = None
+        if self.frame_ix is not None:
+            from mpreg.policy.frames import to_task
+
+            obs, _, _, frame_r = to_task(obs, self.layout.groups, self.frame_ix)
+        cond = self.encode(obs, images)
         shape = (obs.shape[0], self.cfg.pred_horizon, ACTION_DIM)
         x = self.schedule.ddim_sample(
             lambda x, t: self.unet(x, t, cond),
@@ -273,5 +288,11 @@ class DiffusionPolicy(nn.Module):
             steps or self.cfg.num_inference_steps,
             generator,
             dev,
+            clipped_eps=self.cfg.ddim_clipped_eps,
         )
-        return self.denorm_action(x)
+        out = self.denorm_action(x)
+        if frame_r is not None:
+            from mpreg.policy.frames import actions_to_base
+
+            out = actions_to_base(out, frame_r)
+        return out

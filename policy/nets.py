@@ -65,6 +65,14 @@ class ResNet18(nn.Module):
             cin = cout
         self.layers = nn.Sequential(*layers)
         self.out_channels = cin
+        # torchvision's ResNet initialisation, so a GPU run starts where Chi et al.'s does:
+        # Kaiming-normal convolutions (fan_out, ReLU gain), norm layers at weight 1, bias 0.
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.GroupNorm):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.layers(self.stem(x))

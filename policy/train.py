@@ -37,6 +37,7 @@ from mpreg.policy.data import (
     state_indices,
     state_layout,
 )
+from mpreg.policy.frames import arrays_for_fit
 
 LAST = "last.pt"
 FINAL = "policy.pt"
@@ -170,8 +171,9 @@ def train(
             "(record them with image observations or use the 'cpu' preset)"
         )
     win = build_windows(ds, sel, layout_full.ee_pos, pcfg.obs_horizon, pcfg.pred_horizon)
-    state_norm = MinMax.fit(win.obs.reshape(-1, win.obs.shape[-1]), STATE_MIN_HALF_RANGE)
-    action_norm = MinMax.fit(win.action.reshape(-1, win.action.shape[-1]), ACTION_MIN_HALF_RANGE)
+    fit_obs, fit_act = arrays_for_fit(win.obs, win.action, layout, pcfg.task_frame)
+    state_norm = MinMax.fit(fit_obs.reshape(-1, fit_obs.shape[-1]), STATE_MIN_HALF_RANGE)
+    action_norm = MinMax.fit(fit_act.reshape(-1, fit_act.shape[-1]), ACTION_MIN_HALF_RANGE)
     images = None
     if pcfg.obs_mode == "image":
         images = [torch.from_numpy(np.asarray(ep["image"], np.uint8)) for ep in ds.episodes]

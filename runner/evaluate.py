@@ -1,0 +1,127 @@
+"""Competence of one checkpoint: N rollouts per condition class, outside any ledger.
+
+This measures a preset (docs/policy.md), it is not a study: trials run on fixed env seeds
+(``seed0 + i``, the same for every condition and checkpoint) with the success criteria and
+condition magnitudes of a protocol file, and nothing is written to a ledger.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mpreg.runner.plan import _env_kwargs
+
+EVAL_SEED0 = 500_000
+
+
+@dataclass
+class ConditionResult:
+    condition: str
+    n: int
+    successes: int
+    wilson: tuple[float, float]
+    phases: dict[str, int] = field(default_factory=dict)
+    aborts: dict[str, int] = field(default_factory=dict)
+
+
+def _rollout(job: tuple[str, dict[str, Any], int]) -> tuple[str, bool, str, str | None]:
+    """One episode in a worker (the policy and env are cached per process)."""
+    from mpreg.runner.sim_trial import _env_for
+
+    path, env_kwargs, seed = job
+    policy = _cached_policy(path)
+    env = _env_for(env_kwargs)
+    obs, info = env.reset(seed=seed)
+    policy.reset(seed=seed)
+    while True:
+        obs, _r, term, trunc, info = env.step(policy.act(obs))
+        if term or trunc:
+            out = info["outcome"]
+            return env_kwargs["condition"], bool(out.success), out.phase_reached, out.abort_reason
+
+
+_CACHE: dict[str, Any] = {}
+
+
+def _cached_policy(path: str) -> Any:
+    from mpreg.policy.checkpoint import load_policy
+
+    if path not in _CACHE:
+        _CACHE[path] = load_policy(path)
+    return _CACHE[path]
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    protocol: str | Path,
+    conditions: list[str] | None = None,
+    n: int = 40,
+    seed0: int = EVAL_SEED0,
+    workers: int = 1,
+) -> list[ConditionResult]:
+    """Success per condition of a checkpoint, ``n`` rollouts each, under a protocol's criteria."""
+    from mpreg.analysis.intervals import wilson
+    from mpreg.ledger.protocol import load_protocol
+
+    proto = load_protocol(Path(protocol))
+    names = conditions or list(proto.condition_names)
+    jobs = []
+    for c in names:
+        cond = proto.condition(c)
+        env = _env_kwargs(proto.env_criteria(), c, cond.magnitudes, proto.design.observation)
+        jobs += [(str(checkpoint), env, seed0 + i) for i in range(n)]
+    if workers > 1:
+        import multiprocessing as mp
+
+        from mpreg.runner.sim_trial import init_worker
+
+        with mp.get_context("spawn").Pool(workers, initializer=init_worker) as pool:
+            rows = pool.map(_rollout, jobs, chunksize=4)
+    else:
+        rows = [_rollout(j) for j in jobs]
+    out = []
+    for c in names:
+        mine = [r for r in rows if r[0] == c]
+        k = sum(r[1] for r in mine)
+        lo, hi = wilson(k, len(mine))
+        out.append(
+            ConditionResult(
+                c,
+                len(mine),
+                k,
+                (lo, hi),
+                dict(Counter(r[2] for r in mine if not r[1])),
+                dict(Counter(r[3] for r in mine if r[3])),
+            )
+        )
+    return out
+
+
+def main() -> None:  # pragma: no cover - a measurement script's entry point
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--protocol", default="data/protocols/sim-replication-cpu.toml")
+    ap.add_argument("--conditions", default="")
+    ap.add_argument("--n", type=int, default=40)
+    ap.add_argument("--seed0", type=int, default=EVAL_SEED0)
+    ap.add_argument("--workers", type=int, default=1)
+    a = ap.parse_args()
+    res = evaluate_checkpoint(
+        a.checkpoint,
+        a.protocol,
+        [c for c in a.conditions.split(",") if c] or None,
+        a.n,
+        a.seed0,
+        a.workers,
+    )
+    print(json.dumps([r.__dict__ for r in res]))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

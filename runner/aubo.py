@@ -44,57 +44,52 @@ REFERENCE_QUAT_WXYZ = (0.834721517970497, 0.07804256900772265, 0.451893157579037
 
 
 # ---------------------------------------------------------------------- rotation helpers
+def _rotation():
+    """scipy's ``Rotation`` (imported on first use)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
+
+
 def rpy_to_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """Rotation matrix of AUBO's ``[rx, ry, rz]`` (radians): ``Rz(rz) @ Ry(ry) @ Rx(rx)``."""
-    rx, ry, rz = (float(v) for v in rpy)
-    cx, sx, cy, sy, cz, sz = (math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry),
-                              math.cos(rz), math.sin(rz))  # fmt: skip
-    return np.array([
-        [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
-        [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
-        [-sy, cy * sx, cy * cx],
-    ])  # fmt: skip
+    """Rotation matrix of AUBO's ``[rx, ry, rz]`` (radians): ``Rz(rz) @ Ry(ry) @ Rx(rx)``.
+
+    That is scipy's extrinsic ``"xyz"`` Euler sequence.
+    """
+    v = np.asarray([float(x) for x in rpy], dtype=float)
+    if v.shape != (3,):
+        raise MpregError(f"an AUBO orientation has 3 angles [rx, ry, rz], got {v.shape[0]}")
+    return _rotation().from_euler("xyz", v).as_matrix()
 
 
 def matrix_to_rpy(r: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`rpy_to_matrix` (``ry`` in [-pi/2, pi/2])."""
-    r = np.asarray(r, dtype=float).reshape(3, 3)
-    sy = -max(-1.0, min(1.0, r[2, 0]))
-    ry = math.asin(sy)
-    if abs(math.cos(ry)) > 1e-9:
-        rx = math.atan2(r[2, 1], r[2, 2])
-        rz = math.atan2(r[1, 0], r[0, 0])
-    else:  # gimbal lock: put everything in rz
-        rx = 0.0
-        rz = math.atan2(-r[0, 1], r[1, 1])
+    """Inverse of :func:`rpy_to_matrix` (``ry`` in [-pi/2, pi/2]; at gimbal lock ``rx = 0``)."""
+    import warnings
+
+    m = np.asarray(r, dtype=float).reshape(3, 3)
+    rot = _rotation().from_matrix(m)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rx, ry, rz = rot.as_euler("xyz")
+    if caught:  # gimbal lock (|ry| = pi/2): scipy zeroes one angle; keep rx = 0, all in rz
+        rz = math.atan2(-m[0, 1], m[1, 1])
+        rx, ry = 0.0, math.copysign(math.pi / 2, ry)
     return np.array([rx, ry, rz])
 
 
 def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
     """Unit quaternion ``[w, x, y, z]`` (w >= 0) of a rotation matrix."""
     m = np.asarray(r, dtype=float).reshape(3, 3)
-    t = np.trace(m)
-    if t > 0:
-        s = 2.0 * math.sqrt(1.0 + t)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1e-12, 1.0 + m[i, i] - m[j, j] - m[k, k]))
-        q = [0.0] * 4
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    q = q / np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    return _rotation().from_matrix(m).as_quat(canonical=True, scalar_first=True)
 
 
 def rotation_angle(ra: np.ndarray, rb: np.ndarray) -> float:
-    """Angle (rad) of the rotation taking ``rb`` to ``ra``."""
-    c = (np.trace(np.asarray(ra) @ np.asarray(rb).T) - 1.0) / 2.0
-    return float(math.acos(max(-1.0, min(1.0, c))))
+    """Angle (rad) of the rotation taking ``rb`` to ``ra`` (exact near 0 and near pi)."""
+    rot = _rotation()
+    rel = (
+        rot.from_matrix(np.asarray(ra, dtype=float)) * rot.from_matrix(np.asarray(rb, float)).inv()
+    )
+    return float(rel.magnitude())
 
 
 def pose_to_pos_rot(pose: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:

@@ -86,21 +86,33 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[0] * b[1] - a[1] * b[0]])  # fmt: skip
 
 
+# Within this angle (rad) of a half turn the rotation vector comes from scipy (see below).
+NEAR_HALF_TURN = 1e-3
+
+
 def rotvec_from_matrix(r: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle) of a rotation matrix."""
+    """Rotation vector (axis * angle, angle in [0, pi]) of a rotation matrix, exact at every angle.
+
+    Near a half turn the antisymmetric part that carries the axis vanishes, and the axis (with
+    its signs) comes from scipy's ``Rotation`` (Shepperd's quaternion method). Elsewhere the
+    closed form below is exact to rounding and is kept, so that simulated trajectories, and the
+    demonstration datasets a locked protocol pins by sha256, stay bit for bit what they were.
+    """
     c = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
     ang = math.acos(c)
+    if ang > math.pi - NEAR_HALF_TURN:
+        from scipy.spatial.transform import Rotation
+
+        m = np.asarray(r, dtype=float).reshape(3, 3)
+        return Rotation.from_matrix(m, assume_valid=True).as_rotvec()
     w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
     if ang < 1e-6:
         return 0.5 * w
-    s = math.sin(ang)
-    if s < 1e-6:  # ~pi: take the axis from the symmetric part
-        return np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0)) * ang
-    return w * (ang / (2.0 * s))
+    return w * (ang / (2.0 * math.sin(ang)))
 
 
 def matrix_from_rotvec(v: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
+    """Rotation matrix of a rotation vector (Rodrigues; exact at every angle)."""
     ang = float(np.linalg.norm(v))
     if ang < 1e-12:
         return np.eye(3)

@@ -35,6 +35,13 @@ def run(
         str | None, typer.Option(help="Ray cluster address (default: start a local one).")
     ] = None,
     limit: Annotated[int | None, typer.Option(help="Run at most this many slots.")] = None,
+    reclaim: Annotated[
+        bool,
+        typer.Option(
+            help="Take over slots claimed by runners on other hosts, stating that those "
+            "runners are gone (claims from this host are checked by process id)."
+        ),
+    ] = False,
     setting: Annotated[str | None, typer.Option(help="Ad-hoc sweep: setting.")] = None,
     condition: Annotated[str | None, typer.Option(help="Ad-hoc sweep: condition.")] = None,
     trials: Annotated[int | None, typer.Option(help="Ad-hoc sweep: number of trials.")] = None,
@@ -74,10 +81,13 @@ def run(
                 )
             plan = plan_adhoc(lg, setting, condition, trials, checkpoint, seed=seed)
         else:
-            plan = plan_schedule(lg, limit=limit)
+            plan = plan_schedule(lg, limit=limit, reclaim=reclaim)
         if not plan.specs and not plan.interrupted:
-            note("nothing to run: every scheduled slot is logged")
-            emit_json({"logged": 0, "head": lg.quoted_head()})
+            if plan.held:
+                note(f"nothing to run: {plan.held} pending slot(s) are held by other runners")
+            else:
+                note("nothing to run: every scheduled slot is logged")
+            emit_json({"logged": 0, "held": plan.held, "head": lg.quoted_head()})
             return
         if runner is RunnerKind.sim:
             from mpreg.runner.executors import make_executor
@@ -115,10 +125,14 @@ def run(
         "logged": summary.logged,
         "interrupted_recorded": summary.interrupted_recorded,
         "stopped_early": summary.stopped_early,
+        "skipped": summary.skipped,
         "successes": dict(summary.successes),
         "trials": dict(summary.trials),
         "head": head,
     })  # fmt: skip
+    if summary.terminated:
+        note("stopped by SIGTERM; the trials in flight were abandoned; rerun to continue")
+        sys.exit(143)
     if summary.stopped_early:
         note("stopped by Ctrl-C after logging the trials in flight; rerun to continue")
         sys.exit(130)

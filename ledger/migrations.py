@@ -64,7 +64,27 @@ def _v2_to_v3(conn: Connection) -> None:
     conn.exec_driver_sql(S.EFFECTIVE_VIEW_SQL)
 
 
-MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2, 2: _v2_to_v3}
+def _v3_to_v4(conn: Connection) -> None:
+    """Runners claim slots: add the append-only ``slot_claims`` table (no existing row changes).
+
+    Starts recorded before version 4 have no claim; they read as left by a runner that is gone.
+    """
+    S.slot_claims.create(conn, checkfirst=True)
+    for ix in S.slot_claims.indexes:
+        ix.create(conn, checkfirst=True)
+    if conn.dialect.name == "sqlite":
+        sql = "SELECT name FROM sqlite_master WHERE type = 'trigger'"
+        stmts = S.sqlite_trigger_sql()
+    else:
+        sql = "SELECT tgname FROM pg_trigger WHERE NOT tgisinternal"
+        stmts = S.postgres_trigger_sql()[1:]  # the trigger function exists since version 1
+    have = {r[0] for r in conn.exec_driver_sql(sql)}
+    for stmt in stmts:
+        if " ON slot_claims " in stmt and stmt.split()[2] not in have:
+            conn.exec_driver_sql(stmt)
+
+
+MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4}
 
 
 def migrate(

@@ -23,8 +23,9 @@ from sqlalchemy import (
 
 from mpreg.ledger.vocabulary import METRICS
 
-# 2: corrections carry their own hash chain (prev_hash, hash); 3: 64-bit seeds on PostgreSQL
-SCHEMA_VERSION = 3
+# 2: corrections carry their own hash chain (prev_hash, hash); 3: 64-bit seeds on PostgreSQL;
+# 4: slot_claims (runners claim slots)
+SCHEMA_VERSION = 4
 
 # ------------------------------------------------------------------------------- limits
 # What a stored value may be, declared once here and checked in Python (``ledger/records.py``)
@@ -113,6 +114,24 @@ slot_starts = Table(
 
 Index("ix_slot_starts_slot", slot_starts.c.slot_id)
 
+# Who holds a slot: a runner claims a slot (in one serialised write transaction that checks
+# the slot has no trial and no live claim) before it runs it. A claim is live while the
+# process that made it is (``ledger.claims``); a dead claimant's slot can be claimed again.
+slot_claims = Table(
+    "slot_claims",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("slot_id", Integer, ForeignKey("slots.id"), nullable=False),
+    Column("claimed_at", String(32), nullable=False),
+    Column("host", String(128), nullable=False),
+    Column("pid", Integer, nullable=False),
+    Column("pid_start", String(32), nullable=True),  # the process's start time, if known
+    Column("token", String(64), nullable=False),  # one per runner session
+    Column("purpose", String(16), nullable=False),  # run | record (an interruption)
+)
+
+Index("ix_slot_claims_slot", slot_claims.c.slot_id)
+
 _metric_columns = [Column(name, Float, nullable=True) for name in METRICS]
 
 trials = Table(
@@ -163,7 +182,9 @@ corrections = Table(
 Index("ix_corrections_trial", corrections.c.trial_id)
 
 # Tables whose rows are final once written: the database refuses UPDATE and DELETE on them.
-IMMUTABLE_TABLES = ("protocols", "checkpoints", "slots", "slot_starts", "trials", "corrections")
+IMMUTABLE_TABLES = (
+    "protocols", "checkpoints", "slots", "slot_starts", "slot_claims", "trials", "corrections",
+)  # fmt: skip
 
 # Columns of a trial that its hash covers, in canonical order.
 HASHED_COLUMNS = tuple(c.name for c in trials.columns if c.name not in ("prev_hash", "hash"))

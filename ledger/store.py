@@ -25,6 +25,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
 
 from mpreg.ledger import schema as S
 from mpreg.ledger.chain import GENESIS, correction_hash, trial_hash
+from mpreg.ledger.claims import Claimant, claim_is_live
 from mpreg.ledger.engine import WRITE_OPTION, make_engine, resolve_url, sqlite_path
 from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.vocabulary import CONDITIONS, METRICS, PHASES, RUNNERS, SETTINGS
@@ -871,7 +872,8 @@ class Ledger:
         return [dict(r._mapping) for r in rows]
 
     def mark_started(self, slot_ids: Sequence[int], host: str | None = None) -> None:
-        """Record that these slots' trials are starting (durably, before the rollout)."""
+        """Record that these slots' trials are starting, without claiming them (runners use
+        ``claim_slot``, which checks and records both in one transaction)."""
         with self._write() as conn:
             start = self._next_id(conn, S.slot_starts)
             now = utcnow()
@@ -881,8 +883,90 @@ class Ledger:
                  for i, sid in enumerate(slot_ids)],
             )  # fmt: skip
 
-    def interrupted_slots(self, protocol_id: int) -> list[int]:
-        """Slots that were started but have no trial: interrupted (killed) trials."""
+    def claim_slot(
+        self, slot_id: int, claimant: Claimant, start: bool = True, reclaim: bool = False
+    ) -> bool:
+        """Claim a slot for ``claimant`` (and, with ``start``, mark its rollout started).
+
+        One serialised write transaction checks that the slot has no trial and no live claim
+        (``ledger.claims``) and appends the claim, so of N runners claiming one slot exactly
+        one gets True. ``start=False`` claims a slot only to record its interruption.
+        """
+        with self._write() as conn:
+            logged = select(S.trials.c.id).where(S.trials.c.slot_id == slot_id)
+            if conn.execute(logged).first() is not None:
+                return False
+            last = conn.execute(
+                select(S.slot_claims).where(S.slot_claims.c.slot_id == slot_id)
+                .order_by(S.slot_claims.c.id.desc()).limit(1)
+            ).first()  # fmt: skip
+            if last is not None and claim_is_live(last._mapping, claimant, reclaim):
+                return False
+            now = utcnow()
+            conn.execute(
+                S.slot_claims.insert().values(
+                    id=self._next_id(conn, S.slot_claims), slot_id=slot_id, claimed_at=now,
+                    purpose="run" if start else "record", **claimant.row(),
+                )
+            )  # fmt: skip
+            if start:
+                conn.execute(
+                    S.slot_starts.insert().values(
+                        id=self._next_id(conn, S.slot_starts), slot_id=slot_id,
+                        started_at=now, host=claimant.host,
+                    )
+                )  # fmt: skip
+        return True
+
+    def slot_trial(self, slot_id: int) -> int | None:
+        """The id of the trial logged for a slot, or None."""
+        stmt = select(S.trials.c.id).where(S.trials.c.slot_id == slot_id)
+        with self.engine.connect() as conn:
+            row = conn.execute(stmt).first()
+        return None if row is None else int(row[0])
+
+    def slot_claims(self, protocol_id: int) -> list[dict[str, Any]]:
+        """Every claim on a protocol's slots, oldest first."""
+        stmt = (
+            select(S.slot_claims)
+            .join(S.slots, S.slots.c.id == S.slot_claims.c.slot_id)
+            .where(S.slots.c.protocol_id == protocol_id)
+            .order_by(S.slot_claims.c.id)
+        )  # fmt: skip
+        with self.engine.connect() as conn:
+            return [dict(r._mapping) for r in conn.execute(stmt)]
+
+    def _open_claims(self, protocol_id: int) -> dict[int, dict[str, Any]]:
+        """The latest claim of each slot that has no trial yet."""
+        done = select(S.trials.c.slot_id).where(S.trials.c.slot_id.is_not(None))
+        stmt = (
+            select(S.slot_claims)
+            .join(S.slots, S.slots.c.id == S.slot_claims.c.slot_id)
+            .where(S.slots.c.protocol_id == protocol_id)
+            .where(S.slot_claims.c.slot_id.not_in(done))
+            .order_by(S.slot_claims.c.id)
+        )  # fmt: skip
+        with self.engine.connect() as conn:
+            return {int(r.slot_id): dict(r._mapping) for r in conn.execute(stmt)}
+
+    def held_slots(
+        self, protocol_id: int, claimant: Claimant | None = None, reclaim: bool = False
+    ) -> set[int]:
+        """Slots with no trial that another live runner holds (``claimant``: who asks)."""
+        me = claimant or Claimant.current()
+        return {
+            sid for sid, c in self._open_claims(protocol_id).items()
+            if c["token"] != me.token and claim_is_live(c, me, reclaim)
+        }  # fmt: skip
+
+    def interrupted_slots(
+        self, protocol_id: int, claimant: Claimant | None = None, reclaim: bool = False
+    ) -> list[int]:
+        """Slots whose rollout started but that have no trial and no live claim: interrupted.
+
+        A start without any claim (written before schema version 4, or by ``mark_started``)
+        has no runner left to finish it. A slot a live runner holds is not interrupted.
+        """
         done = select(S.trials.c.slot_id).where(S.trials.c.slot_id.is_not(None))
         stmt = (
             select(S.slot_starts.c.slot_id).distinct()
@@ -892,7 +976,13 @@ class Ledger:
             .order_by(S.slot_starts.c.slot_id)
         )  # fmt: skip
         with self.engine.connect() as conn:
-            return [int(r[0]) for r in conn.execute(stmt)]
+            started = [int(r[0]) for r in conn.execute(stmt)]
+        me = claimant or Claimant.current()
+        claims = self._open_claims(protocol_id) if started else {}
+        return [
+            sid for sid in started
+            if sid not in claims or not claim_is_live(claims[sid], me, reclaim)
+        ]  # fmt: skip
 
     def slot_start_counts(self, protocol_id: int) -> dict[int, int]:
         """How many times each slot of a protocol was started (more than once: rerun)."""

@@ -2,7 +2,10 @@
 
 Every executor yields ``(spec, record)`` in plan order, whatever order trials finish in, so the
 ledger's trial order follows the schedule. ``submit_hook`` runs in the parent just before a
-spec is handed out (the session uses it to mark the slot as started).
+spec is handed out (the session uses it to claim the slot and mark it started); when it returns
+False the spec is skipped (another runner has it). A process pool keeps exactly as many trials
+in flight as it has workers, so a handed-out trial starts at once, and ``terminate()`` ends the
+workers at once (the session calls it on SIGTERM or a second Ctrl-C).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from mpreg.ledger.errors import MpregError
 from mpreg.runner.plan import TrialSpec
 
 TrialFn = Callable[[TrialSpec], dict[str, Any]]
-Hook = Callable[[TrialSpec], None]
+Hook = Callable[[TrialSpec], bool | None]  # False: skip this spec
 
 
 class Executor(ABC):
@@ -40,6 +43,10 @@ class Executor(ABC):
     def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
         """Release workers."""
 
+    def terminate(self) -> None:
+        """Stop at once: end the workers and what they run (default: ``close``)."""
+        self.close()
+
 
 class SerialExecutor(Executor):
     """Trials one after another in this process (the default for real-robot runs)."""
@@ -48,8 +55,8 @@ class SerialExecutor(Executor):
         for spec in specs:
             if self._stopping:
                 return
-            if submit_hook:
-                submit_hook(spec)
+            if submit_hook and submit_hook(spec) is False:
+                continue
             yield spec, fn(spec)
 
 
@@ -68,6 +75,7 @@ class _WindowedExecutor(Executor):
 
     def run(self, specs, fn, submit_hook=None):
         queue: deque[tuple[TrialSpec, Any]] = deque()
+        self._queue = queue  # what is in flight, for terminate()
         it = iter(specs)
         exhausted = False
         while True:
@@ -76,8 +84,8 @@ class _WindowedExecutor(Executor):
                 if spec is None:
                     exhausted = True
                     break
-                if submit_hook:
-                    submit_hook(spec)
+                if submit_hook and submit_hook(spec) is False:
+                    continue
                 queue.append((spec, self._submit(fn, spec)))
             if not queue:
                 return
@@ -92,7 +100,7 @@ class ProcessExecutor(_WindowedExecutor):
         super().__init__()
         from mpreg.runner.sim_trial import init_worker
 
-        self.window = max(1, workers) * 2
+        self.window = max(1, workers)  # no queue: a trial handed out (and started) runs now
         self._pool = ProcessPoolExecutor(
             max_workers=max(1, workers), mp_context=mp.get_context("spawn"), initializer=init_worker
         )
@@ -105,6 +113,17 @@ class ProcessExecutor(_WindowedExecutor):
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def terminate(self) -> None:
+        procs = list((self._pool._processes or {}).values())
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.join(5)
+            if p.is_alive():
+                p.kill()
+                p.join(5)
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 class RayExecutor(_WindowedExecutor):
@@ -143,6 +162,15 @@ class RayExecutor(_WindowedExecutor):
     def close(self) -> None:
         if self._owns:
             self._ray.shutdown()
+
+    def terminate(self) -> None:
+        self._stopping = True
+        for _spec, handle in list(getattr(self, "_queue", ())):
+            try:
+                self._ray.cancel(handle, force=True)  # ends the worker running it
+            except Exception:  # noqa: BLE001 - already finished or gone: nothing to end
+                continue
+        self.close()
 
 
 def _ray_trial(fn: TrialFn, spec: TrialSpec) -> dict[str, Any]:

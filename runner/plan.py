@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mpreg.ledger.claims import Claimant
 from mpreg.ledger.errors import MpregError
 from mpreg.ledger.store import Ledger
 
@@ -46,6 +47,9 @@ class Plan:
     interrupted: list[TrialSpec] = field(default_factory=list)  # started, never logged
     total_slots: int = 0
     blinded: bool = False
+    claimant: Claimant | None = None  # who claims the slots (None: this process, at run time)
+    reclaim: bool = False  # take over claims of runners on other hosts (stated gone)
+    held: int = 0  # pending slots left out because another live runner holds them
 
 
 def _env_kwargs(
@@ -101,8 +105,17 @@ def resolve_checkpoints(ledger: Ledger, protocol) -> dict[tuple[str, int], dict[
     return by_key
 
 
-def plan_schedule(ledger: Ledger, limit: int | None = None) -> Plan:
-    """Specs for the pending slots of the locked protocol's schedule, in run order."""
+def plan_schedule(
+    ledger: Ledger,
+    limit: int | None = None,
+    claimant: Claimant | None = None,
+    reclaim: bool = False,
+) -> Plan:
+    """Specs for the pending slots of the locked protocol's schedule, in run order.
+
+    Slots another live runner holds are left out (``ledger.claims``); the session claims each
+    planned slot before running it and skips any that another runner took in the meantime.
+    """
     from mpreg.ledger.protocol import load_protocol
 
     row = ledger.latest_protocol()
@@ -114,8 +127,10 @@ def plan_schedule(ledger: Ledger, limit: int | None = None) -> Plan:
         raise MpregError("the locked protocol has no schedule (mpreg replicate schedule)")
     protocol = load_protocol(row["text"])
     rule = protocol.interruption.rule
-    interrupted = set(ledger.interrupted_slots(pid)) if rule == "record" else set()
-    pending = ledger.pending_slots(pid)
+    me = claimant or Claimant.current()
+    interrupted = set(ledger.interrupted_slots(pid, me, reclaim)) if rule == "record" else set()
+    held = ledger.held_slots(pid, me, reclaim)
+    pending = [s for s in ledger.pending_slots(pid) if s["id"] not in held]
     if limit is not None:  # the limit counts slots to run; interrupted ones are only recorded
         runnable = [s for s in pending if s["id"] not in interrupted][:limit]
         pending = [s for s in pending if s["id"] in interrupted] + runnable
@@ -136,7 +151,8 @@ def plan_schedule(ledger: Ledger, limit: int | None = None) -> Plan:
                             protocol.design.observation),
             run_params=protocol.run_params(cond.name, row["sha256"]),
         ))  # fmt: skip
-    return Plan(specs, pid, rule, lost, len(slots), protocol.blinding.enabled)
+    return Plan(specs, pid, rule, lost, len(slots), protocol.blinding.enabled, me, reclaim,
+                held=len(held))  # fmt: skip
 
 
 def plan_adhoc(

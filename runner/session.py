@@ -1,22 +1,25 @@
 """A run session: execute a plan, log each trial durably as it ends, survive Ctrl-C and kills.
 
-Slots are marked started before their rollout; a trial is appended (one transaction) as soon
-as it ends, in plan order. A rerun after a kill picks up exactly the slots with no trial. The
-first Ctrl-C lets the trials in flight finish and be logged, then stops; a second one stops
-at once, leaving the current slot to the protocol's interruption rule on the next run.
+Before a slot's trial is handed out, its checkpoint is checked and loaded here (the trial
+function's ``prepare``), then the slot is claimed and marked started in one transaction
+(``Ledger.claim_slot``); a slot another runner holds or has logged is skipped, so any number
+of runners on one schedule finish it together, each slot run once. A trial is appended (one
+transaction) as soon as it ends, in plan order. A rerun after a kill picks up exactly the
+slots with no trial and no live claim. The first Ctrl-C lets the trials in flight finish and
+be logged, then stops; a second one, or SIGTERM, stops at once and ends the workers, leaving
+the slots in flight to the protocol's interruption rule on the next run.
 """
 
 from __future__ import annotations
 
 import signal
-import socket
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
-from mpreg.ledger.errors import LedgerError
+from mpreg.ledger.claims import Claimant
 from mpreg.ledger.store import Ledger
 from mpreg.runner.executors import Executor, TrialFn
 from mpreg.runner.plan import Plan, TrialSpec
@@ -32,6 +35,23 @@ class RunSummary:
     successes: Counter = field(default_factory=Counter)
     trials: Counter = field(default_factory=Counter)
     trial_ids: list[int] = field(default_factory=list)
+    skipped: int = 0  # slots another runner claimed or logged first
+    terminated: bool = False  # stopped by SIGTERM: the trials in flight were abandoned
+
+
+class _Terminate(BaseException):
+    """Raised by the SIGTERM handler to leave whatever the session is waiting on."""
+
+
+def _append_slot_trial(ledger: Ledger, record: dict[str, Any]) -> dict[str, Any] | None:
+    """Append a record; None when its slot already has a trial (another runner logged it)."""
+    try:
+        return ledger.append_trial(record)
+    except Exception:
+        sid = record.get("slot_id")
+        if sid is not None and ledger.slot_trial(int(sid)) is not None:
+            return None  # never twice: the trial already logged for this slot stands
+        raise
 
 
 def _interruption_record(spec: TrialSpec, runner: str) -> dict[str, Any]:
@@ -63,49 +83,101 @@ def run_plan(
     progress: ProgressLike | None = None,
     runner: str = "sim",
     on_logged: Callable[[TrialSpec, dict[str, Any]], None] | None = None,
+    prepare: Callable[[TrialSpec], None] | None = None,
 ) -> RunSummary:
-    """Execute a plan's specs and append each trial to the ledger as it ends."""
+    """Execute a plan's specs and append each trial to the ledger as it ends.
+
+    ``prepare(spec)`` (default: ``fn.prepare`` if the trial function has one) runs before the
+    slot is claimed and marked started; an error there leaves the slot untouched.
+    """
     summary = RunSummary()
     progress = progress or ProgressLike()
-    host = socket.gethostname()
-    for spec in plan.interrupted:
-        ledger.append_trial(_interruption_record(spec, runner))
-        summary.interrupted_recorded += 1
+    me = plan.claimant or Claimant.current()
+    prepare = prepare or getattr(fn, "prepare", None)
+    state = {"hits": 0, "writing": False, "term": False}
 
-    def mark(spec: TrialSpec) -> None:
-        if spec.slot_id is not None:
-            ledger.mark_started([spec.slot_id], host=host)
+    def write(op: Callable[[], Any]) -> Any:
+        """A ledger write that SIGTERM does not cut in half (see ``stop_if_terminated``)."""
+        state["writing"] = True
+        try:
+            return op()
+        finally:
+            state["writing"] = False
 
-    hits = {"n": 0}
+    def stop_if_terminated() -> None:
+        if state["term"]:
+            raise _Terminate
+
+    def claim(spec: TrialSpec, start: bool) -> bool:
+        if spec.slot_id is None:
+            return True
+        ok = write(lambda: ledger.claim_slot(spec.slot_id, me, start=start, reclaim=plan.reclaim))
+        summary.skipped += not ok
+        return ok
+
+    def hand_out(spec: TrialSpec) -> bool:
+        if prepare is not None:
+            prepare(spec)
+        ok = claim(spec, start=True)
+        stop_if_terminated()
+        return ok
 
     def on_sigint(_sig, _frame) -> None:
-        hits["n"] += 1
-        if hits["n"] == 1:
+        state["hits"] += 1
+        if state["hits"] == 1:
             executor.stop()
             summary.stopped_early = True
         else:
             raise KeyboardInterrupt
 
+    def on_sigterm(_sig, _frame) -> None:
+        executor.stop()
+        summary.stopped_early = summary.terminated = True
+        if state["writing"]:
+            state["term"] = True
+        else:
+            raise _Terminate
+
     previous = signal.signal(signal.SIGINT, on_sigint)
+    previous_term = signal.signal(signal.SIGTERM, on_sigterm)
+    finished = False
     progress.start(len(plan.specs))
     try:
-        for spec, record in executor.run(plan.specs, fn, submit_hook=mark):
-            try:
-                added = ledger.append_trial(record)
-            except LedgerError as exc:
-                if spec.slot_id is not None and "slot_id" in str(exc).lower():
-                    continue  # another runner logged this slot first: never twice
-                raise
-            summary.logged += 1
-            summary.trial_ids.append(added["id"])
-            key = spec.blind_code if plan.blinded and spec.blind_code else spec.setting
-            summary.trials[key] += 1
-            summary.successes[key] += int(bool(record["success"]))
-            progress.advance(spec, record, summary)
-            if on_logged:
-                on_logged(spec, record)
+        try:
+            for spec in plan.interrupted:
+                if not claim(spec, start=False):
+                    stop_if_terminated()
+                    continue
+                rec = _interruption_record(spec, runner)
+                if write(lambda rec=rec: _append_slot_trial(ledger, rec)) is None:
+                    summary.skipped += 1
+                else:
+                    summary.interrupted_recorded += 1
+                stop_if_terminated()
+            for spec, record in executor.run(plan.specs, fn, submit_hook=hand_out):
+                added = write(lambda record=record: _append_slot_trial(ledger, record))
+                if added is None:
+                    summary.skipped += 1
+                    stop_if_terminated()
+                    continue
+                summary.logged += 1
+                summary.trial_ids.append(added["id"])
+                key = spec.blind_code if plan.blinded and spec.blind_code else spec.setting
+                summary.trials[key] += 1
+                summary.successes[key] += int(bool(record["success"]))
+                progress.advance(spec, record, summary)
+                if on_logged:
+                    on_logged(spec, record)
+                stop_if_terminated()
+            finished = True
+        except _Terminate:
+            pass
     finally:
         signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, previous_term)
         progress.stop()
-        executor.close()
+        if finished and not summary.terminated:
+            executor.close()
+        else:  # SIGTERM, a second Ctrl-C or an error: end the workers, do not wait for them
+            executor.terminate()
     return summary

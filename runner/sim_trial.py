@@ -67,14 +67,37 @@ def _env_for(env_kwargs: dict[str, Any]):
     return env
 
 
+def _exit_with_parent(parent: int, every_s: float = 0.5) -> None:
+    """Watch the parent from a daemon thread; end this worker at once if the parent is gone
+    (killed, even by SIGKILL), so no worker outlives the run that started it."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while True:
+            time.sleep(every_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="mpreg-parent-watch", daemon=True).start()
+
+
 def init_worker(threads: int = 1) -> None:
-    """Process-pool initialiser: one torch thread, ignore SIGINT (the parent handles Ctrl-C)."""
+    """Process-pool initialiser: one torch thread, ignore SIGINT (the parent handles Ctrl-C),
+    exit when the parent does."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _exit_with_parent(os.getppid())
     import torch
 
     torch.set_num_threads(threads)
+
+
+def prepare_sim_trial(spec: TrialSpec) -> None:
+    """Check and load a spec's checkpoint in this process before its slot is marked started,
+    so a refused checkpoint never leaves a started slot behind (cached per checkpoint file)."""
+    load_verified_policy(spec.checkpoint_path, spec.checkpoint_sha256, spec.setting)
 
 
 def run_sim_trial(spec: TrialSpec) -> dict[str, Any]:
@@ -91,6 +114,9 @@ def run_sim_trial(spec: TrialSpec) -> dict[str, Any]:
         if terminated or truncated:
             outcome = info["outcome"]
     return outcome_record(spec, outcome, started, _now(), runner="sim")
+
+
+run_sim_trial.prepare = prepare_sim_trial  # type: ignore[attr-defined]  # run_plan's hook
 
 
 def outcome_record(

@@ -1,15 +1,18 @@
-"""CSV import and export of trials: export writes exactly the columns import reads."""
+"""CSV import and export of trials: export writes exactly the columns import reads, and an
+export imports back field for field (quoted newlines, quotes, commas and long text included)."""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from mpreg.ledger.errors import LedgerError
+from mpreg.ledger.records import InvalidRecordError
+from mpreg.ledger.schema import CSV_FIELD_MAX_CHARS
 from mpreg.ledger.store import Ledger
 from mpreg.ledger.vocabulary import METRICS
 
@@ -21,6 +24,37 @@ OPTIONAL_COLUMNS = (
 EXPORT_COLUMNS = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
 
 
+def _lines(stream: TextIO, numbers: list[int], comments: bool) -> Iterator[str]:
+    """The stream's physical lines, numbering each one handed on in ``numbers``; with
+    ``comments``, ``#`` lines and blank lines outside a quoted field are dropped."""
+    quoted = False  # inside a quoted field that continues on the next line
+    for n, line in enumerate(stream, start=1):
+        if comments and not quoted and (not line.strip() or line.lstrip().startswith("#")):
+            continue
+        if comments and line.count('"') % 2:
+            quoted = not quoted
+        numbers.append(n)
+        yield line
+
+
+def _csv_error(path: Path, exc: csv.Error, line: int) -> LedgerError:
+    """The one-line message for a CSV syntax error in the record that starts on ``line``."""
+    msg = str(exc)
+    if "field larger than field limit" in msg:
+        return LedgerError(
+            f"{path} line {line}: a field is longer than {CSV_FIELD_MAX_CHARS} characters, "
+            "the limit for one CSV field (or a quote is never closed)"
+        )
+    if "unexpected end of data" in msg:
+        return LedgerError(f"{path} line {line}: a quoted field starts here and is never closed")
+    if "expected after" in msg:
+        return LedgerError(
+            f"{path} line {line}: text after a closing quote (a quote inside a quoted field "
+            'is written "")'
+        )
+    return LedgerError(f"{path} line {line}: not valid CSV ({msg})")
+
+
 def read_csv_table(
     path: str | Path,
     required: Sequence[str],
@@ -28,26 +62,38 @@ def read_csv_table(
     comments: bool = False,
     hint: str = "",
 ) -> list[tuple[int, dict[str, str]]]:
-    """Rows of a UTF-8 CSV with a checked header, each with its line number.
+    """Rows of a UTF-8 CSV with a checked header, each with the line number it starts on.
 
-    Refused with one clear message: a missing or non-UTF-8 file, no header, duplicate,
-    missing or (when ``allowed`` is given) unknown columns, a row longer than the header,
-    no rows. ``comments`` skips ``#`` lines and blank lines.
+    Parsed by the ``csv`` module on the open file, so a quoted field keeps its newlines, commas
+    and quotes exactly. Refused with one clear message: a missing or non-UTF-8 file, no
+    header, duplicate, missing or (when ``allowed`` is given) unknown columns, a row longer
+    than the header, a quote never closed, a field over ``CSV_FIELD_MAX_CHARS``, no rows.
+    ``comments`` skips ``#`` lines and blank lines (outside quoted fields).
     """
     path = Path(path)
     if not path.is_file():
         raise LedgerError(f"no such file: {path}")
+    csv.field_size_limit(CSV_FIELD_MAX_CHARS)
+    numbers: list[int] = []  # physical line number of each line the reader has taken
+    records: list[tuple[int, list[str]]] = []
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        with path.open(encoding="utf-8-sig", newline="") as stream:
+            reader = csv.reader(_lines(stream, numbers, comments), strict=True)
+            while True:
+                taken = reader.line_num
+                try:
+                    fields = next(reader)
+                except StopIteration:
+                    break
+                except csv.Error as exc:
+                    start = numbers[taken] if taken < len(numbers) else len(numbers)
+                    raise _csv_error(path, exc, start) from None
+                records.append((numbers[taken], fields))
     except UnicodeDecodeError:
         raise LedgerError(f"{path} is not a UTF-8 CSV file") from None
-    numbered = list(enumerate(text.splitlines(), start=1))
-    if comments:
-        numbered = [(n, ln) for n, ln in numbered if ln.strip() and not ln.lstrip().startswith("#")]
-    if not numbered:
+    if not records:
         raise LedgerError(f"{path} is empty")
-    reader = csv.reader(ln for _, ln in numbered)
-    header = [h.strip() for h in next(reader)]
+    header = [h.strip() for h in records[0][1]]
     dups = sorted({h for h in header if header.count(h) > 1})
     if dups:
         raise LedgerError(f"{path}: duplicate column(s): {', '.join(dups)}")
@@ -59,7 +105,7 @@ def read_csv_table(
         if extra:
             raise LedgerError(f"{path}: unknown column(s): {', '.join(extra)}")
     rows = []
-    for (line_no, _), fields in zip(numbered[1:], reader, strict=False):
+    for line_no, fields in records[1:]:
         if len(fields) > len(header):
             raise LedgerError(f"{path} line {line_no}: more fields than columns")
         rows.append((line_no, dict(zip(header, fields + [""] * (len(header) - len(fields)),
@@ -69,27 +115,32 @@ def read_csv_table(
     return rows
 
 
+def _trial_rows(table: list[tuple[int, dict[str, str]]]) -> list[dict[str, Any]]:
+    return [{k: (v if v != "" else None) for k, v in row.items()} for _, row in table]
+
+
 def read_trial_csv(path: str | Path) -> list[dict[str, Any]]:
     """Read a trial CSV, checking its header; rows are validated by the ledger on import."""
-    table = read_csv_table(path, REQUIRED_COLUMNS, EXPORT_COLUMNS)
-    return [{k: (v if v != "" else None) for k, v in row.items()} for _, row in table]
+    return _trial_rows(read_csv_table(path, REQUIRED_COLUMNS, EXPORT_COLUMNS))
 
 
 def import_csv(ledger: Ledger, path: str | Path) -> list[dict[str, Any]]:
     """Import a trial CSV as a whole: every row is appended, or none is."""
-    rows = read_trial_csv(path)
+    table = read_csv_table(path, REQUIRED_COLUMNS, EXPORT_COLUMNS)
+    rows = _trial_rows(table)
     for r in rows:
-        r.setdefault("runner", "import")
         if r.get("runner") is None:
             r["runner"] = "import"
     try:
         return ledger.append_trials(rows)
-    except LedgerError as exc:
+    except InvalidRecordError as exc:
         msg = str(exc)
-        if msg.startswith("row "):
-            n, rest = msg[4:].split(":", 1)
-            msg = f"line {int(n) + 1}:{rest}"
-        raise LedgerError(f"{Path(path).name}: {msg}; nothing imported") from None
+        if exc.row is not None and len(rows) > 1:
+            msg = msg.removeprefix(f"row {exc.row}: ")
+        line = table[exc.row - 1][0] if exc.row is not None else table[0][0]
+        raise LedgerError(f"{Path(path).name}: line {line}: {msg}; nothing imported") from None
+    except LedgerError as exc:
+        raise LedgerError(f"{Path(path).name}: {exc}; nothing imported") from None
 
 
 def export_rows(ledger: Ledger) -> list[dict[str, Any]]:
@@ -140,9 +191,13 @@ def write_export(
             stream.write(json.dumps(list(rows), indent=2) + "\n")
         else:
             w = csv.writer(stream, lineterminator="\n")
+            # the writer quotes fields with "\n" but not those with a lone "\r" (not in its
+            # line terminator), which a reader would take for a line end: quote those rows
+            quoted = csv.writer(stream, lineterminator="\n", quoting=csv.QUOTE_ALL)
             w.writerow(EXPORT_COLUMNS)
             for r in rows:
-                w.writerow([_cell(r.get(c)) for c in EXPORT_COLUMNS])
+                cells = [_cell(r.get(c)) for c in EXPORT_COLUMNS]
+                (quoted if any("\r" in c for c in cells) else w).writerow(cells)
     finally:
         if path:
             stream.close()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -28,15 +27,19 @@ from mpreg.ledger.chain import GENESIS, correction_hash, trial_hash
 from mpreg.ledger.claims import Claimant, claim_is_live
 from mpreg.ledger.engine import WRITE_OPTION, make_engine, resolve_url, sqlite_path
 from mpreg.ledger.errors import LedgerError
-from mpreg.ledger.vocabulary import CONDITIONS, METRICS, PHASES, RUNNERS, SETTINGS
+from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
+    InvalidRecordError,
+    Vocabulary,
+    check_row,
+    normalise_time,
+    to_int,
+    validate_correction,
+    validate_trial,
+)
+from mpreg.ledger.vocabulary import CONDITIONS, SETTINGS
 
 _PG_LOCK_KEY = 0x6D70726567  # "mpreg"
 CORRECTION_ACTIONS = ("exclude", "relabel")
-_TRIAL_FIELDS = frozenset({
-    "setting", "condition", "seed", "checkpoint", "checkpoint_id", "runner", "operator",
-    "started_at", "ended_at", "success", "abort", "aborted", "abort_reason", "note",
-    "phase_reached", "software_version", "protocol_id", "slot_id", "run_params", *METRICS,
-})  # fmt: skip
 _TRIAL_COLUMNS = tuple(c.name for c in S.trials.columns)
 _STATE_SQL = (
     "SELECT (SELECT id FROM trials ORDER BY id DESC LIMIT 1), "
@@ -49,22 +52,6 @@ _STATE_SQL = (
 def utcnow() -> str:
     """Current UTC time in the ledger's canonical text form."""
     return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-def normalise_time(value: Any) -> str | None:
-    """Parse an ISO-8601 time (naive means UTC) into the canonical UTC text form."""
-    if value is None or value == "":
-        return None
-    if isinstance(value, datetime):
-        dt = value
-    else:
-        try:
-            dt = datetime.fromisoformat(str(value).strip().replace("Z", "+00:00"))
-        except ValueError as exc:
-            raise LedgerError(f"not an ISO-8601 time: {value!r}") from exc
-    if dt.tzinfo is None:
-        dt = dt.replace(tzinfo=UTC)
-    return dt.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 @functools.lru_cache(maxsize=1)
@@ -85,78 +72,6 @@ class VerifyResult:
     head: str
     first_bad_id: int | None = None
     message: str = "chain valid"
-
-
-@dataclass(frozen=True)
-class Vocabulary:
-    """The setting and condition names valid for new trials."""
-
-    settings: tuple[str, ...]
-    conditions: tuple[str, ...]
-
-
-def _bool(value: Any, field: str) -> bool:
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, int) and value in (0, 1):
-        return bool(value)
-    if isinstance(value, str):
-        v = value.strip().lower()
-        if v in ("true", "1"):
-            return True
-        if v in ("false", "0"):
-            return False
-    raise LedgerError(f"{field} must be true/false or 1/0, got {value!r}")
-
-
-def _int(value: Any, field: str) -> int:
-    if isinstance(value, bool):
-        raise LedgerError(f"{field} must be an integer, got {value!r}")
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float) and value.is_integer():
-        return int(value)
-    try:
-        if isinstance(value, str):
-            return int(value.strip())
-    except ValueError:
-        raise LedgerError(f"{field} must be an integer, got {value!r}") from None
-    raise LedgerError(f"{field} must be an integer, got {value!r}")
-
-
-def _float(value: Any, field: str) -> float | None:
-    if value is None or (isinstance(value, str) and value.strip() == ""):
-        return None
-    if isinstance(value, bool):
-        raise LedgerError(f"{field} must be a number, got {value!r}")
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise LedgerError(f"{field} must be a number, got {value!r}") from None
-    if math.isnan(out):
-        return None
-    if not math.isfinite(out):
-        raise LedgerError(f"{field} must be finite, got {value!r}")
-    return out
-
-
-def _json_text(value: Any) -> str | None:
-    """Run parameters as canonical JSON text (a dict is serialised with sorted keys)."""
-    if value is None or value == "":
-        return None
-    if isinstance(value, str):
-        try:
-            value = json.loads(value)
-        except json.JSONDecodeError:
-            raise LedgerError("run_params must be JSON") from None
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
-
-
-def _text(value: Any) -> str | None:
-    if value is None:
-        return None
-    s = str(value)
-    return s if s.strip() != "" else None
 
 
 class Ledger:
@@ -328,6 +243,11 @@ class Ledger:
             "software_version": software_version,
             "external": bool(external),
         }
+        if training_seed is not None:
+            row["training_seed"] = to_int(training_seed, "training_seed", 0, S.SEED_MAX)
+        if iterations is not None:
+            row["iterations"] = to_int(iterations, "iterations", 0, S.ID_MAX)
+        check_row(S.checkpoints, row)
         with self._write() as conn:
             return self._register_checkpoint(conn, row)
 
@@ -358,6 +278,10 @@ class Ledger:
         if isinstance(ref, int) or (
             isinstance(ref, str) and ref.strip().isdigit() and len(ref.strip()) < 8
         ):
+            if isinstance(ref, str) and not ref.strip().isascii():
+                return None
+            if not 1 <= int(ref) <= S.ID_MAX:
+                return None
             row = conn.execute(select(S.checkpoints).where(c.id == int(ref))).first()
         else:
             ref = str(ref).strip().lower()
@@ -382,64 +306,9 @@ class Ledger:
 
     # ----------------------------------------------------------------- trials
     def validate_trial(self, record: Mapping[str, Any], vocab: Vocabulary) -> dict[str, Any]:
-        """Check and normalise one trial record; raises LedgerError naming the bad field."""
-        extra = record.keys() - _TRIAL_FIELDS
-        if extra:
-            raise LedgerError(f"unknown trial field(s): {', '.join(sorted(extra))}")
-        for field in ("setting", "condition", "seed", "success"):
-            if record.get(field) in (None, ""):
-                raise LedgerError(f"trial is missing {field}")
-        setting = str(record["setting"]).strip()
-        condition = str(record["condition"]).strip()
-        if setting not in vocab.settings:
-            raise LedgerError(f"unknown setting {setting!r} (valid: {', '.join(vocab.settings)})")
-        if condition not in vocab.conditions:
-            raise LedgerError(
-                f"unknown condition {condition!r} (valid: {', '.join(vocab.conditions)})"
-            )
-        aborted_raw = record.get("aborted", record.get("abort", False))
-        success = _bool(record["success"], "success")
-        aborted = _bool(aborted_raw if aborted_raw not in (None, "") else False, "abort")
-        if success and aborted:
-            raise LedgerError("a trial cannot both succeed and abort (an abort is a failure)")
-        runner = str(record.get("runner") or "import").strip()
-        if runner not in RUNNERS:
-            raise LedgerError(f"unknown runner {runner!r} (valid: {', '.join(RUNNERS)})")
-        phase = _text(record.get("phase_reached"))
-        if phase is not None and phase not in PHASES:
-            raise LedgerError(f"unknown phase_reached {phase!r} (valid: {', '.join(PHASES)})")
-        out: dict[str, Any] = {
-            "setting": setting,
-            "condition": condition,
-            "seed": _int(record["seed"], "seed"),
-            "runner": runner,
-            "operator": _text(record.get("operator")),
-            "started_at": normalise_time(record.get("started_at")),
-            "ended_at": normalise_time(record.get("ended_at")),
-            "success": success,
-            "aborted": aborted,
-            "abort_reason": _text(record.get("abort_reason")),
-            "note": _text(record.get("note")),
-            "phase_reached": phase,
-            "run_params": _json_text(record.get("run_params")),
-            "software_version": _text(record.get("software_version")) or software_version(),
-            "protocol_id": None
-            if record.get("protocol_id") in (None, "")
-            else _int(record["protocol_id"], "protocol_id"),
-            "slot_id": None
-            if record.get("slot_id") in (None, "")
-            else _int(record["slot_id"], "slot_id"),
-        }
-        for m in METRICS:
-            v = record.get(m)
-            out[m] = v if v is None or type(v) is float and math.isfinite(v) else _float(v, m)
-        if out["started_at"] and out["ended_at"] and out["ended_at"] < out["started_at"]:
-            raise LedgerError("ended_at is before started_at")
-        ref = record.get("checkpoint_id", record.get("checkpoint"))
-        if ref is None or str(ref).strip() == "":
-            raise LedgerError("trial is missing checkpoint")
-        out["_checkpoint_ref"] = ref
-        return out
+        """Check and normalise one trial record (``records.validate_trial``, which holds the
+        rules and the schema's limits); raises LedgerError naming the bad field."""
+        return validate_trial(record, vocab, software_version())
 
     def _resolve_checkpoint(self, conn: Connection, rec: dict[str, Any]) -> int:
         ref = rec.pop("_checkpoint_ref")
@@ -473,13 +342,14 @@ class Ledger:
             cur.execute(_STATE_SQL)
             head_id, head_hash, settings_json, conditions_json = cur.fetchone()
             vocab = self._vocab_from(settings_json, conditions_json)
+            version = software_version()
             clean = []
             for i, r in enumerate(records):
                 try:
-                    clean.append(self.validate_trial(r, vocab))
+                    clean.append(validate_trial(r, vocab, version))
                 except LedgerError as exc:
                     where = f"row {i + 1}: " if len(records) > 1 else ""
-                    raise LedgerError(f"{where}{exc}") from None
+                    raise InvalidRecordError(f"{where}{exc}", row=i + 1) from None
             head = (int(head_id), head_hash) if head_id is not None else None
             added, resolved = self._insert_trials(conn, clean, head)
         # cache checkpoint ids only once the transaction that may have registered them commits
@@ -611,19 +481,12 @@ class Ledger:
         operator: str,
         new_success: bool | None = None,
     ) -> int:
-        """Append a correction (exclude, or relabel the outcome) naming who and why."""
-        if action not in CORRECTION_ACTIONS:
-            raise LedgerError(f"correction action must be one of {', '.join(CORRECTION_ACTIONS)}")
-        if not reason or not reason.strip():
-            raise LedgerError("a correction needs a reason")
-        if not operator or not operator.strip():
-            raise LedgerError("a correction needs an operator")
-        if action == "relabel":
-            if new_success is None:
-                raise LedgerError("relabel needs the corrected outcome (--success true|false)")
-            new_success = _bool(new_success, "success")
-        elif new_success is not None:
-            raise LedgerError("exclude takes no outcome")
+        """Append a correction (exclude, or relabel the outcome) naming who and why; a trial
+        already excluded cannot be excluded again."""
+        fields = validate_correction(
+            trial_id, action, reason, operator, new_success, CORRECTION_ACTIONS
+        )
+        trial_id, new_success = fields["trial_id"], fields["new_success"]
         with self._write() as conn:
             trial = conn.execute(
                 select(S.trials.c.id, S.trials.c.aborted, S.trials.c.hash)
@@ -633,6 +496,15 @@ class Ledger:
                 raise LedgerError(f"no trial with id {trial_id}")
             if action == "relabel" and new_success and trial[1]:
                 raise LedgerError(f"trial {trial_id} aborted; an aborted trial cannot succeed")
+            if action == "exclude":
+                done = conn.execute(
+                    select(S.corrections.c.id).where(S.corrections.c.trial_id == trial_id)
+                    .where(S.corrections.c.action == "exclude").limit(1)
+                ).first()  # fmt: skip
+                if done is not None:
+                    raise LedgerError(
+                        f"trial {trial_id} is already excluded (correction {done[0]})"
+                    )
             new_id = self._next_id(conn, S.corrections)
             last = conn.execute(
                 select(S.corrections.c.hash).order_by(S.corrections.c.id.desc()).limit(1)
@@ -640,8 +512,8 @@ class Ledger:
             prev = last[0] if last is not None and last[0] else GENESIS
             row = {
                 "id": new_id, "trial_id": trial_id, "action": action,
-                "new_success": new_success, "operator": operator.strip(),
-                "reason": reason.strip(), "created_at": utcnow(),
+                "new_success": new_success, "operator": fields["operator"],
+                "reason": fields["reason"], "created_at": utcnow(),
             }  # fmt: skip
             h = correction_hash(prev, row, trial[2])
             conn.execute(S.corrections.insert().values(**row, prev_hash=prev, hash=h))

@@ -41,6 +41,7 @@ def main() -> None:
     ap.add_argument("--override", action="append", default=[], help="TrainConfig key=value")
     ap.add_argument("--policy", action="append", default=[], help="PolicyConfig key=value")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--conditions", default="", help="comma-separated (default: all)")
     ap.add_argument("--tag", default="")
     a = ap.parse_args()
 
@@ -54,10 +55,13 @@ def main() -> None:
     torch.set_num_threads(1)
     proto = load_protocol(Path(a.protocol))
     demos = Path(a.demos)
+    image = preset(a.preset).policy.obs_mode == "image"
     if not any(demos.glob("*.npz")):
         from mpreg.sim.demos import record_demos
 
-        record_demos(demos, n=15, seed=0)
+        size = preset(a.preset).policy.image_size[0]
+        # the pinned demonstrations (same seeds, same trajectories), rendered once if needed
+        record_demos(demos, n=15, seed=0, obs_mode="image" if image else "state", image_size=size)
     w = proto.setting("neither").weights
     weights = LossWeights.from_dict(dict(w))
     if a.eqv is not None:
@@ -75,7 +79,8 @@ def main() -> None:
         t0 = time.perf_counter()
         res = train(cfg, demos, out, "neither", seed, weights, progress=False)
         secs = res.seconds
-        evals = evaluate_checkpoint(res.checkpoint, a.protocol, None, a.n, workers=a.workers)
+        conds = [c for c in a.conditions.split(",") if c] or None
+        evals = evaluate_checkpoint(res.checkpoint, a.protocol, conds, a.n, workers=a.workers)
         row = {
             "tag": tag,
             "preset": a.preset,

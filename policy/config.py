@@ -140,6 +140,8 @@ class PolicyConfig:
     image_feature_dim: int = 64
     spatial_softmax_keypoints: int = 32
     resnet_base_width: int = 64  # 64 = standard ResNet-18 (~11.2M parameters in the trunk)
+    image_trunk: str = "resnet18"  # or "small" (nets.SmallConvTrunk, the cpu-image preset)
+    image_channels: tuple[int, ...] = (32, 32, 64, 64)  # the small trunk's layers
 
     def __post_init__(self) -> None:
         if self.obs_mode not in ("state", "image"):
@@ -157,6 +159,9 @@ class PolicyConfig:
             raise MpregError("relative_scales_m must be positive length scales (m)")
         self.image_size = tuple(self.image_size)
         self.image_crop = tuple(self.image_crop)
+        self.image_channels = tuple(self.image_channels)
+        if self.image_trunk not in ("resnet18", "small"):
+            raise MpregError(f"image_trunk must be 'resnet18' or 'small', got {self.image_trunk!r}")
 
 
 @dataclass
@@ -292,6 +297,34 @@ PRESETS: dict[str, dict[str, Any]] = {
         "lr": 1e-3,
         "warmup_steps": 200,
         "checkpoint_every": 2000,
+        "log_every": 100,
+        "ema_max_decay": 0.999,
+        "num_threads": 1,
+    },
+    # Eye-in-hand RGB (64 px, crop 56) + proprioception, no privileged state, on one CPU
+    # thread: the small GroupNorm trunk with spatial softmax (docs/policy.md, "cpu-image").
+    "cpu-image": {
+        "policy": {
+            "obs_mode": "image",
+            "ddim_clipped_eps": False,
+            "down_dims": [32, 64],
+            "kernel_size": 5,
+            "n_groups": 8,
+            "diffusion_step_embed_dim": 32,
+            "state_hidden": [128],
+            "state_feature_dim": 64,
+            "image_size": [64, 64],
+            "image_crop": [56, 56],
+            "image_feature_dim": 64,
+            "spatial_softmax_keypoints": 32,
+            "image_trunk": "small",
+            "image_channels": [32, 32, 64, 64],
+        },
+        "iterations": 12000,
+        "batch_size": 32,
+        "lr": 1e-3,
+        "warmup_steps": 200,
+        "checkpoint_every": 1000,
         "log_every": 100,
         "ema_max_decay": 0.999,
         "num_threads": 1,

@@ -60,7 +60,11 @@ class DiffusionPolicy(nn.Module):
         self.image_enc: ImageEncoder | None = None
         if cfg.obs_mode == "image":
             self.image_enc = ImageEncoder(
-                cfg.image_feature_dim, cfg.spatial_softmax_keypoints, cfg.resnet_base_width
+                cfg.image_feature_dim,
+                cfg.spatial_softmax_keypoints,
+                cfg.resnet_base_width,
+                cfg.image_trunk,
+                cfg.image_channels,
             )
             per_step += cfg.image_feature_dim
         self.unet = ConditionalUnet1D(

@@ -98,12 +98,42 @@ class SpatialSoftmax(nn.Module):
         return torch.stack([ex, ey], dim=-1).reshape(b, 2 * k)
 
 
-class ImageEncoder(nn.Module):
-    """ResNet-18 (GroupNorm) -> spatial softmax -> linear; input float (B,3,H,W) in [0, 1]."""
+class SmallConvTrunk(nn.Module):
+    """A CPU-sized trunk for the `cpu-image` preset: Conv–GroupNorm–ReLU layers (5×5 stride 2
+    first, then 3×3, stride 2 on every second layer); output (B, channels[-1], H/4, W/4)."""
 
-    def __init__(self, feature_dim: int = 64, num_keypoints: int = 32, base_width: int = 64):
+    def __init__(self, channels: tuple[int, ...] = (32, 32, 64, 64)) -> None:
         super().__init__()
-        self.trunk = ResNet18(base_width)
+        layers: list[nn.Module] = []
+        cin = 3
+        for i, c in enumerate(channels):
+            k, stride = (5, 2) if i == 0 else (3, 2 if i == 2 else 1)
+            layers += [nn.Conv2d(cin, c, k, stride, k // 2, bias=False), _gn(c), nn.ReLU()]
+            cin = c
+        self.net = nn.Sequential(*layers)
+        self.out_channels = cin
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class ImageEncoder(nn.Module):
+    """Trunk (ResNet-18 GN, or the small trunk) -> spatial softmax -> linear; input float
+    (B,3,H,W) in [0, 1]."""
+
+    def __init__(
+        self,
+        feature_dim: int = 64,
+        num_keypoints: int = 32,
+        base_width: int = 64,
+        trunk: str = "resnet18",
+        channels: tuple[int, ...] = (32, 32, 64, 64),
+    ):
+        super().__init__()
+        self.trunk = ResNet18(base_width) if trunk == "resnet18" else SmallConvTrunk(channels)
         self.pool = SpatialSoftmax(self.trunk.out_channels, num_keypoints)
         self.out = nn.Linear(2 * num_keypoints, feature_dim)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))

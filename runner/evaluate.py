@@ -66,13 +66,18 @@ def evaluate_checkpoint(
     """Success per condition of a checkpoint, ``n`` rollouts each, under a protocol's criteria."""
     from mpreg.analysis.intervals import wilson
     from mpreg.ledger.protocol import load_protocol
+    from mpreg.policy.checkpoint import read_checkpoint
 
     proto = load_protocol(Path(protocol))
     names = conditions or list(proto.condition_names)
+    meta = read_checkpoint(checkpoint)["meta"]
+    obs_mode = meta.get("obs_mode", "state")  # the policy's sensing, not the protocol's
     jobs = []
     for c in names:
         cond = proto.condition(c)
-        env = _env_kwargs(proto.env_criteria(), c, cond.magnitudes, proto.design.observation)
+        env = _env_kwargs(proto.env_criteria(), c, cond.magnitudes, obs_mode)
+        if obs_mode == "image":
+            env["image_size"] = int(meta["config"]["policy"]["image_size"][0])
         jobs += [(str(checkpoint), env, seed0 + i) for i in range(n)]
     if workers > 1:
         import multiprocessing as mp

@@ -85,14 +85,25 @@ def test_resume_after_interruption_matches_uninterrupted(demos, tmp_path):
         train(cfg, demos, tmp_path / "b", "jerk_only", 2, weights=w, progress=False)
 
 
-def test_image_observations_train_and_act(tmp_path):
+@pytest.mark.parametrize(
+    "image_policy",
+    [
+        {"resnet_base_width": 8},
+        {"image_trunk": "small", "image_channels": [8, 8, 16, 16]},  # the cpu-image trunk
+    ],
+)
+def test_image_observations_train_and_act(tmp_path, image_policy):
     from mpreg.policy.synthetic import make_demos
 
     ds = make_demos(n_episodes=2, length=20, seed=1, image=True, image_size=40)
     cfg = preset("smoke", iterations=3).replace(
-        policy={"obs_mode": "image", "image_crop": [32, 32], "resnet_base_width": 8}
+        policy={"obs_mode": "image", "image_crop": [32, 32], **image_policy}
     )
     res = train(cfg, ds, tmp_path, "neither", 0, progress=False)
+    trunk = load_policy(res.checkpoint).model.image_enc.trunk
+    assert type(trunk).__name__ == (
+        "SmallConvTrunk" if image_policy.get("image_trunk") else "ResNet18"
+    )
     runner = load_policy(res.checkpoint)
     ep = ds.episodes[0]
     runner.reset(seed=0)

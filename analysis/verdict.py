@@ -23,7 +23,6 @@ The verdict refuses while ``conformance.check`` finds violations, unless
 
 from __future__ import annotations
 
-import csv
 import math
 import warnings
 from collections import defaultdict
@@ -58,15 +57,14 @@ class VerdictRefused(MpregError):
 
 
 def read_counts(path: Any) -> dict[str, tuple[int, int]]:
-    """setting -> (successes, trials) from a counts CSV (``#`` lines are comments)."""
-    with open(path, encoding="utf-8", newline="") as f:
-        lines = [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
-    out: dict[str, tuple[int, int]] = {}
-    for row in csv.DictReader(lines):
-        if row.get("condition"):
-            continue
-        out[row["setting"].strip()] = (int(row["successes"]), int(row["trials"]))
-    return out
+    """setting -> (successes, trials) of a counts CSV's pooled rows (rows with a condition are
+    left out), read and validated by the one counts-file reader, ``analysis.counts``."""
+    from mpreg.analysis.counts import read_counts_csv, validate_rows
+
+    pooled = [r for r in read_counts_csv(path) if not r.get("condition")]
+    return {
+        r["setting"]: (r["successes"], r["trials"]) for r in validate_rows(pooled, what=str(path))
+    }
 
 
 def original_counts(protocol: Any) -> dict[str, tuple[int, int]]:

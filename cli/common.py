@@ -34,6 +34,7 @@ class Format(str, Enum):
     json = "json"
 
 
+# The one --format option of every command that prints data (table, csv or json on stdout).
 FormatOpt = Annotated[Format, typer.Option("--format", "-f", help="Output format on stdout.")]
 
 
@@ -82,6 +83,38 @@ def emit_rows(
 def emit_json(obj: Any) -> None:
     """Write one JSON document to stdout."""
     sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
+
+
+def _flat(row: dict[str, Any]) -> dict[str, Any]:
+    """A row whose nested values (dicts, lists) are compact JSON text, for one CSV cell."""
+    return {
+        k: json.dumps(v, separators=(",", ":"), default=str) if isinstance(v, dict | list) else v
+        for k, v in row.items()
+    }
+
+
+def emit_output(
+    fmt: Format | str,
+    doc: Any,
+    rows: Sequence[dict[str, Any]] = (),
+    columns: Sequence[str] | None = None,
+    table: Callable[[], None] | None = None,
+    title: str | None = None,
+) -> None:
+    """A command's result on stdout in its ``--format`` (``FormatOpt``), alike for every command.
+
+    json: ``doc``, the whole result; csv: ``rows``, the command's main table (nested values
+    as JSON text); table: ``table()``, the command's own layout, else ``rows`` as a table.
+    """
+    fmt = Format(fmt)
+    if fmt is Format.json:
+        emit_json(doc)
+    elif fmt is Format.csv:
+        emit_rows([_flat(r) for r in rows], Format.csv, columns)
+    elif table is not None:
+        table()
+    else:
+        emit_rows(rows, Format.table, columns, title=title)
 
 
 def note(message: str) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import App, emit_json, note
+from mpreg.cli.common import App, Format, FormatOpt, emit_output, emit_rows, note
 
 demos_app = App(help="Scripted demonstrations in the MuJoCo stand-in cell.")
 
@@ -42,28 +42,36 @@ def record(
 
 
 @demos_app.command("info")
-def info(directory: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
-    """Verify a dataset's hash and print a JSON summary."""
+def info(
+    directory: Annotated[Path, typer.Argument(help="Dataset directory.")],
+    fmt: FormatOpt = Format.json,
+) -> None:
+    """Verify a dataset's hash and print a summary (JSON by default)."""
     from mpreg.sim.demos import load_demos
 
     ds = load_demos(directory)
     lengths = [int(e["action"].shape[0]) for e in ds.episodes]
-    emit_json(
-        {
-            "path": str(directory),
-            "dataset_sha256": ds.sha256,
-            "n_episodes": len(ds),
-            "obs_mode": ds.meta.get("obs_mode"),
-            "condition": ds.meta.get("condition"),
-            "policy_hz": ds.meta.get("policy_hz"),
-            "state_dim": len(ds.meta.get("state_names", [])),
-            "action_dim": len(ds.meta.get("action_names", [])),
-            "steps_total": sum(lengths),
-            "steps_min": min(lengths),
-            "steps_max": max(lengths),
-            "attempts": len(ds.attempts),
-            "software": ds.meta.get("software"),
-        }
+    doc = {
+        "path": str(directory),
+        "dataset_sha256": ds.sha256,
+        "n_episodes": len(ds),
+        "obs_mode": ds.meta.get("obs_mode"),
+        "condition": ds.meta.get("condition"),
+        "policy_hz": ds.meta.get("policy_hz"),
+        "state_dim": len(ds.meta.get("state_names", [])),
+        "action_dim": len(ds.meta.get("action_names", [])),
+        "steps_total": sum(lengths),
+        "steps_min": min(lengths),
+        "steps_max": max(lengths),
+        "attempts": len(ds.attempts),
+        "software": ds.meta.get("software"),
+    }
+    fields = [{"field": k, "value": v} for k, v in doc.items()]
+    emit_output(
+        fmt,
+        doc,
+        [doc],
+        table=lambda: emit_rows(fields, "table", ["field", "value"], title=str(directory)),
     )
 
 

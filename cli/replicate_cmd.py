@@ -1,29 +1,30 @@
 """`mpreg replicate ...`: lock a preregistered protocol, schedule it, check it, judge it.
 
-Every command takes ``--format table|json`` (JSON carries the same content as the tables,
-unrounded) and ``--ledger URL``. Heavy imports (statsmodels, scipy) happen inside commands.
+Every command takes ``--format table|csv|json`` (``cli.common.FormatOpt``: JSON carries the
+whole result, unrounded; CSV the command's main table) and ``--ledger URL``. Heavy imports
+(statsmodels, scipy) happen inside commands.
 """
 
 from __future__ import annotations
 
 import sys
-from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import App, LedgerOpt, emit_json, emit_rows, fail, note
+from mpreg.cli.common import (
+    App,
+    Format,
+    FormatOpt,
+    LedgerOpt,
+    emit_output,
+    emit_rows,
+    fail,
+    note,
+)
 
 app = App(help="Preregistered replication: lock a protocol, schedule, check, verdict, power.")
-
-
-class Fmt(str, Enum):
-    table = "table"
-    json = "json"
-
-
-FmtOpt = Annotated[Fmt, typer.Option("--format", "-f", help="Output format on stdout.")]
 
 
 def _open(url: str, create: bool = False):
@@ -63,7 +64,7 @@ def init(
         int | None, typer.Option("--amends", help="Id of the locked protocol this amends.")
     ] = None,
     reason: Annotated[str | None, typer.Option("--reason", help="Why (amendments).")] = None,
-    fmt: FmtOpt = Fmt.table,
+    fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
     """Validate a protocol and lock it in the ledger: canonical text, sha256, UTC time."""
@@ -77,12 +78,13 @@ def init(
         "version": proto.version, "amends_id": lp.amends_id,
         "amendment_reason": lp.amendment_reason,
     }  # fmt: skip
-    if fmt is Fmt.json:
-        emit_json(info)
-        return
-    what = f"amendment of protocol {amends}" if amends is not None else "protocol"
-    note(f"locked {what} {lp.id}: {proto.title} v{proto.version} at {lp.locked_at}")
-    typer.echo(lp.sha256)
+
+    def table() -> None:
+        what = f"amendment of protocol {amends}" if amends is not None else "protocol"
+        note(f"locked {what} {lp.id}: {proto.title} v{proto.version} at {lp.locked_at}")
+        typer.echo(lp.sha256)
+
+    emit_output(fmt, info, [info], table=table)
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -91,7 +93,7 @@ def schedule(
     unblind: Annotated[
         bool, typer.Option("--unblind", help="Show setting names (not for the evaluator).")
     ] = False,
-    fmt: FmtOpt = Fmt.table,
+    fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
     """Build and store the trial slots of the locked protocol (shows the stored one if any)."""
@@ -111,15 +113,15 @@ def schedule(
     if unblind:
         cols.insert(4, "setting")
     rows = [{c: s[c] for c in cols} for s in slots]
-    if fmt is Fmt.json:
-        emit_json(
-            {"protocol_id": lp.id, "sha256": lp.sha256, "blinded": not unblind, "slots": rows}
-        )
-    else:
-        emit_rows(rows, "table", cols, title=f"schedule of protocol {lp.id} ({len(rows)} slots)")
+    doc = {"protocol_id": lp.id, "sha256": lp.sha256, "blinded": not unblind, "slots": rows}
+    title = f"schedule of protocol {lp.id} ({len(rows)} slots)"
+    emit_output(fmt, doc, rows, cols, title=title)
 
 
 # ----------------------------------------------------------------------------- check
+DEVIATION_COLUMNS = ["severity", "kind", "trials", "message"]
+
+
 def _deviation_rows(devs: list[Any]) -> list[dict[str, Any]]:
     return [
         {"severity": d["severity"], "kind": d["kind"], "trials": _ranges(d["trials"]),
@@ -133,7 +135,7 @@ def check(
     protocol_id: Annotated[
         int | None, typer.Option("--protocol-id", help="Default: the protocol in force.")
     ] = None,
-    fmt: FmtOpt = Fmt.table,
+    fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
     """List every deviation from the locked protocol; exit 1 on any violation."""
@@ -152,17 +154,16 @@ def check(
             pid, sha = row["id"], row["sha256"]
     counts = summary(devs)
     dicts = [d.to_dict() for d in devs]
-    if fmt is Fmt.json:
-        emit_json({"protocol_id": pid, "sha256": sha, **counts, "deviations": dicts})
-    else:
-        title = (
-            f"protocol {pid}: {counts['violations']} violation(s), {counts['warnings']} warning(s)"
-        )
+    title = f"protocol {pid}: {counts['violations']} violation(s), {counts['warnings']} warning(s)"
+
+    def table() -> None:
         if dicts:
-            emit_rows(_deviation_rows(dicts), "table", ["severity", "kind", "trials", "message"],
-                      title=title)  # fmt: skip
+            emit_rows(_deviation_rows(dicts), "table", DEVIATION_COLUMNS, title=title)
         else:
             typer.echo(f"{title}: the ledger conforms to the protocol")
+
+    doc = {"protocol_id": pid, "sha256": sha, **counts, "deviations": dicts}
+    emit_output(fmt, doc, _deviation_rows(dicts), DEVIATION_COLUMNS, table=table)
     if counts["violations"]:
         raise typer.Exit(1)
 
@@ -175,7 +176,7 @@ def verdict(
         typer.Option("--allow-deviations", help="Run the analysis despite violations."),
     ] = False,
     protocol_id: Annotated[int | None, typer.Option("--protocol-id")] = None,
-    fmt: FmtOpt = Fmt.table,
+    fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
     """The preregistered primary and secondary analyses, compared with the original study."""
@@ -187,17 +188,13 @@ def verdict(
             result = run_verdict(lg, protocol_id, allow_deviations=allow_deviations)
         except VerdictRefused as exc:
             dicts = [d.to_dict() for d in exc.deviations]
-            if fmt is Fmt.json:
-                emit_json({"refused": True, "reason": str(exc), "deviations": dicts})
-            else:
-                emit_rows(_deviation_rows([d for d in dicts if d["severity"] == "violation"]),
-                          "table", ["severity", "kind", "trials", "message"],
-                          title="violations")  # fmt: skip
+            bad = _deviation_rows([d for d in dicts if d["severity"] == "violation"])
+            doc = {"refused": True, "reason": str(exc), "deviations": dicts}
+            emit_output(fmt, doc, bad, DEVIATION_COLUMNS, title="violations")
             raise fail(str(exc), code=1) from None
-    if fmt is Fmt.json:
-        emit_json(result)
-        return
-    _print_verdict(result)
+    rows = [{k: v for k, v in h.items() if not isinstance(v, dict | list)}
+            for h in result["hypotheses"]]  # fmt: skip
+    emit_output(fmt, result, rows, table=lambda: _print_verdict(result))
 
 
 def _print_verdict(r: dict[str, Any]) -> None:
@@ -254,8 +251,7 @@ def _print_verdict(r: dict[str, Any]) -> None:
         title = f"deviations: {r['violations']} violation(s), {r['warnings']} warning(s)"
         if r["allowed_deviations"]:
             title += " -- analysis run with --allow-deviations"
-        emit_rows(_deviation_rows(r["deviations"]), "table",
-                  ["severity", "kind", "trials", "message"], title=title)  # fmt: skip
+        emit_rows(_deviation_rows(r["deviations"]), "table", DEVIATION_COLUMNS, title=title)
     for n in r["notes"]:
         typer.echo(f"note: {n}")
 
@@ -273,7 +269,7 @@ def power(
     n: Annotated[
         int | None, typer.Option("--n", help="Trials per arm (default: protocol's, else 80).")
     ] = None,
-    fmt: FmtOpt = Fmt.table,
+    fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
     """Sample size per arm and power of the primary hypothesis, over a range of effects."""
@@ -306,9 +302,10 @@ def power(
             if p0 is None and p1 is None
             else "given on the command line",
         )
-    if fmt is Fmt.json:
-        emit_json(res)
-        return
+    emit_output(fmt, res, res["effects"], table=lambda: _print_power(res))
+
+
+def _print_power(res: dict[str, Any]) -> None:
     head = (
         f"power: p0 {res['p0']:.4g} -> p1 {res['p1']:.4g} (h = {res['effect_size_h']:.4f}), "
         f"alpha {res['alpha']:g}, {res['trials_per_arm']} trials per arm; primary hypothesis "

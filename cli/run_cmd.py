@@ -5,11 +5,11 @@ from __future__ import annotations
 import os
 import sys
 from enum import Enum
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import LedgerOpt, emit_json, fail, note
+from mpreg.cli.common import Format, FormatOpt, LedgerOpt, emit_output, emit_rows, fail, note
 
 
 class RunnerKind(str, Enum):
@@ -64,6 +64,7 @@ def run(
         None
     ),
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    fmt: FormatOpt = Format.json,
     ledger: LedgerOpt = "sqlite:///mpreg.db",
 ) -> None:
     """Run trials and append each to the ledger as it ends (resumable; Ctrl-C stops cleanly)."""
@@ -87,7 +88,7 @@ def run(
                 note(f"nothing to run: {plan.held} pending slot(s) are held by other runners")
             else:
                 note("nothing to run: every scheduled slot is logged")
-            emit_json({"logged": 0, "held": plan.held, "head": lg.quoted_head()})
+            _emit_summary(fmt, {"logged": 0, "held": plan.held, "head": lg.quoted_head()})
             return
         if runner is RunnerKind.sim:
             from mpreg.runner.executors import make_executor
@@ -121,7 +122,7 @@ def run(
             if close is not None:
                 close()
         head = lg.quoted_head()
-    emit_json({
+    _emit_summary(fmt, {
         "logged": summary.logged,
         "interrupted_recorded": summary.interrupted_recorded,
         "stopped_early": summary.stopped_early,
@@ -136,6 +137,20 @@ def run(
     if summary.stopped_early:
         note("stopped by Ctrl-C after logging the trials in flight; rerun to continue")
         sys.exit(130)
+
+
+def _emit_summary(fmt: Format, doc: dict[str, Any]) -> None:
+    """What the run logged: JSON (the default), one CSV row (per-setting counts as JSON text),
+    or a table of the trials and successes per setting, then the ledger head."""
+
+    def table() -> None:
+        trials, wins = doc.get("trials") or {}, doc.get("successes") or {}
+        rows = [{"setting": s, "successes": wins.get(s, 0), "trials": n} for s, n in trials.items()]
+        if rows:
+            emit_rows(rows, "table", ["setting", "successes", "trials"], title="logged this run")
+        typer.echo(f"logged {doc['logged']} trials; head {doc['head']}")
+
+    emit_output(fmt, doc, [doc], table=table)
 
 
 def register(app: typer.Typer) -> None:

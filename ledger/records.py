@@ -120,7 +120,7 @@ def to_float(value: Any, field: str, nonnegative: bool = False) -> float | None:
         raise LedgerError(f"{field} must be a finite number, got {_show(value)}")
     if nonnegative and out < 0:
         raise LedgerError(f"{field} must not be negative, got {out!r}")
-    return out
+    return out if out != 0.0 else 0.0  # -0.0 reads back from SQLite as 0.0
 
 
 def check_text(value: str, field: str, max_chars: int = S.TEXT_MAX_CHARS) -> str:
@@ -279,8 +279,11 @@ def validate_trial(
         v = record.get(m)
         if not (v is None or type(v) is float and math.isfinite(v)):
             v = to_float(v, m)
-        if v is not None and v < 0 and m in _NONNEG:
-            raise LedgerError(f"{m} must not be negative, got {v!r}")
+        if v is not None and v <= 0.0:
+            if v < 0.0 and m in _NONNEG:
+                raise LedgerError(f"{m} must not be negative, got {v!r}")
+            if v == 0.0:
+                v = 0.0  # not -0.0: SQLite reads it back as 0.0, which would break the hash
         out[m] = v
     if out["started_at"] and out["ended_at"] and out["ended_at"] < out["started_at"]:
         raise LedgerError("ended_at is before started_at (a negative duration)")

@@ -319,3 +319,16 @@ def validate_correction(
     operator = check_text(str(operator).strip(), "operator", _max_len(S.corrections, "operator"))
     return {"trial_id": trial_id, "action": action, "reason": reason, "operator": operator,
             "new_success": new_success}  # fmt: skip
+
+
+def validate_protocol(
+    title: str, version: str, sha256: str, text: str, settings: Any, conditions: Any,
+    amendment_reason: str | None,
+) -> None:  # fmt: skip
+    """Refuse a protocol to lock whose fields or names a backend could not store as given (a
+    name longer than a trial's setting or condition column could never be logged)."""
+    check_row(S.protocols, {"title": title, "version": version, "sha256": sha256,
+                            "text": text, "amendment_reason": amendment_reason})  # fmt: skip
+    for kind, names in (("setting", settings), ("condition", conditions)):
+        for name in names:
+            check_text(str(name), f"{kind} name {_show(name)}", _max_len(S.trials, kind))

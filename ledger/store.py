@@ -34,6 +34,7 @@ from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
     normalise_time,
     to_int,
     validate_correction,
+    validate_protocol,
     validate_trial,
 )
 from mpreg.ledger.vocabulary import CONDITIONS, SETTINGS
@@ -678,6 +679,7 @@ class Ledger:
         amendment_reason: str | None = None,
     ) -> int:
         """Store a protocol's canonical text and hash with the UTC lock time; immutable."""
+        validate_protocol(title, version, sha256, text_, settings, conditions, amendment_reason)
         with self._write() as conn:
             dup = conn.execute(
                 select(S.protocols.c.id).where(S.protocols.c.sha256 == sha256)

@@ -260,3 +260,22 @@ def test_times_before_year_1000_read_back(ledger_url, make_trial):
     with Ledger.init(ledger_url) as lg:
         lg.append_trial(make_trial(started_at="0999-05-01T00:00:00Z"))
         assert lg.trials()[0]["started_at"] == "0999-05-01T00:00:00.000000Z"
+
+
+def test_protocol_fields_and_names_limited(ledger_url):
+    """A protocol is refused before locking if a backend could not store it (a TOML string
+    may spell NUL as \\u0000) or if its names could never be logged with a trial."""
+    args = {"text_": "x", "sha256": "b" * 64, "title": "t", "version": "1",
+            "settings": ["full"], "conditions": ["seen"]}  # fmt: skip
+    with Ledger.init(ledger_url) as lg:
+        for change, message in [
+            ({"title": "a\x00b"}, "title contains a NUL"),
+            ({"version": "9" * 65}, "version is longer than 64"),
+            ({"settings": ["s" * 65]}, "setting name .* is longer than 64"),
+            ({"conditions": ["dim\x00"]}, "condition name .* contains a NUL"),
+        ]:
+            with pytest.raises(LedgerError, match=message):
+                lg.lock_protocol(**{**args, **change})
+        assert lg.protocols() == []
+        lg.lock_protocol(**{**args, "settings": ["s" * 64]})
+        assert len(lg.protocols()) == 1

@@ -21,7 +21,9 @@ FACTORIAL: dict[str, tuple[bool, bool]] = {
 
 CONDITIONS: tuple[str, ...] = ("seen", "geometry", "pose", "lighting")
 
-RUNNERS: tuple[str, ...] = ("sim", "real", "import")
+# "rehearsal": the real-robot path run against the AUBO simulator (runner.sim_aubo); never
+# robot data, and never part of a protocol's analysis (analysis.conformance).
+RUNNERS: tuple[str, ...] = ("sim", "real", "import", "rehearsal")
 
 # Executed-motion metrics stored with each trial (all nullable), with units.
 METRICS: dict[str, str] = {

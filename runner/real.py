@@ -224,8 +224,13 @@ def rollout(
     gripper.command(False)
     policy.reset(seed=spec.seed)
     t0 = clock()
+    # One fixed-rate schedule for the whole rollout (the time the policy and the state reads
+    # take is absorbed by the sleeps, so the stream keeps the controller's rate); a stream
+    # more than the controller's lookahead behind restarts it rather than bursting targets.
+    catch_up = max(float(backend.config.lookahead_time), dt)
     try:
         backend.start_servo()
+        next_t = clock()
         while log.ticks < max_ticks and log.abort_reason is None and not log.seated:
             opening = float(gripper.opening())
             if obs_mode == "state":
@@ -245,7 +250,6 @@ def rollout(
                 p_t, r_t, p_now, r_now, act, MAX_TARGET_LEAD_M, MAX_TARGET_LEAD_RAD
             )
             gripper.command(closed)
-            next_t = clock()
             for k in range(1, n_ctrl + 1):
                 f = k / n_ctrl
                 backend.servo(
@@ -255,6 +259,8 @@ def rollout(
                 pause = next_t - clock()
                 if pause > 0:
                     sleep(pause)
+                elif pause < -catch_up:  # too far behind to catch up: restart the schedule
+                    next_t = clock()
                 p_now, r_now = backend.tcp_pose()
                 wrench = backend.wrench() - bias
                 log.ticks += 1

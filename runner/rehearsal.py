@@ -150,8 +150,12 @@ class RehearsalOperator(OperatorConsole):
         return answer
 
     def _answer(self, _shown: str = "") -> str:
-        prompt, truth = self._prompt, self.cell.truth()
-        self.say("")  # the scripted answer is not echoed; end the prompt line
+        answer = self._decide(self._prompt, self.cell.truth())
+        self.say(f"{answer}   [scripted operator]")  # shown where a person's typing would be
+        return answer
+
+    @staticmethod
+    def _decide(prompt: str, truth: dict[str, Any]) -> str:
         if prompt.startswith("Outcome"):
             if truth["success"]:
                 return "s"
@@ -455,7 +459,7 @@ def scratch_ledger(source_url: str, scratch_url: str) -> tuple[int, Any]:
 def rehearse(
     source_url: str,
     scratch_url: str,
-    block: int = 1,
+    block: int | None = None,
     paced: bool = False,
     calibration: str | None = None,
     calibration_error_m: float = 0.001,
@@ -467,7 +471,8 @@ def rehearse(
     max_missed_fraction: float = 0.01,
     compare_sim: bool = True,
 ) -> RehearsalResult:
-    """Run the protocol's ``block`` through the real path against the simulator, in a scratch
+    """Run the protocol's ``block`` (default: its first) through the real path against the
+    simulator, in a scratch
     ledger, and judge it: every slot logged, no controller or runner error, the connection
     check passed, (paced) at most ``max_missed_fraction`` of the servo targets late; the sim
     runner's outcomes on the same slots are reported next to the rehearsal's."""
@@ -479,12 +484,15 @@ def rehearse(
     pid, _protocol = scratch_ledger(source_url, scratch_url)
     cell = SimAuboCell(paced=paced)
     with Ledger.open(scratch_url) as lg:
-        slots = [s for s in lg.slots(pid) if int(s["block"]) == int(block)]
+        every = lg.slots(pid)
+        if block is None:
+            block = min(int(s["block"]) for s in every)
+        slots = [s for s in every if int(s["block"]) == int(block)]
         if not slots:
             raise MpregError(f"the protocol's schedule has no block {block}")
         n = len(slots) if limit is None else min(limit, len(slots))
         first = min(int(s["position"]) for s in slots)
-        before = sum(1 for s in lg.slots(pid) if int(s["position"]) < first)
+        before = sum(1 for s in every if int(s["position"]) < first)
         plan = plan_schedule(lg, limit=before + n)
         specs = [s for s in plan.specs if s.slot_id in {int(x["id"]) for x in slots}][:n]
         plan = Plan(specs, protocol_id=plan.protocol_id, blinded=plan.blinded,
@@ -497,7 +505,7 @@ def rehearse(
         try:
             fn.preflight(plan.specs)
             if before:  # earlier blocks: not rehearsed, but their slots must not stay pending
-                raise MpregError(f"block {block} is not the schedule's first; rehearse block 1")
+                raise MpregError(f"block {block} is not the schedule's first block")
             t0 = time.monotonic()
             run_plan(lg, plan, SerialExecutor(), fn, runner=REHEARSAL)
             wall = time.monotonic() - t0
@@ -617,3 +625,35 @@ def format_summary(s: dict[str, Any]) -> list[str]:
     for name, ok in s["checks"].items():
         lines.append(f"  [{'ok' if ok else 'FAIL'}] {name}")
     return lines
+
+
+def cli_trial_fn(
+    ledger: Any,
+    plan: Any,
+    manual: bool,
+    calibration: str | None,
+    operator: str | None,
+    paced: bool = False,
+    calibration_error_mm: float = 0.0,
+    interactive: bool = False,
+) -> Any:
+    """``mpreg run --runner real --robot sim``: the real path against the simulator.
+
+    Refused for ``--manual`` (there is nothing to rehearse) and for scheduled slots of a ledger
+    that already holds real-robot trials (a rehearsal must not take a robot study's slots;
+    ``mpreg rehearse`` uses a scratch ledger)."""
+    if manual:
+        raise MpregError("--manual logs a robot driven by other means: not with --robot sim")
+    if any(s.slot_id is not None for s in plan.specs) and ledger.trials(runner="real", limit=1):
+        raise MpregError(
+            "this ledger holds real-robot trials: rehearsal trials would take its slots; "
+            "use `mpreg rehearse` (a scratch ledger) or an ad-hoc sweep"
+        )
+    return make_rehearsal_fn(
+        SimAuboCell(paced=paced),
+        calibration=calibration,
+        calibration_error_m=calibration_error_mm / 1000.0,
+        interactive=interactive,
+        blinded=plan.blinded,
+        operator=operator,
+    )

@@ -8,9 +8,12 @@ and answers them from the physics of the sim cell (:class:`mpreg.sim.env.Inserti
   impedance controller (:meth:`InsertionEnv.control_tick`, the sim's own control law) toward
   the pose, with the feed-forward velocity of the streamed targets; the ``gain`` picks the
   stiff or the soft gains (``AuboConfig.stiff_gain`` / ``soft_gain``). Simulated time advances
-  by ``t`` with each call; ``paced=True`` also holds the stream to wall-clock (a call more than
-  ``queue_ticks`` periods early gets code 2, "queue full", as from the controller) and records
-  each call's lateness, so the runner's real-time loop is exercised.
+  by ``t`` with each call. ``paced=True`` holds the stream to wall-clock, so the runner's
+  real-time loop is exercised: the controller consumes one target per period from the first
+  one on; a call more than ``queue_ticks`` periods early gets code 2 ("queue full"), and a
+  target later than its period plus ``lookahead_time`` is a missed deadline (the controller
+  ran dry; its schedule restarts from that target). Each target still runs in the period it
+  arrives: the controller's lookahead delay and filtering are not modelled.
 - ``getTcpPose`` / ``getJointPositions`` / ``forwardKinematics`` / ``getTcpForceSensors`` come
   from the physics in AUBO's conventions: base frame, metres, RPY radians with
   ``R = Rz Ry Rx``, the wrench in the sensor (flange) frame, payload compensated as in the sim.
@@ -69,9 +72,11 @@ class ServoTiming:
     arrivals: list[float] = field(default_factory=list)
     lateness: list[float] = field(default_factory=list)  # s after the target's period began
     queue_full: int = 0
+    missed: int = 0
 
     def summary(self, dt: float) -> dict[str, Any]:
-        """Period percentiles (ms) and missed deadlines (a target later than its period)."""
+        """Period percentiles (ms) and missed deadlines (targets later than their period plus
+        the lookahead time: the controller would have run out of targets)."""
         a = np.asarray(self.arrivals, dtype=float)
         late = np.asarray(self.lateness, dtype=float)
         periods = np.diff(a) * 1000.0 if a.size > 1 else np.zeros(0)
@@ -84,7 +89,7 @@ class ServoTiming:
             "targets": int(a.size),
             "period_ms": {**pct, "max": float(periods.max()) if periods.size else None},
             "nominal_period_ms": dt * 1000.0,
-            "missed_deadlines": int((late > dt).sum()),
+            "missed_deadlines": int(self.missed),
             "max_lateness_ms": float(late.max() * 1000.0) if late.size else None,
             "queue_full_replies": int(self.queue_full),
         }
@@ -194,7 +199,7 @@ class SimAuboCell:
         if on and not self._servo:
             self._prev = self.tcp()  # the commanded target starts at the TCP, at rest
             self.timing = ServoTiming()
-            self._wall0 = self.wall_clock()
+            self._wall0: float | None = None
             self._tick0 = self._ticks
         elif not on and self._servo and self.timing.arrivals:
             self.sessions.append(self.timing.summary(self.dt))
@@ -207,7 +212,9 @@ class SimAuboCell:
         """``stopLine``: the stream ends; the sim arm holds where it is (no more periods)."""
         self._stopped = True
 
-    def servo_cartesian(self, pose: Sequence[float], t: float, gain: float) -> int:
+    def servo_cartesian(
+        self, pose: Sequence[float], t: float, gain: float, lookahead: float = 0.0
+    ) -> int:
         """One controller period toward ``pose``; 0, or an error code (see the constants)."""
         if self._stop_reason is not None:
             return PROTECTIVE_STOP
@@ -215,15 +222,20 @@ class SimAuboCell:
             return NOT_IN_SERVO
         if abs(float(t) - self.dt) > 1e-9:
             return BAD_PERIOD
-        k = self._ticks - self._tick0  # this target's period within the servo session
         if self.paced:
             now = self.wall_clock()
+            if self._wall0 is None:  # the controller's schedule starts with the first target
+                self._wall0, self._tick0 = now, self._ticks
+            k = self._ticks - self._tick0  # this target's period in the schedule
             due = self._wall0 + k * self.dt
             if now < due - self.queue_ticks * self.dt:
                 self.timing.queue_full += 1
                 return 2
             self.timing.arrivals.append(now)
             self.timing.lateness.append(now - due)
+            if now - due > max(float(lookahead), self.dt):
+                self.timing.missed += 1
+                self._wall0, self._tick0 = now, self._ticks  # ran dry: restart from here
         p, r = pose_to_pos_rot(pose)
         p0, r0 = self._prev if self._prev is not None else self.tcp()
         vref = np.concatenate([(p - p0) / self.dt, spaces.rotvec_from_matrix(r @ r0.T) / self.dt])
@@ -402,7 +414,7 @@ class _Motion:
         lookahead_time: float,
         gain: float,
     ) -> int:
-        return self.cell.servo_cartesian(pose, t, gain)
+        return self.cell.servo_cartesian(pose, t, gain, lookahead_time)
 
     def stopLine(self, acc: float, acc_rot: float) -> int:  # noqa: N802
         self.cell.stop()

@@ -1,0 +1,81 @@
+"""`mpreg rehearse`: the protocol's first block through the real-robot path, against the AUBO
+simulator, in a scratch ledger, with a pass/fail summary (docs/real-robot.md)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mpreg.cli.common import DEFAULT_LEDGER, LedgerOpt, emit_json, fail, note
+
+
+def rehearse(
+    out: Annotated[
+        str,
+        typer.Option(
+            help="Scratch ledger for the rehearsal trials (a new SQLite file or URL); the study "
+            "ledger is only read."
+        ),
+    ] = "rehearsal.db",
+    block: Annotated[
+        int | None, typer.Option(help="Which block of the schedule (default: the first).")
+    ] = None,
+    limit: Annotated[int | None, typer.Option(help="Run only this many of its slots.")] = None,
+    paced: Annotated[
+        bool, typer.Option(help="Hold the servo stream to wall-clock time (real-time loop).")
+    ] = True,
+    calibration: Annotated[
+        str | None,
+        typer.Option(help="Calibration JSON to use (default: measured from the sim cell)."),
+    ] = None,
+    calibration_error_mm: Annotated[
+        float, typer.Option(help="Error of the measured socket positions (mm, per axis).")
+    ] = 1.0,
+    calibration_error_deg: Annotated[
+        float, typer.Option(help="Error of the measured socket yaws (degrees).")
+    ] = 0.5,
+    interactive: Annotated[
+        bool, typer.Option(help="A person answers the operator prompts (default: scripted).")
+    ] = False,
+    compare_sim: Annotated[
+        bool, typer.Option(help="Also run the sim runner on the same slots and compare.")
+    ] = True,
+    ledger: LedgerOpt = DEFAULT_LEDGER,
+) -> None:
+    """Rehearse a robot day: the first block through the real path against the simulator."""
+    import math
+
+    from mpreg.runner.rehearsal import format_summary, rehearse
+
+    url = out if "://" in out else f"sqlite:///{out}"
+    if url.startswith("sqlite:///") and Path(url[len("sqlite:///") :]).exists():
+        raise fail(f"the rehearsal ledger {out} exists; give a new --out")
+    if url == ledger:
+        raise fail("--out must be a scratch ledger, not the study ledger")
+    folder = Path(url[len("sqlite:///") :]).parent if url.startswith("sqlite:///") else None
+    res = rehearse(
+        ledger,
+        url,
+        block=block,
+        paced=paced,
+        calibration=calibration,
+        calibration_error_m=calibration_error_mm / 1000.0,
+        calibration_error_rad=math.radians(calibration_error_deg),
+        interactive=interactive,
+        limit=limit,
+        calibration_dir=folder,
+        compare_sim=compare_sim,
+    )
+    for line in format_summary(res.summary):
+        note(line)
+    emit_json({"ledger": res.ledger_url, "block": res.block, **res.summary})
+    if not res.passed:
+        sys.exit(1)
+
+
+def register(app: typer.Typer) -> None:
+    """Attach `mpreg rehearse` to the root app."""
+    app.command("rehearse")(rehearse)

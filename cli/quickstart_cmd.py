@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import Format, FormatOpt, emit_json, emit_rows
+from mpreg.cli.common import Format, FormatOpt, emit_output, emit_rows
 
 
 def quickstart(
@@ -39,10 +39,17 @@ def quickstart(
     if protocol is not None:
         cfg.protocol = protocol
     result = run_quickstart(cfg)
-    if fmt is Format.json:
-        emit_json(result)
-        return
     cols = ["setting", "successes", "trials", "rate", "wilson_low", "wilson_high"]
+    # csv: the quickstart study's success per setting (the json has everything)
+    rows = result["report"]["settings"]
+    emit_output(fmt, result, rows, cols, table=lambda: _tables(result, cols))
+    if fmt is not Format.json:
+        print_summary(result)  # on stderr
+
+
+def _tables(result: dict[str, Any], cols: list[str]) -> None:
+    """The table layout: the paper's Fig. 2 counts and decomposition, then the study's."""
+    fmt = Format.table
     emit_rows(result["paper"]["settings"], fmt, cols, title="Paper (Fig. 2): pooled success")
     f = result["paper"]["factorial"]
     emit_rows([{"effect": k, "estimate_pp": f[k]["estimate"], "low": f[k]["low"],
@@ -54,7 +61,6 @@ def quickstart(
                 "low": h.get("low"), "high": h.get("high"), "p_value": h.get("p_value")}
                for h in result["verdict"].get("hypotheses", [])],
               fmt, title="Quickstart verdict")  # fmt: skip
-    print_summary(result)
 
 
 def register(app: typer.Typer) -> None:

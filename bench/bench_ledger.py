@@ -54,7 +54,7 @@ def bench_appends(d: Path, n: int, rounds: int = 10) -> tuple[float, float]:
     api_db = d / "api_append.db"
     t_api = t_raw = 0.0
     with Ledger.init(f"sqlite:///{api_db}") as lg:
-        lg.append_trial(_record(-1))  # registers the checkpoint outside the timing
+        lg.append_trial(_record(0))  # registers the checkpoint outside the timing
         con = None
         for r in range(rounds):
             t0 = time.perf_counter()

@@ -90,7 +90,7 @@ def to_int(value: Any, field: str, lo: int = -S.INT64_MAX - 1, hi: int = S.INT64
         out = int(value)
     elif isinstance(value, str):
         s = value.strip()
-        if not _INT_TEXT.fullmatch(s):
+        if not (s.isascii() and s.isdigit()) and not _INT_TEXT.fullmatch(s):
             raise LedgerError(f"{field} must be an integer (ASCII digits), got {_show(value)}")
         if len(s.lstrip("+-").lstrip("0")) > 19:  # beyond any limit; skip the big conversion
             raise LedgerError(f"{field} must be between {lo} and {hi}, got {_show(value)}")

@@ -187,21 +187,23 @@ def check(ledger: Any, protocol_id: int | None = None) -> list[Deviation]:
 
 
 def _attach(ctx: _Context) -> None:
-    """Sort the trials: attached to this protocol (analysed), logged under another version,
-    recorded before the lock without protocol/slot, or recorded after it without them."""
+    """Sort the trials: attached to this protocol (analysed, or in an undeclared cell),
+    rehearsals on the AUBO simulator, logged under another version, recorded before the lock
+    without protocol/slot, or recorded after it without them. The rule is
+    `mpreg.analysis.scope`'s, the one the report and the verdict analyse by."""
+    from mpreg.analysis.scope import labels, protocol_case_sql
+
+    bucket = {
+        "analysed": ctx.attached,
+        "undeclared_cell": ctx.attached,
+        "rehearsal": ctx.rehearsal,
+        "other_protocol": ctx.superseded,
+        "before_lock": ctx.pre_lock_free,
+        "unattached": ctx.unattached,
+    }
+    scope = labels(ctx.ledger, protocol_case_sql(ctx.ledger, ctx.lp))
     for t in ctx.trials:
-        if t.get("runner") == "rehearsal":  # the AUBO simulator: never part of a protocol
-            ctx.rehearsal.append(t)
-        elif t["protocol_id"] == ctx.pid or (
-            t["slot_id"] is not None and t["slot_id"] in ctx.slot_by_id
-        ):
-            ctx.attached.append(t)
-        elif t["protocol_id"] is not None:
-            ctx.superseded.append(t)
-        elif t["recorded_at"] < ctx.lp.locked_at:
-            ctx.pre_lock_free.append(t)
-        else:
-            ctx.unattached.append(t)
+        bucket[scope[int(t["id"])]].append(t)
 
 
 # ----------------------------------------------------------------------------- the checks

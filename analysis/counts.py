@@ -44,6 +44,7 @@ class Dataset:
     notes: list[str] = field(default_factory=list)
     ledger: Any = None  # the open Ledger (for trial-level metrics), ledger input only
     metric_counts: dict[str, int] = field(default_factory=dict)  # non-null values per metric
+    scope: Any = None  # ledger input: the analysed trials (`mpreg.analysis.scope.Scope`)
 
 
 # ---------------------------------------------------------------- validation
@@ -190,7 +191,7 @@ WITH per_trial AS (
 corr AS (
   SELECT p.trial_id, t.setting, t.condition, t.checkpoint_id, p.excluded, p.relabel,
          CASE WHEN t.success THEN 1 ELSE 0 END AS won
-  FROM per_trial p JOIN trials t ON t.id = p.trial_id
+  FROM per_trial p JOIN trials t ON t.id = p.trial_id{where}
 ),
 adj AS (
   SELECT setting, condition, checkpoint_id,
@@ -206,7 +207,7 @@ base AS (
   SELECT setting, condition, checkpoint_id, COUNT(*) AS recorded,
          SUM(CASE WHEN success THEN 1 ELSE 0 END) AS won,
          SUM(CASE WHEN aborted THEN 1 ELSE 0 END) AS aborts{metric_counts}
-  FROM trials{hint} GROUP BY setting, condition, checkpoint_id
+  FROM trials{hint}{where} GROUP BY setting, condition, checkpoint_id
 )
 SELECT b.setting, b.condition, b.checkpoint_id, b.recorded, b.aborts,
        b.recorded - COALESCE(a.n_excluded, 0) AS trials,
@@ -218,17 +219,19 @@ FROM base b LEFT JOIN adj a
 """
 
 
-def cells_sql(dialect: str = "sqlite") -> str:
+def cells_sql(dialect: str = "sqlite", where: str | None = None) -> str:
     """The cells query. On SQLite the base scan is ``NOT INDEXED``: a sequential scan with a
     sorter beats walking ix_trials_setting_condition (random row lookups) at 10^6 rows. The
     base scan also counts each metric column's non-null values (``n_<metric>``), so that the
-    motion summary knows which metrics exist without another pass."""
+    motion summary knows which metrics exist without another pass. ``where`` (a predicate on
+    trials rows, `mpreg.analysis.scope`) limits both the trials and the corrections counted."""
     from mpreg.ledger.vocabulary import METRICS
 
     return _CELLS_TEMPLATE.format(
         metric_counts="".join(f",\n         COUNT({m}) AS n_{m}" for m in METRICS),
         metric_select="".join(f", b.n_{m}" for m in METRICS),
         hint=" NOT INDEXED" if dialect == "sqlite" else "",
+        where=f" WHERE {where}" if where else "",
     )
 
 
@@ -246,26 +249,44 @@ FROM trials_effective GROUP BY setting, condition, checkpoint_id
 """
 
 
-def ledger_cells(engine: Any) -> list[dict[str, Any]]:
-    """Setting x condition x checkpoint counts with corrections applied, aggregated in SQL."""
+def ledger_cells(engine: Any, where: str | None = None) -> list[dict[str, Any]]:
+    """Setting x condition x checkpoint counts with corrections applied, aggregated in SQL
+    (over the trials ``where`` selects; all of them by default)."""
     with engine.connect() as conn:
-        result = conn.exec_driver_sql(cells_sql(engine.dialect.name))
+        result = conn.exec_driver_sql(cells_sql(engine.dialect.name, where))
         return [{k: (int(v) if k not in ("setting", "condition") else v)
                  for k, v in r._mapping.items()} for r in result]  # fmt: skip
 
 
-def from_ledger(url: str | None) -> Dataset:
-    """A Dataset from a ledger: trial-level cells, corrections applied and listed."""
+def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
+    """A Dataset from a ledger: trial-level cells, corrections applied and listed.
+
+    On a ledger with a locked protocol only the protocol's trials are analysed (see
+    `mpreg.analysis.scope`; ``all_trials`` analyses every trial); ``Dataset.scope`` says
+    what was left out and why.
+    """
+    from mpreg.analysis.scope import trial_scope
     from mpreg.ledger.store import Ledger
     from mpreg.ledger.vocabulary import METRICS
 
     ledger = Ledger.open(url)
-    cells = ledger_cells(ledger.engine)
+    try:
+        scope = trial_scope(ledger, all_trials=all_trials)
+    except BaseException:
+        ledger.close()
+        raise
+    cells = ledger_cells(ledger.engine, scope.where_sql)
     recorded = sum(c["recorded"] for c in cells)
     if recorded == 0:
         ledger.close()
-        raise MpregError(f"ledger {ledger.url} has no trials")
-    corrections = ledger.corrections()
+        if scope.recorded == 0:
+            raise MpregError(f"ledger {ledger.url} has no trials")
+        why = "; ".join(f"{n} {k}" for k, n in scope.left_out.items())
+        raise MpregError(
+            f"ledger {ledger.url}: none of its {scope.recorded} trials belongs to locked "
+            f"protocol {scope.protocol['id']} ({why}); --all-trials analyses every trial"
+        )
+    corrections = _scoped_corrections(ledger, scope.where_sql)
     excluded = sum(c["excluded"] for c in cells)
     by_cond: dict[tuple[str, str], dict[str, Any]] = {}
     for c in cells:
@@ -308,4 +329,20 @@ def from_ledger(url: str | None) -> Dataset:
         notes=notes,
         ledger=ledger,
         metric_counts={m: sum(c.get(f"n_{m}", 0) for c in cells) for m in METRICS},
+        scope=scope,
     )
+
+
+def _scoped_corrections(ledger: Any, where: str | None) -> list[dict[str, Any]]:
+    """The ledger's corrections, only those of analysed trials when ``where`` limits them."""
+    rows = ledger.corrections()
+    if where is None or not rows:
+        return rows
+    with ledger.engine.connect() as conn:
+        keep = {
+            int(i)
+            for (i,) in conn.exec_driver_sql(
+                f"SELECT id FROM trials WHERE {where} AND id IN (SELECT trial_id FROM corrections)"
+            )
+        }
+    return [c for c in rows if int(c["trial_id"]) in keep]

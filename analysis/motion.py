@@ -39,12 +39,14 @@ def load_metrics(
     corrections: Sequence[Mapping[str, Any]],
     settings: Sequence[str],
     metrics: Sequence[str] | None = None,
+    where: str | None = None,
 ):
     """Kept trials' metrics as arrays: (setting codes, success 0/1, values[n, len(metrics)]).
 
     Setting codes index ``settings``. Uncorrected trials are fetched in one query through the
     DB-API cursor (no per-row ORM work), setting and outcome packed into one integer in SQL;
-    the few corrected trials are fetched by id and their corrections applied here.
+    the few corrected trials are fetched by id and their corrections applied here. ``where``
+    (a predicate on trials rows, `mpreg.analysis.scope`) limits the trials read.
     """
     import numpy as np
 
@@ -58,6 +60,8 @@ def load_metrics(
     )
     packed = f"({code}) * 2 + CASE WHEN success THEN 1 ELSE 0 END"
     any_metric = " OR ".join(f"{m} IS NOT NULL" for m in metrics)
+    if where:
+        any_metric = f"{any_metric}) AND ({where}"
     cols = ", ".join(metrics)
     corrected = sorted({int(c["trial_id"]) for c in corrections})
     excluded = {int(c["trial_id"]) for c in corrections if c["action"] == "exclude"}
@@ -124,11 +128,13 @@ def motion_summary(
     corrections: Sequence[Mapping[str, Any]],
     settings: Sequence[str],
     metrics: Sequence[str] | None = None,
+    where: str | None = None,
 ) -> dict[str, Any] | None:
-    """Per-setting median/IQR of each recorded metric and its association with success."""
+    """Per-setting median/IQR of each recorded metric and its association with success
+    (over the trials ``where`` selects; all of them by default)."""
     import numpy as np
 
-    loaded = load_metrics(engine, corrections, settings, metrics)
+    loaded = load_metrics(engine, corrections, settings, metrics, where)
     if loaded is None:
         return None
     codes, success, values, metrics = loaded

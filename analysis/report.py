@@ -99,6 +99,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         "training_runs": None,
         "motion": None,
         "corrections": _corrections(ds),
+        "scope": ds.scope.to_dict() if ds.scope is not None else None,
         "system_comparison": None,
         "caveats": list(CAVEATS),
         "notes": list(ds.notes),
@@ -129,7 +130,11 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         if ds.ledger is not None and ds.metric_counts:
             present = [m for m, n in ds.metric_counts.items() if n]
             doc["motion"] = motion_summary(
-                ds.ledger.engine, ds.corrections, [r["setting"] for r in settings], present
+                ds.ledger.engine,
+                ds.corrections,
+                [r["setting"] for r in settings],
+                present,
+                ds.scope.where_sql if ds.scope is not None else None,
             )
     else:
         doc["model"] = {
@@ -355,9 +360,20 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
     return out
 
 
+def scope_lines(doc: Mapping[str, Any]) -> list[str]:
+    """What the report analysed and what it left out, and why (ledger input; else none)."""
+    if not doc.get("scope"):
+        return []
+    from mpreg.analysis.scope import ALL_TRIALS_HINT, describe
+
+    return describe(doc["scope"], ALL_TRIALS_HINT)
+
+
 def markdown(doc: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
     """The report as Markdown (figures referenced by file name)."""
     parts = ["# mpreg report", "", f"Source: {doc['source']['description']}.", ""]
+    if scope_lines(doc):
+        parts += [f"- {ln}" for ln in scope_lines(doc)] + [""]
     for f in figures:
         parts += [f"![{f}]({f})", ""]
     for title, table in sections(doc):
@@ -373,6 +389,8 @@ def html_report(doc: Mapping[str, Any], svgs: Sequence[tuple[str, str]] = ()) ->
     """A self-contained HTML page: inline SVG figures, tables, methods and caveats."""
     e = html.escape
     body = [f"<h1>mpreg report</h1><p>Source: {e(doc['source']['description'])}.</p>"]
+    if scope_lines(doc):
+        body.append("<ul>" + "".join(f"<li>{e(ln)}</li>" for ln in scope_lines(doc)) + "</ul>")
     for caption, svg in svgs:
         body.append(f"<figure>{svg}<figcaption>{e(caption)}</figcaption></figure>")
     for title, table in sections(doc):

@@ -158,12 +158,14 @@ def between_studies(
     return {"difference": delta, "low": lo, "high": hi, "p_value": p, "method": BETWEEN_STUDIES}
 
 
-def _attached_trials(ledger: Any, pid: int) -> list[dict[str, Any]]:
-    slot_ids = {int(s["id"]) for s in ledger.slots(pid)}
-    return [
-        t for t in ledger.trials()
-        if t["protocol_id"] == pid or (t["slot_id"] is not None and t["slot_id"] in slot_ids)
-    ]  # fmt: skip
+def analysed_trials(ledger: Any, protocol_id: int | None = None) -> tuple[list[dict], Any]:
+    """The protocol's analysed trials (corrections applied) and their `Scope` (what was left
+    out and why): the one definition in `mpreg.analysis.scope`, shared with the report."""
+    from mpreg.analysis.scope import ANALYSED, scope_of_trials, trial_scope
+
+    scope = trial_scope(ledger, protocol_id)
+    keep = {i for i, s in scope_of_trials(ledger, scope).items() if s == ANALYSED}
+    return [t for t in ledger.trials() if int(t["id"]) in keep], scope
 
 
 def counts_from_trials(
@@ -206,9 +208,8 @@ def verdict(
     lp = locked_protocol(ledger, protocol_id)
     p = lp.protocol
     original = original_counts(p)
-    per, cell = counts_from_trials(
-        _attached_trials(ledger, lp.id), p.setting_names, p.condition_names
-    )
+    trials, scope = analysed_trials(ledger, lp.id)
+    per, cell = counts_from_trials(trials, p.setting_names, p.condition_names)
 
     settings_rows = []
     for s in p.setting_names:
@@ -298,10 +299,12 @@ def verdict(
         "warnings": counts["warnings"],
         "allowed_deviations": bool(counts["violations"]) and allow_deviations,
         "deviations": [d.to_dict() for d in devs],
+        "scope": scope.to_dict(),
         "settings": settings_rows,
         "conditions": condition_rows,
         "hypotheses": hyps,
         "notes": [
+            *scope.describe(),
             "Differences are treatment minus control success rates (proportions).",
             "Intervals are two-sided at each hypothesis's confidence; `bound` is the one-sided "
             "1 - alpha bound of a one-sided hypothesis.",

@@ -11,15 +11,16 @@ from typing import Annotated, Any
 
 import typer
 
+from mpreg.ledger.defaults import DEFAULT_URL, LEDGER_ENV
 from mpreg.ledger.errors import MpregError
 
-DEFAULT_LEDGER = "sqlite:///mpreg.db"
+DEFAULT_LEDGER = DEFAULT_URL  # the one default of every command's --ledger
 
 LedgerOpt = Annotated[
     str,
     typer.Option(
         "--ledger",
-        envvar="MPREG_LEDGER",
+        envvar=LEDGER_ENV,
         help="Ledger URL (sqlite:///FILE or postgresql+psycopg://...).",
         show_default=True,
     ),

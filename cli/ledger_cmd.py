@@ -9,7 +9,16 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import App, Format, FormatOpt, LedgerOpt, emit_rows, fail, note
+from mpreg.cli.common import (
+    DEFAULT_LEDGER,
+    App,
+    Format,
+    FormatOpt,
+    LedgerOpt,
+    emit_rows,
+    fail,
+    note,
+)
 
 app = App(help="The trial ledger: append-only, hash-chained, durable.")
 
@@ -46,7 +55,7 @@ def _open(url: str):
 
 
 @app.command("init")
-def init(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+def init(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """Create a ledger (or check an existing one is current)."""
     from mpreg.ledger.store import Ledger
 
@@ -61,7 +70,7 @@ def init(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
 @app.command("import")
 def import_(
     file: Annotated[Path, typer.Argument(help="Trial CSV (see README for columns).")],
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Import trials from CSV, validated as a whole: all rows or none."""
     from mpreg.ledger.csvio import import_csv
@@ -77,7 +86,7 @@ def import_(
 def export(
     fmt: Annotated[ExportFormat, typer.Option("--format", "-f")] = ExportFormat.csv,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="File (default stdout).")] = None,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Export trials as recorded, in the columns `import` reads (so an export imports back)."""
     from mpreg.ledger.csvio import export_rows, write_export
@@ -94,7 +103,7 @@ def trials(
     runner: Annotated[str | None, typer.Option(help="Only this runner.")] = None,
     limit: Annotated[int | None, typer.Option(help="At most this many rows.")] = None,
     fmt: FormatOpt = Format.table,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """List trials with corrections applied."""
     with _open(ledger) as lg:
@@ -113,7 +122,7 @@ CORRECTION_COLUMNS = ["id", "trial_id", "action", "new_success", "operator", "cr
 
 
 @app.command("corrections")
-def corrections(fmt: FormatOpt = Format.table, ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+def corrections(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """List every correction, oldest first, with its place in the corrections' hash chain."""
     with _open(ledger) as lg:
         rows = lg.corrections()
@@ -132,7 +141,7 @@ def correct(
     success: Annotated[
         bool | None, typer.Option("--success/--failure", help="Relabel the outcome.")
     ] = None,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Append a correction to a trial: exclude it, or relabel its outcome. Nothing is erased."""
     if exclude == (success is not None):
@@ -150,7 +159,7 @@ def verify(
         str | None,
         typer.Option(help="What `head` printed (COUNT:HASH[+COUNT:HASH]), to detect truncation."),
     ] = None,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Recompute the hash chains; exit 1 and name the first bad row if they do not hold."""
     with _open(ledger) as lg:
@@ -164,7 +173,7 @@ def verify(
 
 
 @app.command("head")
-def head(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+def head(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """Print COUNT:HASH (trials) a paper or commit can quote; +COUNT:HASH of the
     corrections' chain is appended when the ledger has corrections."""
     with _open(ledger) as lg:
@@ -172,7 +181,7 @@ def head(ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
 
 
 @app.command("summary")
-def summary(fmt: FormatOpt = Format.table, ledger: LedgerOpt = "sqlite:///mpreg.db") -> None:
+def summary(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """Successes and trials per setting (corrections applied)."""
     with _open(ledger) as lg:
         rows = lg.summary()

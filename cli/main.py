@@ -38,16 +38,27 @@ def _register() -> None:
 _register()
 
 
+def _print_version(value: bool) -> None:
+    """``--version``: eager, so it answers before typer asks for a command."""
+    if value:
+        from mpreg.ledger.version import software_version
+
+        typer.echo(software_version())
+        raise typer.Exit()
+
+
 @app.callback()
 def _root(
-    version: bool = typer.Option(False, "--version", help="Print the version and exit."),
+    version: bool = typer.Option(
+        False,
+        "--version",
+        help="Print the version and exit.",
+        callback=_print_version,
+        is_eager=True,
+        expose_value=False,
+    ),
 ) -> None:
     """mpreg: preregistered, trial-level replication of motion-prior regularization."""
-    if version:
-        from importlib.metadata import version as _v
-
-        typer.echo(_v("mpreg"))
-        raise typer.Exit()
 
 
 def main() -> None:

@@ -14,6 +14,7 @@ from typing import Annotated, Any
 import typer
 
 from mpreg.cli.common import (
+    DEFAULT_LEDGER,
     App,
     Format,
     FormatOpt,
@@ -65,7 +66,7 @@ def init(
     ] = None,
     reason: Annotated[str | None, typer.Option("--reason", help="Why (amendments).")] = None,
     fmt: FormatOpt = Format.table,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Validate a protocol and lock it in the ledger: canonical text, sha256, UTC time."""
     from mpreg.ledger.protocol import load_protocol, lock
@@ -94,7 +95,7 @@ def schedule(
         bool, typer.Option("--unblind", help="Show setting names (not for the evaluator).")
     ] = False,
     fmt: FormatOpt = Format.table,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Build and store the trial slots of the locked protocol (shows the stored one if any)."""
     from mpreg.ledger.protocol import locked_protocol
@@ -136,7 +137,7 @@ def check(
         int | None, typer.Option("--protocol-id", help="Default: the protocol in force.")
     ] = None,
     fmt: FormatOpt = Format.table,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """List every deviation from the locked protocol; exit 1 on any violation."""
     from mpreg.analysis.conformance import check as run_check
@@ -177,7 +178,7 @@ def verdict(
     ] = False,
     protocol_id: Annotated[int | None, typer.Option("--protocol-id")] = None,
     fmt: FormatOpt = Format.table,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """The preregistered primary and secondary analyses, compared with the original study."""
     from mpreg.analysis.verdict import VerdictRefused
@@ -270,7 +271,7 @@ def power(
         int | None, typer.Option("--n", help="Trials per arm (default: protocol's, else 80).")
     ] = None,
     fmt: FormatOpt = Format.table,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Sample size per arm and power of the primary hypothesis, over a range of effects."""
     from mpreg.analysis import power as P

@@ -11,7 +11,8 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import App, note
+from mpreg.cli.common import DEFAULT_LEDGER, App, note
+from mpreg.ledger.defaults import LEDGER_ENV
 from mpreg.ledger.errors import MpregError
 
 
@@ -33,9 +34,17 @@ def register(app: App) -> None:
             str | None,
             typer.Option(
                 "--ledger",
-                help="Ledger URL (default: $MPREG_LEDGER, else the embedded sqlite:///mpreg.db).",
+                help=f"Ledger URL (default: ${LEDGER_ENV}, else the embedded {DEFAULT_LEDGER}).",
             ),
         ] = None,
+        all_trials: Annotated[
+            bool,
+            typer.Option(
+                "--all-trials",
+                help="With a ledger that has a locked protocol: analyse every trial, not only "
+                "the protocol's (the default; what is left out is reported).",
+            ),
+        ] = False,
         counts: Annotated[
             Path | None,
             typer.Option(
@@ -61,6 +70,8 @@ def register(app: App) -> None:
         """Analyse success counts: Wilson intervals, 2 x 2 decomposition, pairwise, Fig. 2."""
         if sum((ledger is not None, counts is not None, paper)) > 1:
             raise MpregError("give one input: --ledger, --counts or --paper")
+        if all_trials and (counts is not None or paper):
+            raise MpregError("--all-trials applies to ledger input only")
         from mpreg.analysis import counts as C
         from mpreg.analysis import report as R
         from mpreg.analysis.intervals import check_confidence
@@ -71,7 +82,7 @@ def register(app: App) -> None:
         elif counts is not None:
             ds = C.from_counts_csv(counts)
         else:
-            ds = C.from_ledger(ledger)
+            ds = C.from_ledger(ledger, all_trials=all_trials)
         try:
             doc = R.build(ds, confidence)
         finally:
@@ -109,6 +120,8 @@ def _emit(doc, fmt: ReportFormat) -> None:
 
     console = Console(soft_wrap=True)
     console.print(f"Source: {doc['source']['description']}", highlight=False)
+    for ln in R.scope_lines(doc):
+        console.print(f"  - {ln}", highlight=False, markup=False)
     for title, table in R.sections(doc):
         if table is None:
             continue

@@ -9,7 +9,16 @@ from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import Format, FormatOpt, LedgerOpt, emit_output, emit_rows, fail, note
+from mpreg.cli.common import (
+    DEFAULT_LEDGER,
+    Format,
+    FormatOpt,
+    LedgerOpt,
+    emit_output,
+    emit_rows,
+    fail,
+    note,
+)
 
 
 class RunnerKind(str, Enum):
@@ -65,7 +74,7 @@ def run(
     ),
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
     fmt: FormatOpt = Format.json,
-    ledger: LedgerOpt = "sqlite:///mpreg.db",
+    ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Run trials and append each to the ledger as it ends (resumable; Ctrl-C stops cleanly)."""
     from mpreg.ledger.store import Ledger

@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from mpreg.cli.common import App, note
+from mpreg.ledger.defaults import LEDGER_ENV
 
 
 def train_command(
@@ -46,7 +47,12 @@ def train_command(
         ),
     ] = None,
     ledger: Annotated[
-        str | None, typer.Option("--ledger", help="Register the checkpoint in this ledger URL.")
+        str | None,
+        typer.Option(
+            "--ledger",
+            envvar=LEDGER_ENV,
+            help="Register the checkpoint in this ledger URL (none given: not registered).",
+        ),
     ] = None,
     iterations: Annotated[
         int | None,

@@ -14,16 +14,16 @@ from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError
 
+from mpreg.ledger.defaults import DEFAULT_URL, LEDGER_ENV
 from mpreg.ledger.errors import LedgerError
 
-DEFAULT_URL = "sqlite:///mpreg.db"
 BUSY_TIMEOUT_MS = 60_000
 WRITE_OPTION = "mpreg_write"  # execution option marking a write transaction
 
 
 def resolve_url(url: str | None) -> str:
     """The ledger URL to use: the argument, else $MPREG_LEDGER, else the embedded default."""
-    return url or os.environ.get("MPREG_LEDGER") or DEFAULT_URL
+    return url or os.environ.get(LEDGER_ENV) or DEFAULT_URL
 
 
 def sqlite_path(url: str) -> Path | None:

@@ -12,9 +12,6 @@ import json
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import UTC, datetime
-from importlib.metadata import PackageNotFoundError
-from importlib.metadata import version as _pkg_version
 from operator import itemgetter
 from typing import Any
 
@@ -25,6 +22,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
 from mpreg.ledger import schema as S
 from mpreg.ledger.chain import GENESIS, correction_hash, trial_hash
 from mpreg.ledger.claims import Claimant, claim_is_live
+from mpreg.ledger.clock import utcnow  # one place: ledger.clock (re-exported)
 from mpreg.ledger.engine import WRITE_OPTION, make_engine, resolve_url, sqlite_path
 from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
@@ -37,6 +35,7 @@ from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
     validate_protocol,
     validate_trial,
 )
+from mpreg.ledger.version import software_version  # one place: ledger.version
 from mpreg.ledger.vocabulary import CONDITIONS, SETTINGS
 
 _PG_LOCK_KEY = 0x6D70726567  # "mpreg"
@@ -48,20 +47,6 @@ _STATE_SQL = (
     "(SELECT settings_json FROM protocols ORDER BY id DESC LIMIT 1), "
     "(SELECT conditions_json FROM protocols ORDER BY id DESC LIMIT 1)"
 )
-
-
-def utcnow() -> str:
-    """Current UTC time in the ledger's canonical text form."""
-    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-@functools.lru_cache(maxsize=1)
-def software_version() -> str:
-    """The installed mpreg version, recorded with every trial and checkpoint."""
-    try:
-        return _pkg_version("mpreg")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 @dataclass(frozen=True)

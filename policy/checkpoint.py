@@ -26,17 +26,9 @@ from typing import Any
 import numpy as np
 
 from mpreg.ledger.errors import MpregError
+from mpreg.ledger.version import software_version  # noqa: F401 - one place, re-exported
 
 FORMAT = "mpreg-policy/1"
-
-
-def software_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("mpreg")
-    except PackageNotFoundError:  # pragma: no cover
-        return "unknown"
 
 
 def checkpoint_sha256(path: str | Path) -> str:

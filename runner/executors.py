@@ -3,9 +3,10 @@
 Every executor yields ``(spec, record)`` in plan order, whatever order trials finish in, so the
 ledger's trial order follows the schedule. ``submit_hook`` runs in the parent just before a
 spec is handed out (the session uses it to claim the slot and mark it started); when it returns
-False the spec is skipped (another runner has it). A process pool keeps exactly as many trials
-in flight as it has workers, so a handed-out trial starts at once, and ``terminate()`` ends the
-workers at once (the session calls it on SIGTERM or a second Ctrl-C).
+False the spec is skipped (another runner has it). A pool keeps exactly as many trials running
+as it has workers and hands out the next one as soon as any finishes, so a handed-out trial
+starts at once and no worker waits for an older trial; ``terminate()`` ends the workers at
+once (the session calls it on SIGTERM or a second Ctrl-C).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import multiprocessing as mp
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any
 
 from mpreg.ledger.errors import MpregError
@@ -61,7 +62,12 @@ class SerialExecutor(Executor):
 
 
 class _WindowedExecutor(Executor):
-    """Keeps up to ``window`` trials in flight and yields them in order as they complete."""
+    """Keeps ``window`` trials running and yields them in plan order as they complete.
+
+    A new trial is handed out as soon as any running one finishes (so no worker idles while
+    an older trial is still running); finished results wait, at most ``4 * window`` of them,
+    until everything before them is yielded.
+    """
 
     window: int
 
@@ -73,13 +79,25 @@ class _WindowedExecutor(Executor):
     def _result(self, handle: Any) -> dict[str, Any]:
         """Wait for a handle's record."""
 
+    @abstractmethod
+    def _done(self, handle: Any) -> bool:
+        """Whether a handle's trial has finished (without waiting)."""
+
+    @abstractmethod
+    def _wait_any(self, handles: list[Any]) -> None:
+        """Wait until at least one of the handles has finished."""
+
     def run(self, specs, fn, submit_hook=None):
         queue: deque[tuple[TrialSpec, Any]] = deque()
         self._queue = queue  # what is in flight, for terminate()
         it = iter(specs)
         exhausted = False
+        cap = 4 * self.window
         while True:
-            while not exhausted and not self._stopping and len(queue) < self.window:
+            running = sum(not self._done(h) for _, h in queue)
+            while not exhausted and not self._stopping and running < self.window:
+                if len(queue) >= cap:
+                    break
                 spec = next(it, None)
                 if spec is None:
                     exhausted = True
@@ -87,9 +105,15 @@ class _WindowedExecutor(Executor):
                 if submit_hook and submit_hook(spec) is False:
                     continue
                 queue.append((spec, self._submit(fn, spec)))
+                running += 1
             if not queue:
                 return
-            spec, handle = queue.popleft()
+            spec, handle = queue[0]
+            more = not exhausted and not self._stopping and len(queue) < cap
+            if not self._done(handle) and more:
+                self._wait_any([h for _, h in queue if not self._done(h)])
+                continue  # a worker is free: hand out the next trial first
+            queue.popleft()
             yield spec, self._result(handle)
 
 
@@ -110,6 +134,12 @@ class ProcessExecutor(_WindowedExecutor):
 
     def _result(self, handle: Future) -> dict[str, Any]:
         return handle.result()
+
+    def _done(self, handle: Future) -> bool:
+        return handle.done()
+
+    def _wait_any(self, handles: list[Future]) -> None:
+        wait(handles, return_when=FIRST_COMPLETED)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -150,7 +180,7 @@ class RayExecutor(_WindowedExecutor):
             except (ConnectionError, RuntimeError) as exc:
                 raise MpregError(f"cannot reach the Ray cluster at {address}: {exc}") from None
         cpus = int(ray.cluster_resources().get("CPU", 1))
-        self.window = max(1, workers or cpus) * 2
+        self.window = max(1, workers or cpus)
         self._remote = ray.remote(num_cpus=1)(_ray_trial)
 
     def _submit(self, fn, spec):
@@ -158,6 +188,12 @@ class RayExecutor(_WindowedExecutor):
 
     def _result(self, handle) -> dict[str, Any]:
         return self._ray.get(handle)
+
+    def _done(self, handle) -> bool:
+        return bool(self._ray.wait([handle], timeout=0)[0])
+
+    def _wait_any(self, handles: list[Any]) -> None:
+        self._ray.wait(handles, num_returns=1)
 
     def close(self) -> None:
         if self._owns:

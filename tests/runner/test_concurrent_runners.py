@@ -251,3 +251,45 @@ def test_migration_adds_slot_claims(ledger_url):
         assert lg.claim_slot(lg.slots(pid)[0]["id"], Claimant.current())
         with pytest.raises(DBAPIError, match="append-only"), lg.engine.begin() as conn:
             conn.exec_driver_sql("DELETE FROM slot_claims")
+
+
+SLEEPER = """
+import time
+
+
+def nap(spec):
+    t0 = time.time()
+    time.sleep(spec.seed / 1000)
+    return {"index": spec.index, "t0": t0, "t1": time.time()}
+"""
+
+
+def test_pool_hands_out_a_trial_as_soon_as_any_worker_is_free(tmp_path, monkeypatch):
+    """While a long first trial runs, the other worker goes through the short ones (results
+    still in plan order), and never more trials run than there are workers."""
+    import importlib
+
+    from mpreg.runner.executors import ProcessExecutor
+    from mpreg.runner.plan import TrialSpec
+
+    (tmp_path / "mpreg_test_sleeper.py").write_text(SLEEPER)
+    monkeypatch.syspath_prepend(str(tmp_path))  # spawned workers get the same sys.path
+    nap = importlib.import_module("mpreg_test_sleeper").nap
+    naps = [2500, 100, 100, 100, 100, 100]
+    specs = [
+        TrialSpec(index=i, setting="s", condition="c", seed=ms, checkpoint_path="",
+                  checkpoint_sha256="", checkpoint_id=0)
+        for i, ms in enumerate(naps)
+    ]  # fmt: skip
+    handed: list[int] = []
+    ex = ProcessExecutor(2)
+    try:
+        out = list(ex.run(specs, nap, submit_hook=lambda s: handed.append(s.index)))
+    finally:
+        ex.close()
+    assert [s.index for s, _ in out] == [r["index"] for _, r in out] == list(range(6))
+    rec = [r for _, r in out]
+    assert all(r["t0"] < rec[0]["t1"] for r in rec[1:])  # none waited for the long one
+    for r in rec:  # at most two running at any moment
+        assert sum(o["t0"] <= r["t0"] < o["t1"] for o in rec) <= 2
+    assert handed == list(range(6))

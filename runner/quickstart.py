@@ -125,6 +125,8 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         workers = cfg.workers or os.cpu_count() or 1
         ex = make_executor("process", min(workers, len(plan.specs)))
         summary_run = run_plan(lg, plan, ex, run_sim_trial, RichProgress(cfg.progress))
+    if summary_run.terminated:  # SIGTERM: the workers are ended; stop here, not report
+        raise SystemExit(143)
 
     _say("8/9 check the ledger against the protocol; report")
     with Ledger.open(url) as lg:

@@ -3,6 +3,7 @@ and every output says what it left out and why."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import pytest
@@ -183,3 +184,37 @@ def test_cli_verdict_says_what_it_left_out(study):
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert "Left out: 1 trial(s) recorded after the lock" in r.stdout
+
+
+def test_scope_is_the_same_on_every_backend(ledger_url, make_trial):
+    """The one rule (its SQL, timestamps compared byte for byte) sorts trials alike on SQLite
+    and PostgreSQL; the report and the verdict count the same trials on both."""
+    from replicate_synth import protocol_text
+
+    from mpreg.ledger.protocol import load_protocol, lock
+    from mpreg.ledger.schedule import store_schedule
+    from mpreg.ledger.store import Ledger
+
+    with Ledger.init(ledger_url) as lg:
+        early = lg.append_trial(make_trial(seed=1))["id"]  # before the lock, no protocol
+        protocol = load_protocol(protocol_text())
+        pid = lock(lg, protocol).id
+        slots = store_schedule(lg, pid, protocol)
+        records = [
+            make_trial(setting=s["setting"], condition=s["condition"], seed=s["trial_seed"],
+                       success=i % 3 == 0, protocol_id=pid, slot_id=s["id"],
+                       checkpoint=hashlib.sha256(s["setting"].encode()).hexdigest())
+            for i, s in enumerate(slots)
+        ]  # fmt: skip
+        lg.append_trials(records)
+        late = lg.append_trial(make_trial(seed=2))["id"]
+        rehearsal = lg.append_trial(make_trial(seed=3, runner="rehearsal", protocol_id=pid))["id"]
+        scope = trial_scope(lg)
+        assert scope.left_out == {"before_lock": 1, "unattached": 1, "rehearsal": 1}
+        assert scope.analysed == len(slots) and scope.recorded == len(slots) + 3
+        got = scope_of_trials(lg, scope)
+        assert (got[early], got[late], got[rehearsal]) == ("before_lock", "unattached", "rehearsal")
+        v = verdict(lg, allow_deviations=True)
+    doc = _report(ledger_url)
+    assert _totals(doc["settings"]) == {s: t for s, t in _totals(v["settings"]).items() if t[1]}
+    assert doc["scope"] == v["scope"]

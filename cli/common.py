@@ -130,20 +130,33 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 def _guarded(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn bad input (MpregError, OS errors on user paths) into one stderr line, exit 2."""
+    """Turn bad input (MpregError, OS errors on user paths) and database errors (disk full,
+    I/O, lock timeouts, a damaged file, refused writes: ``ledger.errors.database_error``)
+    into one stderr line, exit 2; anything else is a bug and keeps its traceback."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
         except MpregError as exc:
-            text = str(exc).strip().splitlines()
-            raise fail(text[0] if text else type(exc).__name__) from None
+            raise fail(_one_line(exc)) from None
         except OSError as exc:
             where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
             raise fail(f"{exc.strerror or exc}{where}") from None
+        except Exception as exc:
+            from mpreg.ledger.errors import database_error
+
+            err = database_error(exc)
+            if err is None:
+                raise
+            raise fail(_one_line(err)) from None
 
     return wrapper
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
 
 
 class App(typer.Typer):

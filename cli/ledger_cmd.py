@@ -48,10 +48,11 @@ class ExportFormat(str, Enum):
     parquet = "parquet"
 
 
-def _open(url: str):
+def _open(url: str, read_only: bool = False):
+    """Open the ledger; read commands open it read-only (so a read-only medium is fine)."""
     from mpreg.ledger.store import Ledger
 
-    return Ledger.open(url)
+    return Ledger.open(url, read_only=read_only)
 
 
 @app.command("init")
@@ -91,7 +92,7 @@ def export(
     """Export trials as recorded, in the columns `import` reads (so an export imports back)."""
     from mpreg.ledger.csvio import export_rows, write_export
 
-    with _open(ledger) as lg:
+    with _open(ledger, read_only=True) as lg:
         rows = export_rows(lg)
     write_export(rows, fmt.value, out=sys.stdout, path=out)
 
@@ -106,7 +107,7 @@ def trials(
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """List trials with corrections applied."""
-    with _open(ledger) as lg:
+    with _open(ledger, read_only=True) as lg:
         rows = lg.trials(setting=setting, condition=condition, runner=runner, limit=limit)
     for r in rows:
         r["checkpoint"] = (
@@ -124,7 +125,7 @@ CORRECTION_COLUMNS = ["id", "trial_id", "action", "new_success", "operator", "cr
 @app.command("corrections")
 def corrections(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """List every correction, oldest first, with its place in the corrections' hash chain."""
-    with _open(ledger) as lg:
+    with _open(ledger, read_only=True) as lg:
         rows = lg.corrections()
     if fmt is Format.table:
         for r in rows:
@@ -162,9 +163,19 @@ def verify(
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Recompute the hash chains; exit 1 and name the first bad row if they do not hold."""
-    with _open(ledger) as lg:
-        res = lg.verify(expect=expect)
-        quoted = lg.quoted_head()
+    from mpreg.ledger.errors import CorruptLedgerError, ReadOnlyLedgerError
+
+    try:
+        try:
+            lg = _open(ledger)
+        except ReadOnlyLedgerError:  # a read-only medium: verify all but the refusal probe
+            lg = _open(ledger, read_only=True)
+        with lg:
+            res = lg.verify(expect=expect)
+            quoted = lg.quoted_head() if res.ok else ""
+    except CorruptLedgerError as exc:
+        sys.stderr.write(f"mpreg: ledger verify FAILED: {exc}\n")
+        raise typer.Exit(1) from None
     if not res.ok:
         where = f" (first bad trial: {res.first_bad_id})" if res.first_bad_id else ""
         sys.stderr.write(f"mpreg: ledger verify FAILED: {res.message}{where}\n")
@@ -176,14 +187,14 @@ def verify(
 def head(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """Print COUNT:HASH (trials) a paper or commit can quote; +COUNT:HASH of the
     corrections' chain is appended when the ledger has corrections."""
-    with _open(ledger) as lg:
+    with _open(ledger, read_only=True) as lg:
         typer.echo(lg.quoted_head())
 
 
 @app.command("summary")
 def summary(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """Successes and trials per setting (corrections applied)."""
-    with _open(ledger) as lg:
+    with _open(ledger, read_only=True) as lg:
         rows = lg.summary()
     emit_rows(
         rows,

@@ -1,5 +1,7 @@
 """The hash chains: each trial's (and each correction's) hash covers its canonical content and
-the previous hash; a correction's also covers the hash of the trial it corrects."""
+the previous hash; a correction's also covers the hash of the trial it corrects. Checkpoints
+and locked protocols have a chain each (``record_hash``), which binds a checkpoint's sha256
+and a protocol's text and sha256 to their ids."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from mpreg.ledger.schema import CORRECTION_HASHED_COLUMNS, HASHED_COLUMNS
+from mpreg.ledger.schema import CORRECTION_HASHED_COLUMNS, HASHED_COLUMNS, RECORD_HASHED_COLUMNS
 
 GENESIS = "0" * 64
 
@@ -53,4 +55,19 @@ def correction_hash(prev_hash: str, row: Mapping[str, Any], trial_hash_: str) ->
     h = hashlib.sha256(prev_hash.encode("ascii"))
     h.update(b"\ncorrection\n")
     h.update(_dumps([*values, trial_hash_]).encode())
+    return h.hexdigest()
+
+
+def record_hash(table: str, prev_hash: str, row: Mapping[str, Any]) -> str:
+    """sha256 over the previous hash of ``table``'s chain (``checkpoints`` or ``protocols``)
+    and the row's canonical content (its pinned columns, booleans as JSON booleans)."""
+    cols = RECORD_HASHED_COLUMNS[table]
+    values = [row.get(n) for n in cols]
+    if "external" in cols:
+        i = cols.index("external")
+        if values[i] is not None:
+            values[i] = bool(values[i])
+    h = hashlib.sha256(prev_hash.encode("ascii"))
+    h.update(f"\n{table}\n".encode("ascii"))
+    h.update(_dumps(values).encode())
     return h.hexdigest()

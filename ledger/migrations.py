@@ -4,7 +4,8 @@ Each entry maps a version N to the function that takes a ledger from N to N + 1.
 may add tables, columns, views or triggers, or widen a column's type; they never rewrite
 recorded trials (1 -> 2 fills the corrections' new hash columns, the only write to an existing
 row, inside the same transaction that lifts and restores that table's append-only trigger;
-2 -> 3 widens the seed columns to 64 bits on PostgreSQL).
+2 -> 3 widens the seed columns to 64 bits on PostgreSQL; 4 -> 5 fills the checkpoints' and
+protocols' new chain columns the same way).
 """
 
 from __future__ import annotations
@@ -84,7 +85,77 @@ def _v3_to_v4(conn: Connection) -> None:
             conn.exec_driver_sql(stmt)
 
 
-MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4}
+def _v4_to_v5(conn: Connection) -> None:
+    """Checkpoints and protocols gain hash chains (``prev_hash``/``hash``), filled for the rows
+    there are, as found (trial hashes and heads are unchanged)."""
+    from sqlalchemy import inspect
+
+    for table in (S.checkpoints, S.protocols):
+        have = {c["name"] for c in inspect(conn).get_columns(table.name)}
+        for col in ("prev_hash", "hash"):
+            if col not in have:
+                conn.exec_driver_sql(f"ALTER TABLE {table.name} ADD COLUMN {col} VARCHAR(64)")
+        chain_records(conn, table)
+
+
+def chain_records(conn: Connection, table) -> None:
+    """Fill the chain columns of a checkpoints' or protocols' table, with its append-only
+    guard lifted for UPDATE inside this transaction and restored before it commits."""
+    from sqlalchemy import select
+
+    from mpreg.ledger.chain import GENESIS, record_hash
+
+    rows = conn.execute(select(table).order_by(table.c.id)).fetchall()
+    if not rows:
+        return
+    name = table.name
+    sqlite = conn.dialect.name == "sqlite"
+    if sqlite:
+        conn.exec_driver_sql(f"DROP TRIGGER {name}_no_update")
+    else:
+        conn.exec_driver_sql(f"ALTER TABLE {name} DISABLE TRIGGER {name}_append_only")
+    prev = GENESIS
+    for r in rows:
+        h = record_hash(name, prev, r._mapping)
+        conn.execute(update(table).where(table.c.id == r.id).values(prev_hash=prev, hash=h))
+        prev = h
+    if sqlite:
+        (stmt,) = [x for x in S.sqlite_trigger_sql() if f" {name}_no_update " in x]
+        conn.exec_driver_sql(stmt)
+    else:
+        conn.exec_driver_sql(f"ALTER TABLE {name} ENABLE TRIGGER {name}_append_only")
+
+
+def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
+    """An in-memory copy of a read-only SQLite ledger, migrated from ``found`` to the current
+    version, for reading it without writing the file (PostgreSQL: refused, clearly)."""
+    if engine.dialect.name != "sqlite":
+        raise LedgerError(
+            f"ledger {url} has schema version {found} (this mpreg: {S.SCHEMA_VERSION}) and was "
+            "opened read-only: run a write command once (e.g. `mpreg ledger init`) to migrate it"
+        )
+    import sqlite3
+
+    from sqlalchemy import create_engine, event
+    from sqlalchemy.pool import StaticPool
+
+    from mpreg.ledger.engine import _sqlite_begin, _sqlite_pragmas
+
+    memory = sqlite3.connect(":memory:", check_same_thread=False)
+    raw = engine.raw_connection()
+    try:
+        raw.driver_connection.backup(memory)
+    finally:
+        raw.close()
+        engine.dispose()
+    copy = create_engine("sqlite://", creator=lambda: memory, poolclass=StaticPool)
+    event.listen(copy, "connect", _sqlite_pragmas(False))
+    event.listen(copy, "begin", _sqlite_begin)
+    migrate(copy, found)
+    return copy
+
+
+MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5}
 
 
 def migrate(

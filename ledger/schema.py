@@ -24,8 +24,8 @@ from sqlalchemy import (
 from mpreg.ledger.vocabulary import METRICS
 
 # 2: corrections carry their own hash chain (prev_hash, hash); 3: 64-bit seeds on PostgreSQL;
-# 4: slot_claims (runners claim slots)
-SCHEMA_VERSION = 4
+# 4: slot_claims (runners claim slots); 5: checkpoints and protocols are hash-chained
+SCHEMA_VERSION = 5
 
 # ------------------------------------------------------------------------------- limits
 # What a stored value may be, declared once here and checked in Python (``ledger/records.py``)
@@ -66,6 +66,10 @@ protocols = Table(
     Column("locked_at", String(32), nullable=False),
     Column("amends_id", Integer, ForeignKey("protocols.id"), nullable=True),
     Column("amendment_reason", Text, nullable=True),
+    # The protocols' chain (version 5); nullable only because older ledgers gain the columns
+    # by ALTER TABLE: always written.
+    Column("prev_hash", String(64), nullable=True),
+    Column("hash", String(64), nullable=True),
 )
 
 checkpoints = Table(
@@ -83,6 +87,10 @@ checkpoints = Table(
     Column("software_version", String(64), nullable=True),
     Column("external", Boolean, nullable=False),
     Column("registered_at", String(32), nullable=False),
+    # The checkpoints' chain (version 5): binds each sha256 to its id; nullable only because
+    # older ledgers gain the columns by ALTER TABLE: always written.
+    Column("prev_hash", String(64), nullable=True),
+    Column("hash", String(64), nullable=True),
 )
 
 slots = Table(
@@ -191,6 +199,18 @@ HASHED_COLUMNS = tuple(c.name for c in trials.columns if c.name not in ("prev_ha
 CORRECTION_HASHED_COLUMNS = tuple(
     c.name for c in corrections.columns if c.name not in ("prev_hash", "hash")
 )
+# Columns of a checkpoint / a locked protocol that their chains cover, in canonical order
+# (pinned: a column added later must not change the hashes of rows already written).
+RECORD_HASHED_COLUMNS = {
+    "checkpoints": (
+        "id", "sha256", "setting", "training_seed", "demos_sha256", "weights_json",
+        "config_json", "iterations", "path", "software_version", "external", "registered_at",
+    ),
+    "protocols": (
+        "id", "title", "version", "sha256", "text", "settings_json", "conditions_json",
+        "locked_at", "amends_id", "amendment_reason",
+    ),
+}  # fmt: skip
 
 # Trials as readers should see them: corrections applied, originals untouched.
 EFFECTIVE_VIEW = "trials_effective"

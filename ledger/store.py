@@ -11,20 +11,24 @@ import functools
 import json
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
 from operator import itemgetter
 from typing import Any
 
 from sqlalchemy import case, column, func, inspect, select, table, text, true
 from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import DBAPIError, IntegrityError, SQLAlchemyError
 
 from mpreg.ledger import schema as S
-from mpreg.ledger.chain import GENESIS, correction_hash, trial_hash
+from mpreg.ledger.chain import GENESIS, correction_hash, record_hash, trial_hash
 from mpreg.ledger.claims import Claimant, claim_is_live
 from mpreg.ledger.clock import utcnow  # one place: ledger.clock (re-exported)
 from mpreg.ledger.engine import WRITE_OPTION, make_engine, resolve_url, sqlite_path
-from mpreg.ledger.errors import LedgerError
+from mpreg.ledger.errors import (
+    CorruptLedgerError,
+    LedgerError,
+    NotFoundError,
+    ReadOnlyLedgerError,
+    database_error,
+)
 from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
     InvalidRecordError,
     Vocabulary,
@@ -35,6 +39,7 @@ from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
     validate_protocol,
     validate_trial,
 )
+from mpreg.ledger.verify import VerifyResult
 from mpreg.ledger.version import software_version  # one place: ledger.version
 from mpreg.ledger.vocabulary import CONDITIONS, SETTINGS
 
@@ -49,24 +54,15 @@ _STATE_SQL = (
 )
 
 
-@dataclass(frozen=True)
-class VerifyResult:
-    """Outcome of recomputing the chain: ok, trial count, head hash, and what failed first."""
-
-    ok: bool
-    count: int
-    head: str
-    first_bad_id: int | None = None
-    message: str = "chain valid"
-
-
 class Ledger:
     """An open ledger. Use ``Ledger.open(url)`` (or ``Ledger.init(url)`` to create one)."""
 
-    def __init__(self, engine: Engine, url: str) -> None:
+    def __init__(self, engine: Engine, url: str, read_only: bool = False) -> None:
         self.engine = engine
         self.url = url
         self.dialect = engine.dialect.name
+        self.read_only = read_only
+        self._checked_for_writes = False
         # Checkpoints are immutable once registered, so (ref, setting) -> id is safe to cache.
         self._ckpt_ids: dict[tuple[str, str], int] = {}
 
@@ -77,25 +73,34 @@ class Ledger:
         return cls.open(url, create=True)
 
     @classmethod
-    def open(cls, url: str | None = None, create: bool = False) -> Ledger:
-        """Open a ledger, checking its schema version and applying migrations if older."""
+    def open(cls, url: str | None = None, create: bool = False, read_only: bool = False) -> Ledger:
+        """Open a ledger, checking its schema version and applying migrations if older.
+
+        ``read_only`` (for read commands) never writes, so a ledger on a read-only medium can
+        be read and verified; an older SQLite ledger opened so is migrated in a private
+        in-memory copy, leaving the file as it is.
+        """
         url = resolve_url(url)
         path = sqlite_path(url)
         if path is not None:
             if not path.exists() and not create:
-                raise LedgerError(f"no ledger at {path} (create one with `mpreg ledger init`)")
+                raise NotFoundError(f"no ledger at {path} (create one with `mpreg ledger init`)")
             if create and not path.parent.exists():
-                raise LedgerError(f"cannot create ledger at {path}: directory does not exist")
-        engine = make_engine(url)
-        ledger = cls(engine, url)
+                raise NotFoundError(f"cannot create ledger at {path}: directory does not exist")
+        read_only = read_only and not create
+        engine = make_engine(url, read_only=read_only)
+        ledger = cls(engine, url, read_only=read_only)
         try:
             ledger._check_schema(create)
         except LedgerError:
-            engine.dispose()
+            ledger.engine.dispose()
             raise
-        except (DBAPIError, SQLAlchemyError) as exc:
-            engine.dispose()
-            raise LedgerError(f"cannot open ledger {url}: {_db_message(exc)}") from exc
+        except Exception as exc:
+            ledger.engine.dispose()
+            err = database_error(exc, url, opening=True)
+            if err is None:
+                raise
+            raise err from exc
         return ledger
 
     def close(self) -> None:
@@ -133,9 +138,12 @@ class Ledger:
                 f"({S.SCHEMA_VERSION}); upgrade mpreg"
             )
         if found < S.SCHEMA_VERSION:
-            from mpreg.ledger.migrations import migrate
+            from mpreg.ledger.migrations import migrate, migrated_copy
 
-            migrate(self.engine, found)
+            if self.read_only:
+                self.engine = migrated_copy(self.engine, self.url, found)
+            else:
+                migrate(self.engine, found)
 
     def _create(self) -> None:
         with self.engine.begin() as conn:
@@ -158,8 +166,16 @@ class Ledger:
 
     @contextmanager
     def _write(self) -> Iterator[Connection]:
-        """One serialised write transaction, committed on exit (or rolled back whole)."""
+        """One serialised write transaction, committed on exit (or rolled back whole).
+
+        Refused on a read-only ledger, and on a SQLite file that fails ``PRAGMA quick_check``
+        (checked before this ledger's first write); driver errors become typed ledger errors.
+        """
+        if self.read_only:
+            raise ReadOnlyLedgerError(f"ledger {self.url} was opened read-only")
         try:
+            if not self._checked_for_writes:
+                self._check_before_writes()
             with (
                 self.engine.connect() as conn,
                 conn.execution_options(**{WRITE_OPTION: True}).begin(),
@@ -167,10 +183,27 @@ class Ledger:
                 if self.dialect == "postgresql":
                     conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK_KEY})
                 yield conn
-        except IntegrityError as exc:
-            raise LedgerError(f"ledger refused the write: {_db_message(exc)}") from exc
-        except DBAPIError as exc:
-            raise LedgerError(f"ledger write failed: {_db_message(exc)}") from exc
+        except LedgerError:
+            raise
+        except Exception as exc:
+            err = database_error(exc, self.url)
+            if err is None:
+                raise
+            raise err from exc
+
+    def _check_before_writes(self) -> None:
+        """Refuse to write into a SQLite file that fails its structural check."""
+        if self.dialect == "sqlite":
+            from mpreg.ledger.verify import sqlite_check
+
+            with self.engine.connect() as conn:
+                problems = sqlite_check(conn, quick=True)
+            if problems:
+                raise CorruptLedgerError(
+                    f"ledger {self.url}: the database file is damaged ({problems[0]}); writes "
+                    "are refused: restore it from a backup and run `mpreg ledger verify`"
+                )
+        self._checked_for_writes = True
 
     @staticmethod
     def _next_id(conn: Connection, table) -> int:
@@ -250,7 +283,8 @@ class Ledger:
                 )
             return int(ex["id"])
         new_id = self._next_id(conn, S.checkpoints)
-        conn.execute(S.checkpoints.insert().values(id=new_id, registered_at=utcnow(), **row))
+        full = {**row, "id": new_id, "registered_at": utcnow()}
+        conn.execute(S.checkpoints.insert().values(**full, **_chained(conn, S.checkpoints, full)))
         return new_id
 
     def checkpoint(self, ref: int | str) -> dict[str, Any] | None:
@@ -536,120 +570,11 @@ class Ledger:
         return int(n), (row[1] if row else GENESIS)
 
     def verify(self, expect: str | None = None, batch: int = 20_000) -> VerifyResult:
-        """Recompute both chains from genesis; name the first row that does not match.
+        """Verify the file, every hash chain and the append-only guard (``ledger.verify``);
+        ``expect`` is what ``quoted_head`` printed, to detect truncation."""
+        from mpreg.ledger.verify import verify
 
-        ``expect`` is what ``quoted_head`` printed, ``COUNT:HASH`` (trials) optionally followed
-        by ``+COUNT:HASH`` (corrections): a chain shorter than its count, or whose row at COUNT
-        does not carry HASH, has been truncated or rewritten.
-        """
-        exp_count, exp_hash, exp_corr = _parse_expect(expect) if expect else (None, None, None)
-        prev, n, expected_id = GENESIS, 0, 1
-        seen_at_expected: str | None = None
-        with self.engine.connect() as conn:
-            trig = self._trigger_count(conn)
-            last = 0
-            while True:
-                rows = conn.execute(
-                    select(S.trials).where(S.trials.c.id > last).order_by(S.trials.c.id)
-                    .limit(batch)
-                ).fetchall()  # fmt: skip
-                if not rows:
-                    break
-                for r in rows:
-                    m = r._mapping
-                    rid = int(m["id"])
-                    if rid != expected_id:
-                        return VerifyResult(
-                            False,
-                            n,
-                            prev,
-                            expected_id,
-                            f"trial {expected_id} is missing (next id is {rid})",
-                        )
-                    if m["prev_hash"] != prev:
-                        return VerifyResult(
-                            False, n, prev, rid, f"trial {rid}: previous-hash link broken"
-                        )
-                    h = trial_hash(prev, m)
-                    if h != m["hash"]:
-                        return VerifyResult(
-                            False, n, prev, rid, f"trial {rid}: content does not match its hash"
-                        )
-                    prev, n, expected_id = h, n + 1, rid + 1
-                    if exp_count is not None and n == exp_count:
-                        seen_at_expected = h
-                    last = rid
-        if trig < S.expected_trigger_count(self.dialect):
-            return VerifyResult(
-                False, n, prev, None, "append-only triggers are missing: the ledger was altered"
-            )
-        if exp_count is not None:
-            if n < exp_count:
-                return VerifyResult(
-                    False,
-                    n,
-                    prev,
-                    n + 1,
-                    f"ledger has {n} trials, expected at least {exp_count}: truncated",
-                )
-            if seen_at_expected != exp_hash:
-                return VerifyResult(
-                    False,
-                    n,
-                    prev,
-                    exp_count,
-                    f"trial {exp_count} does not carry the expected head hash",
-                )
-        bad = self._verify_corrections(exp_corr)
-        if bad is not None:
-            return VerifyResult(False, n, prev, None, bad)
-        return VerifyResult(True, n, prev)
-
-    def _verify_corrections(self, expect: tuple[int, str] | None) -> str | None:
-        """Recompute the corrections' chain; a message naming the first bad one, or None."""
-        c, t = S.corrections, S.trials
-        with self.engine.connect() as conn:
-            rows = conn.execute(
-                select(c, t.c.hash.label("trial_hash"))
-                .select_from(c.outerjoin(t, t.c.id == c.c.trial_id))
-                .order_by(c.c.id)
-            ).fetchall()  # fmt: skip
-        prev, at_expected = GENESIS, None
-        for i, r in enumerate(rows, start=1):
-            m = r._mapping
-            cid = int(m["id"])
-            if cid != i:
-                return f"correction {i} is missing (next id is {cid})"
-            if m["prev_hash"] != prev:
-                return f"correction {cid}: previous-hash link broken"
-            if m["trial_hash"] is None:
-                return f"correction {cid}: the trial it corrects ({m['trial_id']}) is missing"
-            h = correction_hash(prev, m, m["trial_hash"])
-            if h != m["hash"]:
-                return f"correction {cid}: content does not match its hash"
-            prev = h
-            if expect is not None and i == expect[0]:
-                at_expected = h
-        if expect is not None:
-            if len(rows) < expect[0]:
-                return (
-                    f"ledger has {len(rows)} corrections, expected at least {expect[0]}: truncated"
-                )
-            if at_expected != expect[1]:
-                return f"correction {expect[0]} does not carry the expected head hash"
-        return None
-
-    def _trigger_count(self, conn: Connection) -> int:
-        if self.dialect == "sqlite":
-            sql = "SELECT count(*) FROM sqlite_master WHERE type='trigger'"
-        else:
-            sql = (
-                "SELECT count(*) FROM pg_trigger t JOIN pg_class c ON c.oid = t.tgrelid "
-                "WHERE NOT t.tgisinternal AND t.tgenabled <> 'D' AND c.relname IN "
-                f"({', '.join(repr(x) for x in S.IMMUTABLE_TABLES)}) "
-                "AND c.relnamespace = current_schema()::regnamespace"
-            )
-        return int(conn.exec_driver_sql(sql).scalar_one())
+        return verify(self, expect=expect, batch=batch)
 
     # ---------------------------------------------------- protocols and slots
     def lock_protocol(
@@ -672,14 +597,13 @@ class Ledger:
             if dup is not None:
                 raise LedgerError(f"protocol {sha256[:12]} is already locked (id {dup[0]})")
             new_id = self._next_id(conn, S.protocols)
-            conn.execute(
-                S.protocols.insert().values(
-                    id=new_id, title=title, version=version, sha256=sha256, text=text_,
-                    settings_json=json.dumps(list(settings)),
-                    conditions_json=json.dumps(list(conditions)), locked_at=utcnow(),
-                    amends_id=amends_id, amendment_reason=amendment_reason,
-                )
-            )  # fmt: skip
+            row = {
+                "id": new_id, "title": title, "version": version, "sha256": sha256,
+                "text": text_, "settings_json": json.dumps(list(settings)),
+                "conditions_json": json.dumps(list(conditions)), "locked_at": utcnow(),
+                "amends_id": amends_id, "amendment_reason": amendment_reason,
+            }  # fmt: skip
+            conn.execute(S.protocols.insert().values(**row, **_chained(conn, S.protocols, row)))
         return new_id
 
     def protocols(self) -> list[dict[str, Any]]:
@@ -860,6 +784,13 @@ class Ledger:
             return {k: v for k, v in conn.execute(select(S.ledger_meta)).fetchall()}
 
 
+def _chained(conn: Connection, tbl: Any, row: Mapping[str, Any]) -> dict[str, str]:
+    """``prev_hash`` and ``hash`` of a new checkpoint or protocol row on its table's chain."""
+    last = conn.execute(select(tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)).first()
+    prev = last[0] if last is not None and last[0] else GENESIS
+    return {"prev_hash": prev, "hash": record_hash(tbl.name, prev, row)}
+
+
 def _effective_view():
     cols = [c.name for c in S.trials.columns] + ["excluded", "effective_success"]
     return table(S.EFFECTIVE_VIEW, *[column(c) for c in cols])
@@ -871,26 +802,3 @@ def _checkpoint_dict(row) -> dict[str, Any]:
     d["config"] = json.loads(d.pop("config_json")) if d.get("config_json") else None
     d["external"] = bool(d["external"])
     return d
-
-
-def _parse_expect(expect: str) -> tuple[int, str, tuple[int, str] | None]:
-    """``COUNT:HASH`` or ``COUNT:HASH+CCOUNT:CHASH`` (trials, then corrections)."""
-    parts = expect.strip().split("+")
-    try:
-        if len(parts) > 2:
-            raise ValueError
-        pairs = []
-        for part in parts:
-            count_s, hash_s = part.split(":", 1)
-            pairs.append((int(count_s), hash_s.strip().lower()))
-    except ValueError:
-        raise LedgerError(
-            f"--expect must be COUNT:HASH or COUNT:HASH+COUNT:HASH, got {expect!r}"
-        ) from None
-    return pairs[0][0], pairs[0][1], (pairs[1] if len(pairs) == 2 else None)
-
-
-def _db_message(exc: Exception) -> str:
-    orig = getattr(exc, "orig", None)
-    msg = str(orig) if orig is not None else str(exc)
-    return msg.strip().splitlines()[0] if msg.strip() else type(exc).__name__

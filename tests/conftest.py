@@ -59,3 +59,30 @@ def make_trial():
         return base
 
     return build
+
+
+def edit_behind_triggers(lg, sql: str, table: str = "trials") -> None:
+    """Edit a record table with its append-only triggers removed, then put them back (what a
+    hostile user with write access to the database can do; ``verify`` must notice)."""
+    with lg.engine.begin() as conn:
+        if lg.dialect == "sqlite":
+            conn.exec_driver_sql(f"DROP TRIGGER {table}_no_update")
+            conn.exec_driver_sql(f"DROP TRIGGER {table}_no_delete")
+            for stmt in [sql] if isinstance(sql, str) else sql:
+                conn.exec_driver_sql(stmt)
+            from mpreg.ledger.schema import sqlite_trigger_sql
+
+            for stmt in sqlite_trigger_sql():
+                if f" ON {table} " in stmt:
+                    conn.exec_driver_sql(stmt)
+        else:
+            conn.exec_driver_sql(f"ALTER TABLE {table} DISABLE TRIGGER USER")
+            for stmt in [sql] if isinstance(sql, str) else sql:
+                conn.exec_driver_sql(stmt)
+            conn.exec_driver_sql(f"ALTER TABLE {table} ENABLE TRIGGER USER")
+
+
+@pytest.fixture
+def behind_the_triggers():
+    """``edit_behind_triggers(ledger, sql or [sql, ...], table)``."""
+    return edit_behind_triggers

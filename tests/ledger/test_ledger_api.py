@@ -107,29 +107,11 @@ def test_database_refuses_update_and_delete(ledger_url, make_trial, table, state
         assert lg.verify().ok
 
 
-def _behind_the_triggers(lg: Ledger, sql: str, table: str = "trials") -> None:
-    """Edit a record table with its triggers removed, then put them back."""
-    with lg.engine.begin() as conn:
-        if lg.dialect == "sqlite":
-            conn.exec_driver_sql(f"DROP TRIGGER {table}_no_update")
-            conn.exec_driver_sql(f"DROP TRIGGER {table}_no_delete")
-            conn.exec_driver_sql(sql)
-            from mpreg.ledger.schema import sqlite_trigger_sql
-
-            for stmt in sqlite_trigger_sql():
-                if f" ON {table} " in stmt:
-                    conn.exec_driver_sql(stmt)
-        else:
-            conn.exec_driver_sql(f"ALTER TABLE {table} DISABLE TRIGGER USER")
-            conn.exec_driver_sql(sql)
-            conn.exec_driver_sql(f"ALTER TABLE {table} ENABLE TRIGGER USER")
-
-
-def test_edit_behind_triggers_is_found(ledger_url, make_trial):
+def test_edit_behind_triggers_is_found(ledger_url, make_trial, behind_the_triggers):
     with Ledger.init(ledger_url) as lg:
         for seed in range(5):
             lg.append_trial(make_trial(seed=seed, success=False))
-        _behind_the_triggers(
+        behind_the_triggers(
             lg,
             "UPDATE trials SET success = TRUE WHERE id = 3"
             if lg.dialect == "postgresql"
@@ -139,21 +121,21 @@ def test_edit_behind_triggers_is_found(ledger_url, make_trial):
         assert not res.ok and res.first_bad_id == 3 and "content" in res.message
 
 
-def test_deleted_middle_row_is_found(ledger_url, make_trial):
+def test_deleted_middle_row_is_found(ledger_url, make_trial, behind_the_triggers):
     with Ledger.init(ledger_url) as lg:
         for seed in range(5):
             lg.append_trial(make_trial(seed=seed))
-        _behind_the_triggers(lg, "DELETE FROM trials WHERE id = 2")
+        behind_the_triggers(lg, "DELETE FROM trials WHERE id = 2")
         res = lg.verify()
         assert not res.ok and res.first_bad_id == 2
 
 
-def test_truncation_found_against_head(ledger_url, make_trial):
+def test_truncation_found_against_head(ledger_url, make_trial, behind_the_triggers):
     with Ledger.init(ledger_url) as lg:
         for seed in range(5):
             lg.append_trial(make_trial(seed=seed))
         count, head = lg.head()
-        _behind_the_triggers(lg, "DELETE FROM trials WHERE id >= 4")
+        behind_the_triggers(lg, "DELETE FROM trials WHERE id >= 4")
         assert lg.verify().ok  # a clean tail cut is only visible against a quoted head
         res = lg.verify(expect=f"{count}:{head}")
         assert not res.ok and "truncated" in res.message
@@ -208,20 +190,22 @@ def test_corrections_are_chained_and_quoted(ledger_url, make_trial):
         ("DELETE FROM corrections WHERE id = 2", "correction 2 is missing"),
     ],
 )
-def test_correction_edit_behind_triggers_is_found(ledger_url, make_trial, sql, message):
+def test_correction_edit_behind_triggers_is_found(
+    ledger_url, make_trial, sql, message, behind_the_triggers
+):
     with Ledger.init(ledger_url) as lg:
         _corrected_ledger(lg, make_trial)
         assert lg.verify().ok
-        _behind_the_triggers(lg, sql, "corrections")
+        behind_the_triggers(lg, sql, "corrections")
         res = lg.verify()
         assert not res.ok and message in res.message
 
 
-def test_correction_truncation_found_against_head(ledger_url, make_trial):
+def test_correction_truncation_found_against_head(ledger_url, make_trial, behind_the_triggers):
     with Ledger.init(ledger_url) as lg:
         _corrected_ledger(lg, make_trial)
         quoted = lg.quoted_head()
-        _behind_the_triggers(lg, "DELETE FROM corrections WHERE id = 3", "corrections")
+        behind_the_triggers(lg, "DELETE FROM corrections WHERE id = 3", "corrections")
         assert lg.verify().ok  # a clean tail cut is only visible against a quoted head
         res = lg.verify(expect=quoted)
         assert not res.ok and "3 corrections" not in res.message and "truncated" in res.message

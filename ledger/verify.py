@@ -1,0 +1,362 @@
+"""Verification of a ledger: the file, the hash chains, and the append-only guard.
+
+``verify`` checks, in order: the SQLite file's structure (``PRAGMA integrity_check``); the
+trials' chain from genesis; the append-only triggers (their definitions, and, when the ledger
+is writable, that an UPDATE and a DELETE on each immutable table that has rows is refused,
+inside a savepoint that is rolled back); a quoted head (``--expect``); the corrections'
+chain; and the checkpoints' and protocols' chains (which bind a checkpoint's sha256 to its
+id, so trials cannot be re-attributed to another policy, and a locked protocol's text and
+sha256 to its id). It reports the first thing that does not hold.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import func, select
+from sqlalchemy.engine import Connection
+
+from mpreg.ledger import schema as S
+from mpreg.ledger.chain import GENESIS, correction_hash, record_hash, trial_hash
+from mpreg.ledger.engine import WRITE_OPTION
+from mpreg.ledger.errors import (
+    CorruptLedgerError,
+    LedgerError,
+    ReadOnlyLedgerError,
+    database_error,
+)
+
+if TYPE_CHECKING:
+    from mpreg.ledger.store import Ledger
+
+
+@dataclass(frozen=True)
+class VerifyResult:
+    """Outcome of verifying: ok, trial count, head hash, and what failed first.
+
+    ``kind`` names the check that failed: ``file``, ``trials``, ``triggers``, ``expect``,
+    ``corrections``, ``checkpoints`` or ``protocols`` (None when ok).
+    """
+
+    ok: bool
+    count: int
+    head: str
+    first_bad_id: int | None = None
+    message: str = "chain valid"
+    kind: str | None = None
+
+
+class _Failed(Exception):
+    def __init__(self, kind: str, message: str, first_bad_id: int | None = None) -> None:
+        super().__init__(message)
+        self.kind, self.message, self.first_bad_id = kind, message, first_bad_id
+
+
+def sqlite_check(conn: Connection, quick: bool = False, max_errors: int = 5) -> list[str]:
+    """SQLite's structural check of the whole file: [] when it passes, else its findings."""
+    pragma = "quick_check" if quick else "integrity_check"
+    rows = conn.exec_driver_sql(f"PRAGMA {pragma}({int(max_errors)})").fetchall()
+    found = [str(r[0]) for r in rows]
+    if found == ["ok"]:
+        return []
+    # one finding per line, without SQLite's "*** in database main ***" headers
+    lines = (ln.strip() for f in found for ln in f.splitlines())
+    return [ln for ln in lines if ln and not ln.startswith("***")] or found
+
+
+def parse_expect(expect: str) -> tuple[int, str, tuple[int, str] | None]:
+    """``COUNT:HASH`` or ``COUNT:HASH+CCOUNT:CHASH`` (trials, then corrections)."""
+    parts = expect.strip().split("+")
+    try:
+        if len(parts) > 2:
+            raise ValueError
+        pairs = []
+        for part in parts:
+            count_s, hash_s = part.split(":", 1)
+            pairs.append((int(count_s), hash_s.strip().lower()))
+    except ValueError:
+        raise LedgerError(
+            f"--expect must be COUNT:HASH or COUNT:HASH+COUNT:HASH, got {expect!r}"
+        ) from None
+    return pairs[0][0], pairs[0][1], (pairs[1] if len(pairs) == 2 else None)
+
+
+def verify(ledger: Ledger, expect: str | None = None, batch: int = 20_000) -> VerifyResult:
+    """Verify the ledger (see the module docstring); the first failure, or ok with the head.
+
+    ``expect`` is what ``quoted_head`` printed, ``COUNT:HASH`` (trials) optionally followed
+    by ``+COUNT:HASH`` (corrections): a chain shorter than its count, or whose row at COUNT
+    does not carry HASH, has been truncated or rewritten.
+    """
+    exp = parse_expect(expect) if expect else None
+    state = {"count": 0, "head": GENESIS}
+    try:
+        with ledger.engine.connect() as conn:
+            if ledger.dialect == "sqlite":
+                problems = sqlite_check(conn)
+                if problems:
+                    raise _Failed(
+                        "file",
+                        f"the database file is damaged: {problems[0]} (PRAGMA integrity_check)",
+                    )
+            seen_at_expected = _verify_trials(conn, state, exp[0] if exp else None, batch)
+            bad = trigger_problems(conn, ledger.dialect)
+            if bad:
+                raise _Failed("triggers", f"append-only triggers altered ({bad[0]}): the ledger "
+                              "was altered")  # fmt: skip
+        if not ledger.read_only:
+            bad = refusal_problems(ledger)
+            if bad:
+                raise _Failed("triggers", f"append-only triggers do not hold ({bad[0]}): the "
+                              "ledger was altered")  # fmt: skip
+        if exp is not None:
+            _check_expected(state["count"], exp[0], exp[1], seen_at_expected)
+        with ledger.engine.connect() as conn:
+            _verify_corrections(conn, exp[2] if exp else None)
+            for table in (S.checkpoints, S.protocols):
+                _verify_records(conn, table)
+    except _Failed as f:
+        return VerifyResult(False, state["count"], state["head"], f.first_bad_id, f.message, f.kind)
+    except LedgerError:
+        raise
+    except Exception as exc:
+        err = database_error(exc, ledger.url)
+        if isinstance(err, CorruptLedgerError):
+            return VerifyResult(
+                False, state["count"], state["head"], None,
+                f"the database file is damaged: {_cause(exc)}", "file",
+            )  # fmt: skip
+        if err is None:
+            raise
+        raise err from exc
+    return VerifyResult(True, state["count"], state["head"])
+
+
+def _cause(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None) or exc
+    text = str(orig).strip().splitlines()
+    return text[0] if text else type(orig).__name__
+
+
+def _rows(conn: Connection, table: Any, batch: int) -> Iterator[Any]:
+    last = None
+    while True:
+        stmt = select(table).order_by(table.c.id).limit(batch)
+        if last is not None:
+            stmt = stmt.where(table.c.id > last)
+        rows = conn.execute(stmt).fetchall()
+        if not rows:
+            return
+        yield from rows
+        last = rows[-1]._mapping["id"]
+
+
+def _verify_trials(conn: Connection, state: dict, exp_count: int | None, batch: int) -> str | None:
+    """Recompute the trials' chain; returns the hash found at ``exp_count`` (if reached)."""
+    prev, n, expected_id, at_expected = GENESIS, 0, 1, None
+    for r in _rows(conn, S.trials, batch):
+        m = r._mapping
+        rid = int(m["id"])
+        if rid != expected_id:
+            raise _Failed(
+                "trials", f"trial {expected_id} is missing (next id is {rid})", expected_id
+            )
+        if m["prev_hash"] != prev:
+            raise _Failed("trials", f"trial {rid}: previous-hash link broken", rid)
+        h = trial_hash(prev, m)
+        if h != m["hash"]:
+            raise _Failed("trials", f"trial {rid}: content does not match its hash", rid)
+        prev, n, expected_id = h, n + 1, rid + 1
+        state["count"], state["head"] = n, prev
+        if exp_count is not None and n == exp_count:
+            at_expected = h
+    return at_expected
+
+
+def _check_expected(n: int, exp_count: int, exp_hash: str, seen: str | None) -> None:
+    if n < exp_count:
+        raise _Failed(
+            "expect", f"ledger has {n} trials, expected at least {exp_count}: truncated", n + 1
+        )
+    if seen != exp_hash:
+        raise _Failed(
+            "expect", f"trial {exp_count} does not carry the expected head hash", exp_count
+        )
+
+
+def _verify_corrections(conn: Connection, expect: tuple[int, str] | None) -> None:
+    """Recompute the corrections' chain (each link also covers its trial's hash)."""
+    c, t = S.corrections, S.trials
+    rows = conn.execute(
+        select(c, t.c.hash.label("trial_hash"))
+        .select_from(c.outerjoin(t, t.c.id == c.c.trial_id))
+        .order_by(c.c.id)
+    ).fetchall()  # fmt: skip
+    prev, at_expected = GENESIS, None
+    for i, r in enumerate(rows, start=1):
+        m = r._mapping
+        cid = int(m["id"])
+        if cid != i:
+            raise _Failed("corrections", f"correction {i} is missing (next id is {cid})")
+        if m["prev_hash"] != prev:
+            raise _Failed("corrections", f"correction {cid}: previous-hash link broken")
+        if m["trial_hash"] is None:
+            raise _Failed(
+                "corrections",
+                f"correction {cid}: the trial it corrects ({m['trial_id']}) is missing",
+            )
+        h = correction_hash(prev, m, m["trial_hash"])
+        if h != m["hash"]:
+            raise _Failed("corrections", f"correction {cid}: content does not match its hash")
+        prev = h
+        if expect is not None and i == expect[0]:
+            at_expected = h
+    if expect is not None:
+        if len(rows) < expect[0]:
+            raise _Failed(
+                "expect",
+                f"ledger has {len(rows)} corrections, expected at least {expect[0]}: truncated",
+            )
+        if at_expected != expect[1]:
+            raise _Failed("expect", f"correction {expect[0]} does not carry the expected head hash")
+
+
+_RECORD_NAMES = {"checkpoints": "checkpoint", "protocols": "protocol"}
+
+
+def _verify_records(conn: Connection, table: Any) -> None:
+    """Recompute a checkpoints' or protocols' chain (id, identity and content of each row)."""
+    kind = table.name
+    name = _RECORD_NAMES[kind]
+    prev = GENESIS
+    for i, r in enumerate(_rows(conn, table, 5_000), start=1):
+        m = r._mapping
+        rid = int(m["id"])
+        if rid != i:
+            raise _Failed(kind, f"{name} {i} is missing (next id is {rid})")
+        if m["prev_hash"] != prev:
+            raise _Failed(kind, f"{name} {rid}: previous-hash link broken")
+        h = record_hash(kind, prev, m)
+        if h != m["hash"]:
+            raise _Failed(
+                kind, f"{name} {rid}: content (sha256 {m['sha256'][:12]}) does not match its hash"
+            )
+        prev = h
+
+
+# ----------------------------------------------------------------- append-only triggers
+_WS = re.compile(r"\s+")
+
+
+def _norm(sql: str) -> str:
+    return _WS.sub(" ", sql).strip().rstrip(";").strip()
+
+
+def _trigger_name(sql: str) -> str:
+    return sql.split()[2]
+
+
+def trigger_problems(conn: Connection, dialect: str) -> list[str]:
+    """What is wrong with the append-only triggers' definitions ([] when all are intact)."""
+    if dialect == "sqlite":
+        return _sqlite_trigger_problems(conn)
+    return _postgres_trigger_problems(conn)
+
+
+def _sqlite_trigger_problems(conn: Connection) -> list[str]:
+    want = {_trigger_name(s): s for s in S.sqlite_trigger_sql()}
+    found = {
+        name: (tbl, sql)
+        for name, tbl, sql in conn.exec_driver_sql(
+            "SELECT name, tbl_name, sql FROM sqlite_master WHERE type = 'trigger'"
+        )
+    }
+    out = []
+    for name, sql in want.items():
+        if name not in found:
+            out.append(f"{name} is missing")
+        elif _norm(found[name][1] or "") != _norm(sql):
+            out.append(f"{name} was redefined")
+    for name, (tbl, _sql) in found.items():
+        if name not in want and tbl in S.IMMUTABLE_TABLES:
+            out.append(f"unexpected trigger {name} on {tbl}")
+    return out
+
+
+# pg_trigger.tgtype bits: ROW 1, BEFORE 2, INSERT 4, DELETE 8, UPDATE 16, TRUNCATE 32
+_PG_TYPES = {"append_only": 1 | 2 | 8 | 16, "no_truncate": 2 | 32}
+
+
+def _pg_function_body() -> str:
+    fn = S.postgres_trigger_sql()[0]
+    return _norm(fn.split("$$")[1])
+
+
+def _postgres_trigger_problems(conn: Connection) -> list[str]:
+    tables = ", ".join(f"'{t}'" for t in S.IMMUTABLE_TABLES)
+    rows = conn.exec_driver_sql(
+        "SELECT c.relname, t.tgname, t.tgenabled, t.tgtype, p.proname, p.prosrc "
+        "FROM pg_trigger t JOIN pg_class c ON c.oid = t.tgrelid "
+        "JOIN pg_proc p ON p.oid = t.tgfoid "
+        f"WHERE NOT t.tgisinternal AND c.relname IN ({tables}) "
+        "AND c.relnamespace = current_schema()::regnamespace"
+    ).fetchall()
+    found = {(r[0], r[1]): r for r in rows}
+    body = _pg_function_body()
+    out = []
+    for table in S.IMMUTABLE_TABLES:
+        for suffix, tgtype in _PG_TYPES.items():
+            name = f"{table}_{suffix}"
+            r = found.pop((table, name), None)
+            if r is None:
+                out.append(f"{name} is missing")
+            elif r[2] not in ("O", "A"):
+                out.append(f"{name} is disabled")
+            elif int(r[3]) != tgtype or r[4] != "mpreg_append_only" or _norm(r[5]) != body:
+                out.append(f"{name} was redefined")
+    out.extend(f"unexpected trigger {name} on {table}" for table, name in found)
+    return out
+
+
+def refusal_problems(ledger: Ledger, tables: Sequence[str] = S.IMMUTABLE_TABLES) -> list[str]:
+    """Try an UPDATE and a DELETE on one row of each non-empty immutable table, each in a
+    savepoint, all rolled back: every one must be refused by the append-only guard."""
+    try:
+        return _refusals(ledger, tables)
+    except Exception as exc:
+        if isinstance(database_error(exc), ReadOnlyLedgerError):
+            return []  # this session cannot write at all: nothing to probe
+        raise
+
+
+def _refusals(ledger: Ledger, tables: Sequence[str]) -> list[str]:
+    out: list[str] = []
+    with ledger.engine.connect() as conn:
+        c = conn.execution_options(**{WRITE_OPTION: True})
+        with c.begin() as tx:
+            for table in tables:
+                tbl = S.metadata.tables[table]
+                rid = c.execute(select(func.min(tbl.c.id))).scalar()
+                if rid is None:
+                    continue
+                for op, sql in (
+                    ("UPDATE", f"UPDATE {table} SET id = id WHERE id = {int(rid)}"),
+                    ("DELETE", f"DELETE FROM {table} WHERE id = {int(rid)}"),
+                ):
+                    sp = c.begin_nested()
+                    try:
+                        c.exec_driver_sql(sql)
+                    except Exception as exc:  # the refusal we expect, or something else
+                        sp.rollback()
+                        if isinstance(database_error(exc), ReadOnlyLedgerError):
+                            raise
+                        if "append-only" not in str(getattr(exc, "orig", exc)):
+                            out.append(f"{op} on {table} failed but not by the append-only guard")
+                    else:
+                        sp.rollback()
+                        out.append(f"{op} on {table} was not refused")
+            tx.rollback()
+    return out

@@ -22,12 +22,12 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
+from mpreg.ledger.clock import utcnow as _now
 from mpreg.ledger.errors import MpregError
 from mpreg.ledger.vocabulary import METRICS, PHASES
 from mpreg.runner.aubo import AuboBackend, AuboConfig, Camera, ToolIoGripper
@@ -47,10 +47,6 @@ DEFAULT_CRITERIA: dict[str, Any] = {
 }  # fmt: skip
 MAX_TARGET_LEAD_M = 0.03  # as EnvConfig.max_target_lead_m / _rad
 MAX_TARGET_LEAD_RAD = 0.3
-
-
-def _now() -> str:
-    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def _rz(yaw: float) -> np.ndarray:

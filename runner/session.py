@@ -16,10 +16,10 @@ import signal
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from typing import Any
 
 from mpreg.ledger.claims import Claimant
+from mpreg.ledger.clock import utcnow
 from mpreg.ledger.store import Ledger
 from mpreg.runner.executors import Executor, TrialFn
 from mpreg.runner.plan import Plan, TrialSpec
@@ -55,7 +55,7 @@ def _append_slot_trial(ledger: Ledger, record: dict[str, Any]) -> dict[str, Any]
 
 
 def _interruption_record(spec: TrialSpec, runner: str) -> dict[str, Any]:
-    now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    now = utcnow()
     return {
         "setting": spec.setting, "condition": spec.condition, "seed": spec.seed,
         "checkpoint_id": spec.checkpoint_id, "runner": runner, "success": False, "abort": True,

@@ -8,19 +8,15 @@ from __future__ import annotations
 
 import math
 import os
-from datetime import UTC, datetime
 from typing import Any
 
+from mpreg.ledger.clock import utcnow as _now
 from mpreg.ledger.errors import MpregError
 from mpreg.runner.plan import TrialSpec
 
 _POLICIES: dict[str, Any] = {}
 _ENVS: dict[str, Any] = {}
 _VERIFIED: set[tuple[str, str, int, int]] = set()  # (path, sha256, mtime_ns, size)
-
-
-def _now() -> str:
-    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def load_verified_policy(path: str, sha256: str, setting: str) -> Any:

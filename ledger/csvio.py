@@ -24,21 +24,58 @@ OPTIONAL_COLUMNS = (
 EXPORT_COLUMNS = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
 
 
+def _quotes(line: str, quoted: bool) -> tuple[bool, bool]:
+    """Whether a record is inside a quoted field after ``line`` (``quoted``: before it), and
+    whether the field it is inside opened on this line. As the ``csv`` module reads: a quote
+    opens a field only at the field's start; ``""`` inside a quoted field is a quote."""
+    at_start, closed, opened = not quoted, False, False
+    for ch in line:
+        if quoted:
+            if ch == '"':
+                quoted, closed = False, True
+            continue
+        if ch == '"' and (at_start or closed):
+            quoted, opened, closed, at_start = True, not closed or opened, False, False
+            continue
+        closed, opened, at_start = False, False, ch == ","
+    return quoted, quoted and opened
+
+
+def _skipped(line: str) -> bool:
+    """A comment or blank line (when the table allows comments and no field is open)."""
+    return not line.strip() or line.lstrip().startswith("#")
+
+
 def _lines(stream: TextIO, numbers: list[int], comments: bool) -> Iterator[str]:
     """The stream's physical lines, numbering each one handed on in ``numbers``; with
     ``comments``, ``#`` lines and blank lines outside a quoted field are dropped."""
     quoted = False  # inside a quoted field that continues on the next line
     for n, line in enumerate(stream, start=1):
-        if comments and not quoted and (not line.strip() or line.lstrip().startswith("#")):
-            continue
-        if comments and line.count('"') % 2:
-            quoted = not quoted
+        if comments:
+            if not quoted and _skipped(line):
+                continue
+            quoted = _quotes(line, quoted)[0]
         numbers.append(n)
         yield line
 
 
+def _unclosed_quote_line(path: Path, start: int, comments: bool) -> int:
+    """The line where the quoted field left open at the end of the file opens, scanning
+    from the record that starts on line ``start``."""
+    quoted, where = False, start
+    with path.open(encoding="utf-8-sig", newline="") as stream:
+        for n, line in enumerate(stream, start=1):
+            if n < start or (comments and not quoted and _skipped(line)):
+                continue
+            quoted, opened = _quotes(line, quoted)
+            if opened:
+                where = n
+    return where
+
+
 def _csv_error(path: Path, exc: csv.Error, line: int) -> LedgerError:
-    """The one-line message for a CSV syntax error in the record that starts on ``line``."""
+    """The one-line message for a CSV syntax error at ``line`` (where the record starts, or
+    where its unclosed quote opens)."""
     msg = str(exc)
     if "field larger than field limit" in msg:
         return LedgerError(
@@ -46,7 +83,10 @@ def _csv_error(path: Path, exc: csv.Error, line: int) -> LedgerError:
             "the limit for one CSV field (or a quote is never closed)"
         )
     if "unexpected end of data" in msg:
-        return LedgerError(f"{path} line {line}: a quoted field starts here and is never closed")
+        return LedgerError(
+            f"{path} line {line}: a quoted field opens here and is never closed (the file ends "
+            "inside it)"
+        )
     if "expected after" in msg:
         return LedgerError(
             f"{path} line {line}: text after a closing quote (a quote inside a quoted field "
@@ -86,7 +126,9 @@ def read_csv_table(
                 except StopIteration:
                     break
                 except csv.Error as exc:
-                    start = numbers[taken] if taken < len(numbers) else len(numbers)
+                    start = numbers[taken] if taken < len(numbers) else numbers[-1]
+                    if "unexpected end of data" in str(exc):
+                        start = _unclosed_quote_line(path, start, comments)
                     raise _csv_error(path, exc, start) from None
                 records.append((numbers[taken], fields))
     except UnicodeDecodeError:

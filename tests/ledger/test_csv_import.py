@@ -142,7 +142,10 @@ def test_quoted_newline_in_a_note_is_kept(tmp_path):
     [
         # an unclosed quote used to swallow the rest of the file and store metrics as NULL
         (f'full,seen,1,{CK},true,false,"unclosed,4.0\nfull,seen,2,{CK},true,false,ok,5.0\n',
-         "line 2: a quoted field starts here and is never closed"),
+         "line 2: a quoted field opens here and is never closed"),
+        # named by the line where the open quote is, not where its record starts
+        (f'full,seen,1,{CK},true,false,"two\nlines","1.0\nfull,seen,2,{CK},true,false,,5.0\n',
+         "line 3: a quoted field opens here and is never closed"),
         (f'full,seen,1,{CK},true,false,ok,1.0\nfull,seen,2,{CK},true,false,"a"b,5.0\n',
          "line 3: text after a closing quote"),
         (f"full,seen,1,{CK},true,false,{'n' * (CSV_FIELD_MAX_CHARS + 1)},1.0\n",
@@ -187,3 +190,9 @@ def test_counts_comments_skip_only_whole_lines(tmp_path):
     rows = read_counts_csv(p)
     assert [r["source"] for r in rows] == ["paper\n# Fig. 2", "x"]
     assert [r["_where"] for r in rows] == ["counts.csv line 4", "counts.csv line 7"]
+    # a quote inside an unquoted field is text (as the csv module reads it), not an opening
+    q = _write(tmp_path / "q.csv", 'setting,successes,trials,source\nfull,3,10,5" screen\n'
+               '# a comment\nneither,1,10,"a ""quoted"" word"\n# end\n')  # fmt: skip
+    rows = read_counts_csv(q)
+    assert [r["source"] for r in rows] == ['5" screen', 'a "quoted" word']
+    assert [r["_where"] for r in rows] == ["q.csv line 2", "q.csv line 4"]

@@ -5,7 +5,9 @@ that first checks the slot has no trial and no live claim) before it runs it, so
 runners on one schedule run each slot exactly once. A claim is *live* while the claiming
 process runs: a claim made on this host is checked directly (pid and process start time, so a
 reused pid is not mistaken for the claimant); a claim made on another host cannot be checked
-from here and counts as live unless the user says its runner is gone (``reclaim``).
+from here and counts as live unless the user says its runner is gone (``reclaim``). Hosts are
+told apart by ``socket.gethostname()``: runners on different machines (or containers with
+separate process namespaces) need distinct host names.
 """
 
 from __future__ import annotations

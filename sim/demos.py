@@ -169,6 +169,17 @@ def record_demos(
     return DemoDataset(episodes=episodes, meta=meta, sha256=sha, path=out, attempts=attempts)
 
 
+def _read_episode(path: Path) -> dict[str, np.ndarray]:
+    """One episode's arrays. Never unpickles (``allow_pickle=False``): a file holding Python
+    objects, like any unreadable one, is refused in one line and nothing in it runs."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise MpregError(f"cannot read episode file {path}: {why}") from None
+
+
 def load_demos(directory: str | Path) -> DemoDataset:
     """Load a dataset and verify its hash against meta.json (MpregError on mismatch)."""
     d = Path(directory)
@@ -187,8 +198,7 @@ def load_demos(directory: str | Path) -> DemoDataset:
         )
     episodes = []
     for f in sorted(d.glob(EPISODE_GLOB)):
-        with np.load(f, allow_pickle=False) as z:
-            episodes.append({k: z[k] for k in z.files})
+        episodes.append(_read_episode(f))
     if len(episodes) != meta.get("n_episodes", len(episodes)):
         raise MpregError(
             f"{d}: meta.json lists {meta.get('n_episodes')} episodes, found {len(episodes)}"

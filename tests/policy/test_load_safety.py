@@ -110,3 +110,44 @@ def test_cli_train_refuses_a_crafted_last_pt(tmp_path):
     lines = r.output.strip().splitlines()
     assert len(lines) == 1 and "refused to load training state" in lines[0], r.output
     assert "Traceback" not in r.output and not marker.exists()
+
+
+def _craft_demos(tmp_path: Path, marker: Path) -> Path:
+    """A recorded dataset whose episode file holds a pickled object array, with meta.json's
+    hash updated to match (as a hostile copy of a dataset would)."""
+    import json
+
+    import numpy as np
+
+    from mpreg.sim.demos import EPISODE_GLOB, dataset_hash, record_demos
+
+    d = tmp_path / "demos"
+    record_demos(d, 1, seed=0)
+    ep = sorted(d.glob(EPISODE_GLOB))[0]
+    with np.load(ep) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["state"] = np.array([_Payload(marker)], dtype=object)
+    with ep.open("wb") as f:
+        np.savez(f, **arrays)  # object arrays are pickled inside the .npy
+    meta = json.loads((d / "meta.json").read_text())
+    meta["dataset_sha256"] = dataset_hash(d)
+    (d / "meta.json").write_text(json.dumps(meta))
+    return d
+
+
+def test_demonstrations_with_pickled_objects_are_refused(tmp_path):
+    from typer.testing import CliRunner
+
+    from mpreg.cli.main import app
+    from mpreg.sim.demos import load_demos
+
+    marker = tmp_path / "ran"
+    d = _craft_demos(tmp_path, marker)
+    with pytest.raises(MpregError, match="cannot read episode file") as exc:
+        load_demos(d)
+    assert "\n" not in str(exc.value) and "pickle" in str(exc.value).lower()
+    args = ["train", "--setting", "full", "--seed", "0", "--preset", "smoke",
+            "--demos", str(d), "--out", str(tmp_path / "run"), "-q"]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "Traceback" not in r.output and not marker.exists()

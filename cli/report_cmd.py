@@ -107,6 +107,9 @@ def _emit(doc, fmt: ReportFormat) -> None:
     if fmt is ReportFormat.csv:
         import csv
 
+        for ln in R.scope_lines(doc):  # the table has no room for it: say it on stderr
+            note(ln)
+
         w = csv.DictWriter(
             sys.stdout, fieldnames=R.SETTING_COLUMNS, extrasaction="ignore", lineterminator="\n"
         )

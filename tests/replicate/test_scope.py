@@ -169,6 +169,8 @@ def test_cli_report_says_what_it_left_out(study, tmp_path):
         assert f"the {len(study.slots)} trials of locked protocol {study.pid}" in text, name
     written = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert written["scope"] == doc["scope"]
+    r = runner.invoke(app, ["report", "--ledger", study.url, "-f", "csv"])
+    assert r.exit_code == 0 and "Left out: 1 trial(s)" in r.stderr and "Left out" not in r.stdout
     r = runner.invoke(app, ["report", "--paper", "--all-trials"])
     assert r.exit_code == 2 and "ledger input only" in r.output
 

@@ -442,7 +442,7 @@ class Ledger:
             stmt = stmt.where(view.c.excluded == 0)
         stmt = stmt.order_by(view.c.id)
         if limit:
-            stmt = stmt.limit(limit)
+            stmt = stmt.limit(to_int(limit, "limit", 0, S.INT64_MAX))
         with self.engine.connect() as conn:
             rows = conn.execute(stmt).fetchall()
         out = []

@@ -279,3 +279,13 @@ def test_protocol_fields_and_names_limited(ledger_url):
         assert lg.protocols() == []
         lg.lock_protocol(**{**args, "settings": ["s" * 64]})
         assert len(lg.protocols()) == 1
+
+
+def test_listing_limit_beyond_64_bits_is_one_line(tmp_path):
+    url = f"sqlite:///{tmp_path / 'l.db'}"
+    assert runner.invoke(app, ["ledger", "init", "--ledger", url]).exit_code == 0
+    for limit, message in [(str(BEYOND_64), "limit must be between 0 and"),
+                           ("-1", "limit must be between 0 and")]:  # fmt: skip
+        res = runner.invoke(app, ["ledger", "trials", "--limit", limit, "--ledger", url])
+        assert res.exit_code == 2, res.output
+        assert message in res.stderr and res.stderr.count("\n") == 1, res.output

@@ -269,7 +269,7 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
     from mpreg.ledger.store import Ledger
     from mpreg.ledger.vocabulary import METRICS
 
-    ledger = Ledger.open(url)
+    ledger = Ledger.open(url, read_only=True)
     try:
         scope = trial_scope(ledger, all_trials=all_trials)
     except BaseException:

@@ -163,14 +163,11 @@ def verify(
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Recompute the hash chains; exit 1 and name the first bad row if they do not hold."""
-    from mpreg.ledger.errors import CorruptLedgerError, ReadOnlyLedgerError
+    from mpreg.ledger.errors import CorruptLedgerError
+    from mpreg.ledger.store import Ledger
 
     try:
-        try:
-            lg = _open(ledger)
-        except ReadOnlyLedgerError:  # a read-only medium: verify all but the refusal probe
-            lg = _open(ledger, read_only=True)
-        with lg:
+        with Ledger.open_for_reading(ledger, verify=True) as lg:
             res = lg.verify(expect=expect)
             quoted = lg.quoted_head() if res.ok else ""
     except CorruptLedgerError as exc:

@@ -28,9 +28,13 @@ from mpreg.cli.common import (
 app = App(help="Preregistered replication: lock a protocol, schedule, check, verdict, power.")
 
 
-def _open(url: str, create: bool = False):
+def _open(url: str, create: bool = False, reading: bool = False):
+    """Open the ledger; ``reading``: for a command that only reads and verifies it (works
+    on a read-only medium)."""
     from mpreg.ledger.store import Ledger
 
+    if reading:
+        return Ledger.open_for_reading(url, verify=True)
     return Ledger.init(url) if create else Ledger.open(url)
 
 
@@ -145,7 +149,7 @@ def check(
     from mpreg.ledger.errors import MpregError
     from mpreg.ledger.protocol import locked_protocol
 
-    with _open(ledger) as lg:
+    with _open(ledger, reading=True) as lg:
         devs = run_check(lg, protocol_id)
         try:
             lp = locked_protocol(lg, protocol_id)
@@ -184,7 +188,7 @@ def verdict(
     from mpreg.analysis.verdict import VerdictRefused
     from mpreg.analysis.verdict import verdict as run_verdict
 
-    with _open(ledger) as lg:
+    with _open(ledger, reading=True) as lg:
         try:
             result = run_verdict(lg, protocol_id, allow_deviations=allow_deviations)
         except VerdictRefused as exc:
@@ -283,7 +287,7 @@ def power(
         proto = load_protocol(protocol)
     else:
         try:
-            with _open(ledger) as lg:
+            with _open(ledger, reading=True) as lg:
                 if lg.protocols():
                     proto = locked_protocol(lg).protocol
         except MpregError:

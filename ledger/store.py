@@ -73,6 +73,18 @@ class Ledger:
         return cls.open(url, create=True)
 
     @classmethod
+    def open_for_reading(cls, url: str | None = None, verify: bool = False) -> Ledger:
+        """Open for a read command: read-only, so a ledger on a read-only medium can be read.
+        ``verify``: writable where the ledger can be written (``verify`` then also tries the
+        append-only guard), else read-only."""
+        if not verify:
+            return cls.open(url, read_only=True)
+        try:
+            return cls.open(url)
+        except ReadOnlyLedgerError:
+            return cls.open(url, read_only=True)
+
+    @classmethod
     def open(cls, url: str | None = None, create: bool = False, read_only: bool = False) -> Ledger:
         """Open a ledger, checking its schema version and applying migrations if older.
 

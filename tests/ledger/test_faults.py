@@ -347,9 +347,11 @@ def test_read_commands_work_on_a_read_only_medium(read_only_ledger):
         ["ledger", "export", "--ledger", url],
         ["ledger", "correct", "1", "--exclude", "--reason", "r", "--operator", "o",
          "--ledger", url],
+        ["report", "--format", "json", "--ledger", url],
     ], url)  # fmt: skip
-    for code, _out, err, exc in res[:6]:
+    for code, _out, err, exc in res[:6] + res[7:]:
         assert code == 0, (err, exc)
+    assert sum(s["trials"] for s in json.loads(res[7][1])["settings"]) == 99
     assert res[0][1].strip() == quoted
     assert res[1][1].strip() == f"ok {quoted}"
     assert sum(r["trials"] for r in json.loads(res[2][1])) == 99
@@ -391,3 +393,22 @@ def test_api_read_only_refuses_writes(tmp_path, make_trial):
         with pytest.raises(ReadOnlyLedgerError):
             lg.append_trial(make_trial())
     assert raw_head(path) == before
+
+
+def test_read_only_session_on_every_backend(ledger_url, make_trial):
+    """Opened read-only, the database itself refuses a write (not only mpreg's check)."""
+    with Ledger.init(ledger_url) as lg:
+        lg.append_trial(make_trial())
+        head = lg.head()
+    with Ledger.open(ledger_url, read_only=True) as lg:
+        assert lg.head() == head and lg.verify().ok
+        with pytest.raises(ReadOnlyLedgerError):
+            lg.append_trial(make_trial(seed=2))
+        with pytest.raises(Exception) as info:  # straight to the database, past the API
+            with lg.engine.begin() as conn:
+                conn.exec_driver_sql("INSERT INTO ledger_meta VALUES ('x', 'y')")
+        from mpreg.ledger.errors import database_error
+
+        assert isinstance(database_error(info.value), ReadOnlyLedgerError), info.value
+    with Ledger.open(ledger_url) as lg:
+        assert lg.head() == head and "x" not in lg.meta()

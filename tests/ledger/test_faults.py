@@ -262,6 +262,24 @@ def test_api_raises_storage_error_when_full(tmp_path, make_trial):
         assert lg.head() == head and lg.verify().ok
 
 
+# ------------------------------------------------------------------------ an I/O error
+# A file the kernel refuses to read (read(2) fails with EINVAL): SQLite's SQLITE_IOERR_READ.
+UNREADABLE = "/proc/self/clear_refs"
+
+
+@pytest.mark.parametrize(
+    "command", [("ledger", "head"), ("ledger", "verify"), ("ledger", "import", SAMPLE)]
+)
+def test_io_error_is_one_line(command):
+    assert Path(UNREADABLE).exists()
+    one_line(cli(*command, "--ledger", f"sqlite:///{UNREADABLE}"), 2, "i/o error", "check the disk")
+
+
+def test_api_raises_storage_error_on_io_error():
+    with pytest.raises(StorageError, match="I/O error"):
+        Ledger.open(f"sqlite:///{UNREADABLE}")
+
+
 # ---------------------------------------------------------------- refused constraints
 def test_constraint_failure_is_a_ledger_error(ledger_url, make_trial):
     """A trial naming a slot that does not exist: the database's foreign key refuses it."""

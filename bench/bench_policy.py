@@ -1,12 +1,16 @@
-"""Policy benchmark: inference latency per action chunk and training iterations per second.
+"""Policy benchmark: inference latency per action chunk and training iterations/s per core.
 
     python bench/bench_policy.py [--paper-iters 3] [--train-iters 20] [--device cpu|cuda]
 
-* latency: one DDIM chunk (batch 1, 10 steps) of the ``cpu`` preset with one thread; target
-  ≤ 20 ms (so the 10–20 Hz of the paper holds on one laptop core); also the ``paper``
-  preset (ResNet-18 image encoder) on the chosen device.
-* training throughput (iterations/s, full setting: every term active) of each preset on
-  synthetic data of the sim's shape, the paper preset only for a few iterations on CPU.
+For every preset (``smoke``, ``cpu``, ``cpu-object``, ``cpu-image``, ``paper``):
+* latency: one DDIM chunk (batch 1, 10 steps) with one thread; target ≤ 20 ms for the CPU
+  presets (so the 10–20 Hz of the paper holds on one laptop core);
+* training throughput on one thread (iterations/s per core) with the protocol's `neither`
+  terms (L_diff + λ_BC·L_BC) and with every term active (`full` plus L_eqv), on real
+  scripted demonstrations of the sim cell (recorded into a temporary directory, rendered at
+  the preset's image size for image presets); the paper preset only for a few iterations on
+  a CPU. ``ratio_to_cpu`` is each preset's cost per iteration over the ``cpu`` preset's,
+  measured in the same run (what the presets' training budgets are compared by).
 Prints one JSON document on stdout.
 """
 
@@ -21,11 +25,22 @@ import time
 import numpy as np
 import torch
 
+_DEMOS: dict[tuple[bool, int], object] = {}
 
-def _demos(image: bool):
-    from mpreg.policy.synthetic import make_demos
 
-    return make_demos(n_episodes=4, length=60, seed=0, image=image, image_size=96)
+def _demos(image: bool, size: int):
+    """Two scripted demonstrations of the sim cell (state, or images at ``size`` px)."""
+    import tempfile
+
+    from mpreg.sim.demos import record_demos
+
+    key = (image, size)
+    if key not in _DEMOS:
+        out = tempfile.mkdtemp(prefix="mpreg-bench-demos-")
+        _DEMOS[key] = record_demos(
+            out, n=2, seed=0, obs_mode="image" if image else "state", image_size=size
+        )
+    return _DEMOS[key]
 
 
 def _model(name: str, device: str):
@@ -38,20 +53,23 @@ def _model(name: str, device: str):
         state_indices,
         state_layout,
     )
+    from mpreg.policy.frames import arrays_for_fit
     from mpreg.policy.model import DiffusionPolicy
 
     cfg = preset(name, device=device)
-    ds = _demos(cfg.policy.obs_mode == "image")
+    ds = _demos(cfg.policy.obs_mode == "image", cfg.policy.image_size[0])
     names = ds.meta["state_names"]
     layout = state_layout(names, len(names))
     sel = state_indices(layout, cfg.policy.obs_mode)
     win = build_windows(ds, sel, layout.ee_pos, cfg.policy.obs_horizon, cfg.policy.pred_horizon)
+    lay = layout.select(sel)
+    fo, fa = arrays_for_fit(win.obs, win.action, lay, cfg.policy.task_frame)
     model = DiffusionPolicy(
         cfg.policy,
         cfg.reg,
-        layout.select(sel),
-        MinMax.fit(win.obs.reshape(-1, win.obs.shape[-1]), STATE_MIN_HALF_RANGE),
-        MinMax.fit(win.action.reshape(-1, 11), ACTION_MIN_HALF_RANGE),
+        lay,
+        MinMax.fit(fo.reshape(-1, fo.shape[-1]), STATE_MIN_HALF_RANGE),
+        MinMax.fit(fa.reshape(-1, 11), ACTION_MIN_HALF_RANGE),
     )
     return cfg, ds, win, model.to(device).eval()
 
@@ -82,15 +100,15 @@ def latency(name: str, device: str, reps: int = 30) -> dict[str, float]:
     }
 
 
-def train_speed(name: str, device: str, iters: int) -> dict[str, float]:
-    from mpreg.policy.config import setting_weights
+def train_speed(name: str, device: str, iters: int, terms: str = "full") -> dict[str, float]:
+    from mpreg.policy.config import LossWeights, setting_weights
     from mpreg.policy.model import Batch
 
     cfg, ds, win, model = _model(name, device)
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     gen = torch.Generator().manual_seed(0)
-    w = setting_weights("full")
+    w = setting_weights("full") if terms == "full" else LossWeights(bc=0.1)
     images = None
     if cfg.policy.obs_mode == "image":
         images = [torch.from_numpy(ep["image"]) for ep in ds.episodes]
@@ -122,7 +140,13 @@ def train_speed(name: str, device: str, iters: int) -> dict[str, float]:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
     dt = time.perf_counter() - t0
-    return {"iterations_per_s": iters / dt, "batch_size": bs, "iterations_timed": iters}
+    return {
+        "iterations_per_s": iters / dt,
+        "seconds_per_iteration": dt / iters,
+        "batch_size": bs,
+        "iterations_timed": iters,
+        "terms": terms,
+    }
 
 
 def main() -> None:
@@ -142,14 +166,21 @@ def main() -> None:
     }
     if args.device.startswith("cuda"):
         res["gpu"] = torch.cuda.get_device_name(0)
-    res["latency_cpu_preset"] = latency("cpu", args.device)
-    res["train_smoke"] = train_speed("smoke", args.device, args.train_iters)
-    res["train_cpu"] = train_speed("cpu", args.device, args.train_iters)
-    if not args.skip_paper:
-        res["latency_paper_preset"] = latency(
-            "paper", args.device, reps=5 if args.device == "cpu" else 30
-        )
-        res["train_paper"] = train_speed("paper", args.device, args.paper_iters)
+    presets = ["smoke", "cpu", "cpu-object", "cpu-image"] + ([] if args.skip_paper else ["paper"])
+    for name in presets:
+        paper = name == "paper"
+        n_lat = 5 if paper and args.device == "cpu" else 30
+        n_it = args.paper_iters if paper else args.train_iters
+        res[name] = {
+            "latency": latency(name, args.device, reps=n_lat),
+            "train_neither": train_speed(name, args.device, n_it, "neither"),
+            "train_full": train_speed(name, args.device, n_it, "full"),
+        }
+    base = res["cpu"]["train_neither"]["seconds_per_iteration"]
+    for name in presets:
+        for k in ("train_neither", "train_full"):
+            r = res[name][k]
+            r["ratio_to_cpu"] = r["seconds_per_iteration"] / base
     json.dump(res, sys.stdout, indent=2)
     sys.stdout.write("\n")
 

@@ -28,12 +28,16 @@ class ConditionResult:
     aborts: dict[str, int] = field(default_factory=dict)
 
 
-def _rollout(job: tuple[str, dict[str, Any], int]) -> tuple[str, bool, str, str | None]:
+def _rollout(
+    job: tuple[str, dict[str, Any], int, bool | None],
+) -> tuple[str, bool, str, str | None]:
     """One episode in a worker (the policy and env are cached per process)."""
     from mpreg.runner.sim_trial import _env_for
 
-    path, env_kwargs, seed = job
+    path, env_kwargs, seed, clipped_eps = job
     policy = _cached_policy(path)
+    if clipped_eps is not None:  # measure the other DDIM variant on the same weights
+        policy.model.cfg.ddim_clipped_eps = clipped_eps
     env = _env_for(env_kwargs)
     obs, info = env.reset(seed=seed)
     policy.reset(seed=seed)
@@ -62,8 +66,12 @@ def evaluate_checkpoint(
     n: int = 40,
     seed0: int = EVAL_SEED0,
     workers: int = 1,
+    ddim_clipped_eps: bool | None = None,
 ) -> list[ConditionResult]:
-    """Success per condition of a checkpoint, ``n`` rollouts each, under a protocol's criteria."""
+    """Success per condition of a checkpoint, ``n`` rollouts each, under a protocol's criteria.
+
+    ``ddim_clipped_eps`` overrides the checkpoint's DDIM variant (an ablation; None: its own).
+    """
     from mpreg.analysis.intervals import wilson
     from mpreg.ledger.protocol import load_protocol
     from mpreg.policy.checkpoint import read_checkpoint
@@ -78,7 +86,7 @@ def evaluate_checkpoint(
         env = _env_kwargs(proto.env_criteria(), c, cond.magnitudes, obs_mode)
         if obs_mode == "image":
             env["image_size"] = int(meta["config"]["policy"]["image_size"][0])
-        jobs += [(str(checkpoint), env, seed0 + i) for i in range(n)]
+        jobs += [(str(checkpoint), env, seed0 + i, ddim_clipped_eps) for i in range(n)]
     if workers > 1:
         import multiprocessing as mp
 
@@ -116,7 +124,9 @@ def main() -> None:  # pragma: no cover - a measurement script's entry point
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--seed0", type=int, default=EVAL_SEED0)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--ddim-clipped-eps", choices=["true", "false"], default=None)
     a = ap.parse_args()
+    variant = None if a.ddim_clipped_eps is None else a.ddim_clipped_eps == "true"
     res = evaluate_checkpoint(
         a.checkpoint,
         a.protocol,
@@ -124,6 +134,7 @@ def main() -> None:  # pragma: no cover - a measurement script's entry point
         a.n,
         a.seed0,
         a.workers,
+        variant,
     )
     print(json.dumps([r.__dict__ for r in res]))
 

@@ -301,6 +301,32 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ema_max_decay": 0.999,
         "num_threads": 1,
     },
+    # The cpu preset with object-centric observations (policy/frames.py): states and action
+    # increments in the frame of the strip's source socket, so a displaced strip (`pose`)
+    # is no extrapolation; twice the cpu preset's iterations (its training budget is at most
+    # 2x the cpu preset's, measured side by side: docs/policy.md).
+    "cpu-object": {
+        "policy": {
+            "obs_mode": "state",
+            "ddim_clipped_eps": False,
+            "task_frame": "source_",
+            "down_dims": [32, 64],
+            "kernel_size": 5,
+            "n_groups": 8,
+            "diffusion_step_embed_dim": 32,
+            "state_hidden": [128],
+            "state_feature_dim": 64,
+            "relative_scales_m": [0.01, 0.05],
+        },
+        "iterations": 24000,
+        "batch_size": 64,
+        "lr": 1e-3,
+        "warmup_steps": 200,
+        "checkpoint_every": 2000,
+        "log_every": 100,
+        "ema_max_decay": 0.999,
+        "num_threads": 1,
+    },
     # Eye-in-hand RGB (64 px, crop 56) + proprioception, no privileged state, on one CPU
     # thread: the small GroupNorm trunk with spatial softmax (docs/policy.md, "cpu-image").
     "cpu-image": {
@@ -318,7 +344,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "image_feature_dim": 64,
             "spatial_softmax_keypoints": 32,
             "image_trunk": "small",
-            "image_channels": [32, 32, 64, 64],
+            "image_channels": [16, 32, 32, 32],
         },
         "iterations": 12000,
         "batch_size": 32,

@@ -71,8 +71,20 @@ def _first_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
+def display_url(url: str) -> str:
+    """A ledger URL as it may be printed: any password masked."""
+    if "@" not in url:
+        return url
+    try:
+        from sqlalchemy.engine import make_url
+
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        return url.split("://", 1)[0] + "://***"
+
+
 def _where(url: str | None, opening: bool) -> str:
-    name = f"ledger {url}" if url else "ledger"
+    name = f"ledger {display_url(url)}" if url else "ledger"
     return f"cannot open {name}: " if opening else f"{name}: "
 
 

@@ -28,6 +28,7 @@ from mpreg.ledger.errors import (
     NotFoundError,
     ReadOnlyLedgerError,
     database_error,
+    display_url,
 )
 from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
     InvalidRecordError,
@@ -184,7 +185,7 @@ class Ledger:
         (checked before this ledger's first write); driver errors become typed ledger errors.
         """
         if self.read_only:
-            raise ReadOnlyLedgerError(f"ledger {self.url} was opened read-only")
+            raise ReadOnlyLedgerError(f"ledger {display_url(self.url)} was opened read-only")
         try:
             if not self._checked_for_writes:
                 self._check_before_writes()
@@ -212,8 +213,9 @@ class Ledger:
                 problems = sqlite_check(conn, quick=True)
             if problems:
                 raise CorruptLedgerError(
-                    f"ledger {self.url}: the database file is damaged ({problems[0]}); writes "
-                    "are refused: restore it from a backup and run `mpreg ledger verify`"
+                    f"ledger {display_url(self.url)}: the database file is damaged "
+                    f"({problems[0]}); writes are refused: restore it from a backup and run "
+                    "`mpreg ledger verify`"
                 )
         self._checked_for_writes = True
 

@@ -280,6 +280,15 @@ def test_api_raises_storage_error_on_io_error():
         Ledger.open(f"sqlite:///{UNREADABLE}")
 
 
+def test_unreachable_server_is_one_line():
+    """Nothing listens on port 1: the driver's connection error, in one line (and the
+    password in the URL is not printed)."""
+    res = cli("ledger", "head", "--ledger", "postgresql+psycopg://mpreg:s3cret@127.0.0.1:1/none")
+    one_line(res, 2)
+    assert "cannot reach" in res.stderr or "needs the driver" in res.stderr, res.stderr
+    assert "s3cret" not in res.stderr
+
+
 # ---------------------------------------------------------------- refused constraints
 def test_constraint_failure_is_a_ledger_error(ledger_url, make_trial):
     """A trial naming a slot that does not exist: the database's foreign key refuses it."""

@@ -36,10 +36,9 @@ _NONNEG = frozenset(S.NONNEGATIVE_METRICS)
 class InvalidRecordError(LedgerError):
     """A record refused before any write; ``row`` is its 1-based place in a batch (or None)."""
 
-    def __init__(self, message: str, row: int | None = None, field: str | None = None) -> None:
+    def __init__(self, message: str, row: int | None = None) -> None:
         super().__init__(message)
         self.row = row
-        self.field = field
 
 
 @dataclass(frozen=True)
@@ -53,7 +52,7 @@ class Vocabulary:
 def _show(value: Any, limit: int = 40) -> str:
     """A value's repr for an error message, cut short so the message stays one short line."""
     r = repr(value)
-    return r if len(r) <= limit else f"{r[: limit - 5]}…{r[-4:]} ({len(str(value))} chars)"
+    return r if len(r) <= limit else f"{r[: limit - 7]}...{r[-4:]} ({len(str(value))} chars)"
 
 
 def _max_len(table: Table, name: str) -> int:

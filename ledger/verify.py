@@ -25,6 +25,7 @@ from mpreg.ledger.engine import WRITE_OPTION
 from mpreg.ledger.errors import (
     CorruptLedgerError,
     LedgerError,
+    LockedError,
     ReadOnlyLedgerError,
     database_error,
 )
@@ -327,36 +328,58 @@ def refusal_problems(ledger: Ledger, tables: Sequence[str] = S.IMMUTABLE_TABLES)
     try:
         return _refusals(ledger, tables)
     except Exception as exc:
-        if isinstance(database_error(exc), ReadOnlyLedgerError):
+        err = database_error(exc)
+        if isinstance(err, ReadOnlyLedgerError):
             return []  # this session cannot write at all: nothing to probe
+        if isinstance(err, LockedError) and ledger.dialect == "sqlite":
+            # a writer held the lock past the busy timeout; on SQLite the definitions,
+            # already checked, are the whole guard (its triggers cannot be switched off)
+            return []
         raise
+
+
+_PROBE_WAIT_MS = 2_000  # how long the SQLite probe waits for a writer's lock
 
 
 def _refusals(ledger: Ledger, tables: Sequence[str]) -> list[str]:
     out: list[str] = []
+    sqlite = ledger.dialect == "sqlite"
     with ledger.engine.connect() as conn:
-        c = conn.execution_options(**{WRITE_OPTION: True})
-        with c.begin() as tx:
-            for table in tables:
-                tbl = S.metadata.tables[table]
-                rid = c.execute(select(func.min(tbl.c.id))).scalar()
-                if rid is None:
-                    continue
-                for op, sql in (
-                    ("UPDATE", f"UPDATE {table} SET id = id WHERE id = {int(rid)}"),
-                    ("DELETE", f"DELETE FROM {table} WHERE id = {int(rid)}"),
-                ):
-                    sp = c.begin_nested()
-                    try:
-                        c.exec_driver_sql(sql)
-                    except Exception as exc:  # the refusal we expect, or something else
-                        sp.rollback()
-                        if isinstance(database_error(exc), ReadOnlyLedgerError):
-                            raise
-                        if "append-only" not in str(getattr(exc, "orig", exc)):
-                            out.append(f"{op} on {table} failed but not by the append-only guard")
-                    else:
-                        sp.rollback()
-                        out.append(f"{op} on {table} was not refused")
-            tx.rollback()
+        raw = conn.connection.driver_connection
+        if sqlite:  # do not hold verify up for a whole busy timeout behind a long import
+            busy = int(raw.execute("PRAGMA busy_timeout").fetchone()[0])
+            raw.execute(f"PRAGMA busy_timeout = {min(busy, _PROBE_WAIT_MS)}")
+        try:
+            _probe(conn, tables, out)
+        finally:
+            if sqlite:
+                raw.execute(f"PRAGMA busy_timeout = {busy}")
     return out
+
+
+def _probe(conn: Connection, tables: Sequence[str], out: list[str]) -> None:
+    """Try each refusal on one connection, in one transaction rolled back at the end."""
+    c = conn.execution_options(**{WRITE_OPTION: True})
+    with c.begin() as tx:
+        for table in tables:
+            tbl = S.metadata.tables[table]
+            rid = c.execute(select(func.min(tbl.c.id))).scalar()
+            if rid is None:
+                continue
+            for op, sql in (
+                ("UPDATE", f"UPDATE {table} SET id = id WHERE id = {int(rid)}"),
+                ("DELETE", f"DELETE FROM {table} WHERE id = {int(rid)}"),
+            ):
+                sp = c.begin_nested()
+                try:
+                    c.exec_driver_sql(sql)
+                except Exception as exc:  # the refusal we expect, or something else
+                    sp.rollback()
+                    if isinstance(database_error(exc), ReadOnlyLedgerError):
+                        raise
+                    if "append-only" not in str(getattr(exc, "orig", exc)):
+                        out.append(f"{op} on {table} failed but not by the append-only guard")
+                else:
+                    sp.rollback()
+                    out.append(f"{op} on {table} was not refused")
+        tx.rollback()

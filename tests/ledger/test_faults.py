@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -191,6 +192,21 @@ def test_lock_held_past_busy_timeout_is_one_line(tmp_path, monkeypatch, command)
     one_line(res, 2, "locked", "retry")
     assert raw_head(path) == before
     assert cli("ledger", "verify", "--ledger", url).exit_code == 0
+
+
+def test_verify_does_not_wait_out_a_writer(tmp_path):
+    """verify's refusal probe needs the write lock; behind a long write it gives up after a
+    short wait (the trigger definitions, already checked, are SQLite's whole guard)."""
+    url, path = sample_ledger(tmp_path)
+    holder = hold_write_lock(path)
+    try:
+        t0 = time.monotonic()
+        res = cli("ledger", "verify", "--ledger", url)
+        waited = time.monotonic() - t0
+    finally:
+        holder.close()
+    assert res.exit_code == 0 and res.stdout.startswith("ok 100:"), res.output
+    assert 1.5 < waited < 30, waited
 
 
 def test_api_raises_locked_error(tmp_path, monkeypatch, make_trial):

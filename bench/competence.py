@@ -42,6 +42,7 @@ def main() -> None:
     ap.add_argument("--policy", action="append", default=[], help="PolicyConfig key=value")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--conditions", default="", help="comma-separated (default: all)")
+    ap.add_argument("--inference", action="append", default=[], help="key=value at rollout")
     ap.add_argument("--tag", default="")
     a = ap.parse_args()
 
@@ -78,14 +79,19 @@ def main() -> None:
         out = Path(a.out) / tag / f"seed{seed}"
         t0 = time.perf_counter()
         res = train(cfg, demos, out, "neither", seed, weights, progress=False)
+        # (a finished run directory returns at once: train() resumes from last.pt at the end)
         secs = res.seconds
         conds = [c for c in a.conditions.split(",") if c] or None
-        evals = evaluate_checkpoint(res.checkpoint, a.protocol, conds, a.n, workers=a.workers)
+        inf = {k: _value(v) for k, v in (kv.split("=", 1) for kv in a.inference)}
+        evals = evaluate_checkpoint(
+            res.checkpoint, a.protocol, conds, a.n, workers=a.workers, inference=inf
+        )
         row = {
             "tag": tag,
             "preset": a.preset,
             "seed": seed,
             "overrides": over,
+            "inference": inf,
             "weights": weights.to_dict(),
             "iterations": res.iterations,
             "train_seconds": round(secs, 1),

@@ -28,16 +28,37 @@ class ConditionResult:
     aborts: dict[str, int] = field(default_factory=dict)
 
 
+# Inference-time settings an evaluation may change on the same weights (ablations).
+INFERENCE_KEYS = ("ddim_clipped_eps", "action_horizon", "num_inference_steps")
+
+
+def _apply_inference(policy: Any, inference: dict[str, Any]) -> None:
+    from mpreg.ledger.errors import MpregError
+
+    for k, v in inference.items():
+        if k not in INFERENCE_KEYS:
+            raise MpregError(
+                f"not an inference setting: {k!r} (one of {', '.join(INFERENCE_KEYS)})"
+            )
+        if k == "ddim_clipped_eps":
+            policy.model.cfg.ddim_clipped_eps = bool(v)
+        elif k == "action_horizon":
+            if not 1 <= int(v) <= policy.cfg.pred_horizon:
+                raise MpregError("action_horizon must be in [1, pred_horizon]")
+            policy.cfg.action_horizon = int(v)
+        else:
+            policy.num_inference_steps = int(v)
+
+
 def _rollout(
-    job: tuple[str, dict[str, Any], int, bool | None],
+    job: tuple[str, dict[str, Any], int, dict[str, Any]],
 ) -> tuple[str, bool, str, str | None]:
     """One episode in a worker (the policy and env are cached per process)."""
     from mpreg.runner.sim_trial import _env_for
 
-    path, env_kwargs, seed, clipped_eps = job
+    path, env_kwargs, seed, inference = job
     policy = _cached_policy(path)
-    if clipped_eps is not None:  # measure the other DDIM variant on the same weights
-        policy.model.cfg.ddim_clipped_eps = clipped_eps
+    _apply_inference(policy, inference)
     env = _env_for(env_kwargs)
     obs, info = env.reset(seed=seed)
     policy.reset(seed=seed)
@@ -66,11 +87,12 @@ def evaluate_checkpoint(
     n: int = 40,
     seed0: int = EVAL_SEED0,
     workers: int = 1,
-    ddim_clipped_eps: bool | None = None,
+    inference: dict[str, Any] | None = None,
 ) -> list[ConditionResult]:
     """Success per condition of a checkpoint, ``n`` rollouts each, under a protocol's criteria.
 
-    ``ddim_clipped_eps`` overrides the checkpoint's DDIM variant (an ablation; None: its own).
+    ``inference`` overrides inference-time settings (`INFERENCE_KEYS`: the DDIM variant, the
+    executed part of each chunk, the DDIM steps) on the same weights, for ablations.
     """
     from mpreg.analysis.intervals import wilson
     from mpreg.ledger.protocol import load_protocol
@@ -86,7 +108,7 @@ def evaluate_checkpoint(
         env = _env_kwargs(proto.env_criteria(), c, cond.magnitudes, obs_mode)
         if obs_mode == "image":
             env["image_size"] = int(meta["config"]["policy"]["image_size"][0])
-        jobs += [(str(checkpoint), env, seed0 + i, ddim_clipped_eps) for i in range(n)]
+        jobs += [(str(checkpoint), env, seed0 + i, dict(inference or {})) for i in range(n)]
     if workers > 1:
         import multiprocessing as mp
 
@@ -124,9 +146,9 @@ def main() -> None:  # pragma: no cover - a measurement script's entry point
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--seed0", type=int, default=EVAL_SEED0)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--ddim-clipped-eps", choices=["true", "false"], default=None)
+    ap.add_argument("--inference", action="append", default=[], help="key=value (JSON value)")
     a = ap.parse_args()
-    variant = None if a.ddim_clipped_eps is None else a.ddim_clipped_eps == "true"
+    inference = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.inference)}
     res = evaluate_checkpoint(
         a.checkpoint,
         a.protocol,
@@ -134,7 +156,7 @@ def main() -> None:  # pragma: no cover - a measurement script's entry point
         a.n,
         a.seed0,
         a.workers,
-        variant,
+        inference,
     )
     print(json.dumps([r.__dict__ for r in res]))
 

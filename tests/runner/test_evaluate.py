@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
+
 from mpreg.analysis.intervals import wilson
+from mpreg.ledger.errors import MpregError
 
 
 def test_evaluate_checkpoint_counts_real_rollouts(trained_study, tmp_path):
@@ -22,6 +25,11 @@ def test_evaluate_checkpoint_counts_real_rollouts(trained_study, tmp_path):
         assert sum(r.phases.values()) == r.n - r.successes
     again = evaluate_checkpoint(ckpt, proto, ["seen", "pose"], n=2, seed0=7)
     assert [(r.successes, r.phases) for r in again] == [(r.successes, r.phases) for r in res]
-    # the other DDIM variant is a different sampler on the same weights, and still runs
-    other = evaluate_checkpoint(ckpt, proto, ["seen"], n=1, seed0=7, ddim_clipped_eps=True)
+    # inference-time ablations on the same weights run; unknown settings are refused
+    inf = {"ddim_clipped_eps": True, "action_horizon": 4, "num_inference_steps": 5}
+    other = evaluate_checkpoint(ckpt, proto, ["seen"], n=1, seed0=7, inference=inf)
     assert other[0].n == 1
+    with pytest.raises(MpregError, match="not an inference setting"):
+        evaluate_checkpoint(ckpt, proto, ["seen"], n=1, inference={"lr": 1.0})
+    with pytest.raises(MpregError, match="action_horizon"):
+        evaluate_checkpoint(ckpt, proto, ["seen"], n=1, inference={"action_horizon": 99})

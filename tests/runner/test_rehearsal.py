@@ -190,6 +190,32 @@ def test_camera_frames_come_from_the_wrist_camera():
     assert np.array_equal(img, cell.env.render())
 
 
+def test_image_policies_see_the_wrist_camera_through_the_capture_interface():
+    class Recorder(StubPolicy):
+        def __init__(self) -> None:
+            super().__init__(dpos=(0.002, 0.0, 0.0))
+            self.images: list[np.ndarray] = []
+
+        def act(self, obs):
+            self.images.append(obs["image"].copy())
+            return super().act(obs)
+
+    spec = _spec(3, obs_mode="image", image_size=32, task_budget_s=0.3)
+    cell = SimAuboCell()
+    on_robot, in_sim = Recorder(), Recorder()
+    fn = make_rehearsal_fn(cell, out=io.StringIO(), policy_loader=lambda s: on_robot)
+    fn.policy_loader(spec).cfg = type("Cfg", (), {"image_size": (32, 32)})()
+    fn(spec)
+    fn.close()
+    from mpreg.runner.rehearsal import sim_twin
+
+    sim_twin(spec, in_sim)
+    assert len(on_robot.images) == len(in_sim.images) == 3
+    assert on_robot.images[0].shape == (32, 32, 3)
+    assert np.array_equal(on_robot.images[0], in_sim.images[0])  # same cell, same frame
+    assert not np.array_equal(on_robot.images[0], on_robot.images[-1])  # the camera moved
+
+
 # ---------------------------------------------------------------------- equivalence
 def test_scripted_policy_gives_identical_outcomes_on_both_paths():
     """The same deterministic policy and env seeds: sim runner and real path on the

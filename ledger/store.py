@@ -130,9 +130,11 @@ class Ledger:
         names = set(inspect(self.engine).get_table_names())
         if "ledger_meta" not in names:
             if names:
-                raise LedgerError(f"{self.url} is a database but not an mpreg ledger")
+                raise LedgerError(f"{display_url(self.url)} is a database but not an mpreg ledger")
             if not create:
-                raise LedgerError(f"{self.url} is not an mpreg ledger (run `mpreg ledger init`)")
+                raise LedgerError(
+                    f"{display_url(self.url)} is not an mpreg ledger (run `mpreg ledger init`)"
+                )
             self._create()
             return
         with self.engine.connect() as conn:
@@ -144,11 +146,11 @@ class Ledger:
         except ValueError:
             found = None
         if found is None:
-            raise LedgerError(f"{self.url}: ledger has an unknown schema version")
+            raise LedgerError(f"{display_url(self.url)}: ledger has an unknown schema version")
         if found > S.SCHEMA_VERSION:
             raise LedgerError(
-                f"{self.url}: ledger schema version {found} is newer than this mpreg supports "
-                f"({S.SCHEMA_VERSION}); upgrade mpreg"
+                f"{display_url(self.url)}: ledger schema version {found} is newer than this "
+                f"mpreg supports ({S.SCHEMA_VERSION}); upgrade mpreg"
             )
         if found < S.SCHEMA_VERSION:
             from mpreg.ledger.migrations import migrate, migrated_copy

@@ -357,6 +357,21 @@ def _refusals(ledger: Ledger, tables: Sequence[str]) -> list[str]:
     return out
 
 
+_SQLITE_CONSTRAINT_TRIGGER = 1811  # RAISE(ABORT, ...) in a trigger
+_PG_RAISE_EXCEPTION = "P0001"  # RAISE EXCEPTION in a PL/pgSQL function
+
+
+def _refused_by_guard(exc: BaseException) -> bool:
+    """Whether a statement was refused by the append-only triggers: by the driver's error
+    code for a trigger's RAISE, carrying the guard's own text."""
+    orig = getattr(exc, "orig", exc)
+    coded = (
+        getattr(orig, "sqlite_errorcode", None) == _SQLITE_CONSTRAINT_TRIGGER
+        or getattr(orig, "sqlstate", None) == _PG_RAISE_EXCEPTION
+    )
+    return coded and "mpreg ledger is append-only" in str(orig)
+
+
 def _probe(conn: Connection, tables: Sequence[str], out: list[str]) -> None:
     """Try each refusal on one connection, in one transaction rolled back at the end."""
     c = conn.execution_options(**{WRITE_OPTION: True})
@@ -377,7 +392,7 @@ def _probe(conn: Connection, tables: Sequence[str], out: list[str]) -> None:
                     sp.rollback()
                     if isinstance(database_error(exc), ReadOnlyLedgerError):
                         raise
-                    if "append-only" not in str(getattr(exc, "orig", exc)):
+                    if not _refused_by_guard(exc):
                         out.append(f"{op} on {table} failed but not by the append-only guard")
                 else:
                     sp.rollback()

@@ -106,13 +106,13 @@ def verify(ledger: Ledger, expect: str | None = None, batch: int = 20_000) -> Ve
             seen_at_expected = _verify_trials(conn, state, exp[0] if exp else None, batch)
             bad = trigger_problems(conn, ledger.dialect)
             if bad:
-                raise _Failed("triggers", f"append-only triggers altered ({bad[0]}): the ledger "
-                              "was altered")  # fmt: skip
+                raise _Failed("triggers", f"append-only triggers altered ({bad[0]}): records "
+                              "may have been edited")  # fmt: skip
         if not ledger.read_only:
             bad = refusal_problems(ledger)
             if bad:
-                raise _Failed("triggers", f"append-only triggers do not hold ({bad[0]}): the "
-                              "ledger was altered")  # fmt: skip
+                raise _Failed("triggers", f"append-only triggers do not hold ({bad[0]}): "
+                              "records may have been edited")  # fmt: skip
         if exp is not None:
             _check_expected(state["count"], exp[0], exp[1], seen_at_expected)
         with ledger.engine.connect() as conn:

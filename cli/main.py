@@ -24,6 +24,7 @@ def _register() -> None:
         "demos_cmd",
         "train_cmd",
         "run_cmd",
+        "rehearse_cmd",
         "quickstart_cmd",
     ):
         try:

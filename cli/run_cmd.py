@@ -61,7 +61,24 @@ def run(
     manual: Annotated[
         bool, typer.Option(help="Real robot: log outcomes only (robot driven by other means).")
     ] = False,
-    robot_host: Annotated[str, typer.Option(help="AUBO controller address.")] = "127.0.0.1",
+    robot_host: Annotated[
+        str,
+        typer.Option(
+            "--robot-host",
+            "--robot",
+            help="AUBO controller address; `sim` (or sim://...) rehearses the real path "
+            "against the AUBO simulator (trials logged as runner `rehearsal`).",
+        ),
+    ] = "127.0.0.1",
+    sim_paced: Annotated[
+        bool, typer.Option(help="Simulator: hold the servo stream to wall-clock time.")
+    ] = False,
+    sim_calibration_error_mm: Annotated[
+        float, typer.Option(help="Simulator: error of the measured socket positions (mm).")
+    ] = 0.0,
+    sim_interactive: Annotated[
+        bool, typer.Option(help="Simulator: a person answers the prompts (not the script).")
+    ] = False,
     calibration: Annotated[
         str | None,
         typer.Option(
@@ -99,6 +116,7 @@ def run(
                 note("nothing to run: every scheduled slot is logged")
             _emit_summary(fmt, {"logged": 0, "held": plan.held, "head": lg.quoted_head()})
             return
+        label = runner.value  # the trials' runner value ("rehearsal" against the simulator)
         if runner is RunnerKind.sim:
             from mpreg.runner.executors import make_executor
             from mpreg.runner.sim_trial import run_sim_trial
@@ -109,23 +127,29 @@ def run(
         else:
             from mpreg.runner.executors import SerialExecutor
             from mpreg.runner.real import make_real_trial_fn
+            from mpreg.runner.sim_aubo import is_sim_host
 
             ex = SerialExecutor()
-            fn = make_real_trial_fn(
-                robot_host,
-                manual=manual,
-                blinded=plan.blinded,
-                calibration=calibration,
-                operator=operator,
-            )
+            if is_sim_host(robot_host):
+                from mpreg.runner.rehearsal import REHEARSAL, cli_trial_fn
+
+                label = REHEARSAL
+                fn = cli_trial_fn(lg, plan, manual, calibration, operator, sim_paced,
+                                  sim_calibration_error_mm, sim_interactive)  # fmt: skip
+            else:
+                fn = make_real_trial_fn(
+                    robot_host,
+                    manual=manual,
+                    blinded=plan.blinded,
+                    calibration=calibration,
+                    operator=operator,
+                )
             # refuse a bad checkpoint or a missing calibration before any slot is marked
             fn.preflight(plan.specs)
             quiet = True  # the operator's prompts share stderr with the progress bar
-        note(f"running {len(plan.specs)} trials ({runner.value}, {type(ex).__name__})")
+        note(f"running {len(plan.specs)} trials ({label}, {type(ex).__name__})")
         try:
-            summary = run_plan(
-                lg, plan, ex, fn, RichProgress(enabled=not quiet), runner=runner.value
-            )
+            summary = run_plan(lg, plan, ex, fn, RichProgress(enabled=not quiet), runner=label)
         finally:
             close = getattr(fn, "close", None)
             if close is not None:

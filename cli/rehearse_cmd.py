@@ -55,20 +55,27 @@ def rehearse(
         raise fail(f"the rehearsal ledger {out} exists; give a new --out")
     if url == ledger:
         raise fail("--out must be a scratch ledger, not the study ledger")
-    folder = Path(url[len("sqlite:///") :]).parent if url.startswith("sqlite:///") else None
-    res = rehearse(
-        ledger,
-        url,
-        block=block,
-        paced=paced,
-        calibration=calibration,
-        calibration_error_m=calibration_error_mm / 1000.0,
-        calibration_error_rad=math.radians(calibration_error_deg),
-        interactive=interactive,
-        limit=limit,
-        calibration_dir=folder,
-        compare_sim=compare_sim,
-    )
+    db = Path(url[len("sqlite:///") :]) if url.startswith("sqlite:///") else None
+    measured = None if calibration or db is None else db.with_name(db.stem + "-calibration.json")
+    try:
+        res = rehearse(
+            ledger,
+            url,
+            block=block,
+            paced=paced,
+            calibration=calibration,
+            calibration_error_m=calibration_error_mm / 1000.0,
+            calibration_error_rad=math.radians(calibration_error_deg),
+            interactive=interactive,
+            limit=limit,
+            calibration_path=measured,
+            compare_sim=compare_sim,
+        )
+    except Exception:  # nothing half-written: a failed rehearsal leaves no scratch files
+        for p in (db, measured):
+            if p is not None:
+                p.unlink(missing_ok=True)
+        raise
     for line in format_summary(res.summary):
         note(line)
     emit_json({"ledger": res.ledger_url, "block": res.block, **res.summary})

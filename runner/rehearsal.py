@@ -192,7 +192,7 @@ def cell_placer(cell: SimAuboCell) -> Callable[[TrialSpec, dict[str, Any]], None
 def make_rehearsal_fn(
     cell: SimAuboCell | None = None,
     calibration: str | Path | None = None,
-    calibration_dir: str | Path | None = None,
+    calibration_path: str | Path | None = None,
     calibration_error_m: float = 0.0,
     calibration_error_rad: float = 0.0,
     calibration_seed: int = 0,
@@ -205,7 +205,7 @@ def make_rehearsal_fn(
     """The real-robot trial function against the simulator (``runner="rehearsal"``).
 
     Without ``calibration`` one is measured from the cell (with the given error) and written
-    under ``calibration_dir`` (default: a temporary folder). ``interactive`` asks a person at
+    to ``calibration_path`` (default: in a temporary folder). ``interactive`` asks a person at
     the terminal; otherwise :class:`RehearsalOperator` answers. Unpaced cells run the loop on
     simulated time (no sleeping); paced ones on the wall clock. Further keyword arguments go
     to :class:`mpreg.runner.real.RealTrialRunner` (policy_loader, operator, config, ...).
@@ -216,10 +216,12 @@ def make_rehearsal_fn(
 
     cell = cell or SimAuboCell()
     if calibration is None:
-        folder = Path(calibration_dir or tempfile.mkdtemp(prefix="mpreg-rehearsal-"))
+        path = calibration_path or (
+            Path(tempfile.mkdtemp(prefix="mpreg-rehearsal-")) / "sim-cell-calibration.json"
+        )
         calib = measure_calibration(cell, calibration_error_m, calibration_error_rad,
                                     calibration_seed)  # fmt: skip
-        calibration = write_calibration(calib, folder / "sim-cell-calibration.json")
+        calibration = write_calibration(calib, path)
     console = (
         OperatorConsole(input_fn, out, blinded)
         if interactive
@@ -467,7 +469,7 @@ def rehearse(
     interactive: bool = False,
     limit: int | None = None,
     out: TextIO | None = None,
-    calibration_dir: str | Path | None = None,
+    calibration_path: str | Path | None = None,
     max_missed_fraction: float = 0.01,
     compare_sim: bool = True,
 ) -> RehearsalResult:
@@ -498,14 +500,12 @@ def rehearse(
         plan = Plan(specs, protocol_id=plan.protocol_id, blinded=plan.blinded,
                     total_slots=plan.total_slots)  # fmt: skip
         fn = make_rehearsal_fn(
-            cell, calibration=calibration, calibration_dir=calibration_dir,
+            cell, calibration=calibration, calibration_path=calibration_path,
             calibration_error_m=calibration_error_m, calibration_error_rad=calibration_error_rad,
             interactive=interactive, out=out, blinded=plan.blinded,
         )  # fmt: skip
         try:
-            fn.preflight(plan.specs)
-            if before:  # earlier blocks: not rehearsed, but their slots must not stay pending
-                raise MpregError(f"block {block} is not the schedule's first block")
+            fn.preflight(plan.specs)  # (earlier blocks' slots stay pending in the scratch ledger)
             t0 = time.monotonic()
             run_plan(lg, plan, SerialExecutor(), fn, runner=REHEARSAL)
             wall = time.monotonic() - t0

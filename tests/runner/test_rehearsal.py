@@ -319,9 +319,14 @@ def test_rehearse_command_runs_the_first_block_in_a_scratch_ledger(trained_study
         assert lg.count() == 0  # the study ledger is only read
     with Ledger.open(f"sqlite:///{scratch}") as lg:
         assert {t["runner"] for t in lg.trials()} == {"rehearsal"}
-    assert (tmp_path / "sim-cell-calibration.json").exists()
+    calib = json.loads((tmp_path / "rehearsal-calibration.json").read_text())
+    assert calib["measurement_error"]["position_m"] == pytest.approx(0.001)  # the default
     again = CliRunner().invoke(app, ["rehearse", "--ledger", study_url, "--out", str(scratch)])
     assert again.exit_code == 2 and "exists" in again.stderr
+    bad = CliRunner().invoke(app, ["rehearse", "--ledger", study_url, "--out",
+                                   str(tmp_path / "r2.db"), "--block", "99"])  # fmt: skip
+    assert bad.exit_code == 2 and "no block 99" in bad.stderr and "\n" not in bad.stderr.strip()
+    assert not (tmp_path / "r2.db").exists() and not (tmp_path / "r2-calibration.json").exists()
 
     # `mpreg run --runner real --robot sim`: the same path, trials logged as rehearsal.
     res = CliRunner().invoke(app, ["run", "--runner", "real", "--robot", "sim", "--limit", "1",
@@ -331,6 +336,20 @@ def test_rehearse_command_runs_the_first_block_in_a_scratch_ledger(trained_study
         (t,) = lg.trials()
         assert t["runner"] == "rehearsal"
         assert any(d.kind == "rehearsal" and d.severity == "violation" for d in check(lg))
+
+
+def test_a_person_can_answer_the_prompts_against_the_simulator(tmp_path):
+    answers = iter(["", "f", "grasp", "looked fine"])  # reset, outcome, phase, note
+    out = io.StringIO()
+    fn = make_rehearsal_fn(SimAuboCell(), interactive=True, input_fn=lambda _p: next(answers),
+                           out=out, operator="op-r",
+                           policy_loader=lambda s: StubPolicy())  # fmt: skip
+    rec = fn(_spec(0, task_budget_s=0.2))
+    fn.close()
+    assert (rec["success"], rec["abort"], rec["phase_reached"]) == (False, False, "grasp")
+    assert rec["note"] == "looked fine" and rec["operator"] == "op-r"
+    assert rec["runner"] == "rehearsal" and next(answers, None) is None
+    assert "[scripted operator]" not in out.getvalue()
 
 
 def test_sim_host_names():

@@ -35,7 +35,14 @@ import numpy as np
 from mpreg.ledger.errors import MpregError
 from mpreg.runner.operator import InputFn, OperatorConsole
 from mpreg.runner.plan import TrialSpec
-from mpreg.runner.sim_aubo import SIM_HOST, SimAuboCell, SimAuboRpcClient, SimCamera
+from mpreg.runner.sim_aubo import (
+    PROTECTIVE_STOP,
+    SIM_HOST,
+    SimAuboCell,
+    SimAuboRpcClient,
+    SimCamera,
+)
+from mpreg.sim.observation import state_names
 from mpreg.sim.outcome import ABORT_REASONS
 
 REHEARSAL = "rehearsal"
@@ -248,6 +255,9 @@ def make_rehearsal_fn(
 
 
 # ---------------------------------------------------------------------- a deterministic policy
+_STATE_INDEX = {n: i for i, n in enumerate(state_names(privileged=True))}
+
+
 class ScriptedStatePolicy:
     """The sim's scripted demonstrator, acting from the privileged state vector only.
 
@@ -284,21 +294,23 @@ class ScriptedStatePolicy:
         from mpreg.sim import spaces
 
         s = np.asarray(state, dtype=float)
+        at = _STATE_INDEX
         g = self.geometry
-        plug = s[26:29]
-        plug_rot = spaces.matrix_from_rot6d(s[29:35])
+        plug = s[at["plug_x"] : at["plug_x"] + 3]
+        plug_rot = spaces.matrix_from_rot6d(s[at["plug_r11"] : at["plug_r11"] + 6])
         tip = plug + plug_rot @ np.array([0.0, 0.0, -g["pin_length"]])
         grip = plug + plug_rot @ np.array([0.0, 0.0, g["plug_height"] / 2])
-        opening = float(s[15])
+        opening = float(s[at["gripper_opening"]])
         grasped = (
             2 * g["plug_half_y"] - 0.006 < opening < 2 * g["plug_half_y"] + 0.002
             and float(np.linalg.norm(s[:3] - grip)) < 0.015
         )
+        src, tgt = at["source_x"], at["target_x"]
         privileged = {
-            "source_pos": s[16:19].copy(),
-            "source_yaw": math.atan2(s[20], s[19]),
-            "target_pos": s[21:24].copy(),
-            "target_yaw": math.atan2(s[25], s[24]),
+            "source_pos": s[src : src + 3].copy(),
+            "source_yaw": math.atan2(s[at["source_sin_yaw"]], s[at["source_cos_yaw"]]),
+            "target_pos": s[tgt : tgt + 3].copy(),
+            "target_yaw": math.atan2(s[at["target_sin_yaw"]], s[at["target_cos_yaw"]]),
             "plug_pos": plug.copy(),
             "plug_tip": tip,
             "geometry": g,
@@ -307,7 +319,7 @@ class ScriptedStatePolicy:
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         state = obs["state"]
-        if len(state) < 35:
+        if len(state) < len(_STATE_INDEX):
             raise MpregError("the scripted policy needs the privileged state (obs_mode state)")
         info = self._info(state)
         if not self._started:
@@ -553,6 +565,7 @@ def summarise(
             errors.append(str(real["error"]))
         if real.get("runner_abort"):
             runner_aborts[real["runner_abort"]] += 1
+    stop_code = f"code {PROTECTIVE_STOP}"  # the simulator's protective stop, not an error
     targets = sum(s["targets"] for s in cell.sessions)
     missed = sum(s["missed_deadlines"] for s in cell.sessions)
     periods = [s["period_ms"] for s in cell.sessions if s["period_ms"]["p50"] is not None]
@@ -567,7 +580,7 @@ def summarise(
         )
     checks = {
         "all_slots_logged": len(trials) == planned,
-        "no_controller_errors": not [e for e in errors if "code -7" not in e],
+        "no_controller_errors": not [e for e in errors if stop_code not in e],
         "rehearsal_runner_only": all(t["runner"] == REHEARSAL for t in trials),
     }
     if cell.paced:
@@ -579,7 +592,7 @@ def summarise(
         "rates": {k: {"successes": v[0], "trials": v[1]} for k, v in sorted(rates.items())},
         "aborts": dict(sorted(aborts.items(), key=lambda kv: str(kv[0]))),
         "runner_aborts": dict(runner_aborts),
-        "protective_stops": sum(1 for e in errors if "code -7" in e),
+        "protective_stops": sum(1 for e in errors if stop_code in e),
         "controller_errors": errors,
         "timing": timing,
         "checks": checks,

@@ -281,6 +281,7 @@ class SimAuboCell:
             "event_tick": tick,
             "phase": "done" if success else PHASES[min(self._phase_max, PHASES.index("insert"))],
             "protective_stop": self._stop_reason,
+            "stopped": self._stopped,  # stopLine / stopJoint was called
             "ticks": self._ticks,
         }
 

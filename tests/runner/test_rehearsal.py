@@ -256,7 +256,7 @@ def test_collision_is_a_protective_stop_and_the_operator_records_it(tmp_path):
     fn.close()
     (t,) = lg.trials()
     truth = cell.truth()
-    assert truth["protective_stop"] == "collision_table"
+    assert truth["protective_stop"] == "collision_table" and truth["stopped"]
     assert t["aborted"] and t["abort_reason"] == "collision_table"
     real = json.loads(t["run_params"])["realised"]["real"]
     assert f"code {PROTECTIVE_STOP}" in real["error"]

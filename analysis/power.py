@@ -14,6 +14,7 @@ With the original's 82.5% -> 87.5% (h = 0.140) at alpha 0.05: 80 trials per arm 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 from mpreg.ledger.errors import MpregError
@@ -164,3 +165,136 @@ def protocol_analysis(
         primary_sidedness="one-sided" if h.one_sided else "two-sided",
         source=src,
     )
+
+
+# ------------------------------------------------------------ training runs (clusters)
+CLUSTER_METHOD = (
+    "design effect DEFF = 1 + (sum m_i^2 / sum m_i - 1) ICC for a pooled rate over training "
+    "runs of m_i trials (1 + (m - 1) ICC for equal runs; Kish 1965; Donner & Klar 2000), "
+    "power of NormalIndPower at the effective trials per arm n / DEFF"
+)
+DEFAULT_GRID_RUNS = (2, 3, 4, 6, 8, 12)
+DEFAULT_GRID_TRIALS = (10, 20, 40, 80, 160)
+
+
+def _check_icc(icc: float) -> float:
+    if not isinstance(icc, int | float) or not (0.0 <= float(icc) <= 1.0) or math.isnan(icc):
+        raise MpregError(f"the intraclass correlation must be in [0, 1], got {icc!r}")
+    return float(icc)
+
+
+def icc_from_variance(variance: float, p: float) -> float:
+    """ICC of a between-run variance of the success probability at mean success p: the
+    variance over the Bernoulli variance p(1 - p) (beta-binomial: rho = 1 / (a + b + 1))."""
+    _check_p(p, "p")
+    if not isinstance(variance, int | float) or not variance >= 0:
+        raise MpregError(f"the between-run variance must be >= 0, got {variance!r}")
+    if variance > p * (1 - p):
+        raise MpregError(
+            f"a between-run variance of {variance:g} exceeds p(1 - p) = {p * (1 - p):.4g} "
+            f"at p = {p:.4g}: no success probabilities in [0, 1] vary that much"
+        )
+    return float(variance) / (p * (1 - p))
+
+
+def design_effect(icc: float, sizes: float | Sequence[float]) -> float:
+    """Variance inflation of a pooled rate over training runs: sizes is the trials per run
+    (one number: equal runs) or each run's trials; DEFF = 1 + (sum m^2 / sum m - 1) ICC."""
+    icc = _check_icc(icc)
+    if isinstance(sizes, int | float):
+        if sizes < 1:
+            raise MpregError(f"trials per run must be >= 1, got {sizes!r}")
+        return 1.0 + (float(sizes) - 1.0) * icc
+    ms = [float(m) for m in sizes]
+    if not ms or min(ms) < 1:
+        raise MpregError("every training run needs at least one trial")
+    return 1.0 + (sum(m * m for m in ms) / sum(ms) - 1.0) * icc
+
+
+def trials_per_run_needed(n_eff: float, runs: int, icc: float) -> float | None:
+    """Trials per run giving n_eff effective trials with ``runs`` runs, or None when no number
+    does: r m / (1 + (m - 1) rho) tends to r / rho, so it needs r > n_eff rho."""
+    if icc == 0:
+        return n_eff / runs
+    if runs <= n_eff * icc:
+        return None
+    return max(1.0, n_eff * (1 - icc) / (runs - n_eff * icc))
+
+
+def _int_list(values: Sequence[int], name: str) -> tuple[int, ...]:
+    out = tuple(int(v) for v in values)
+    if not out or min(out) < 1:
+        raise MpregError(f"{name} must be positive whole numbers, got {list(values)!r}")
+    return out
+
+
+def clustered(
+    p0: float,
+    p1: float,
+    alpha: float,
+    runs: int,
+    trials_per_run: float,
+    icc: float,
+    target_power: float = 0.8,
+    primary_sidedness: str = "one-sided",
+    icc_source: str = "given",
+    icc_interval: tuple[float, float] | None = None,
+    grid_runs: Sequence[int] = DEFAULT_GRID_RUNS,
+    grid_trials: Sequence[int] = DEFAULT_GRID_TRIALS,
+) -> dict[str, Any]:
+    """Power and sample sizes when each arm's trials come from ``runs`` training runs of
+    ``trials_per_run`` trials with between-run ICC ``icc`` (a negative estimate counts as 0)."""
+    if not isinstance(runs, int) or runs < 1:
+        raise MpregError(f"training runs per setting must be a positive whole number, got {runs!r}")
+    used = max(0.0, float(icc)) if isinstance(icc, int | float) else icc
+    used = _check_icc(used)
+    deff = design_effect(used, trials_per_run)
+    n = runs * trials_per_run
+    n_eff = n / deff
+    sides = ("one-sided", "two-sided")
+    figures = []
+    for side in sides:
+        figures.append(
+            {"figure": f"power with {runs} runs x {trials_per_run:g} trials per arm",
+             "sidedness": side, "value": power_at(p0, p1, n_eff, alpha, side),
+             "without_clustering": power_at(p0, p1, n, alpha, side)}
+        )  # fmt: skip
+    if icc_interval is not None and icc_interval[1] is not None:
+        hi = min(1.0, max(0.0, float(icc_interval[1])))
+        n_hi = n / design_effect(hi, trials_per_run)
+        for side in sides:
+            figures.append(
+                {"figure": f"power at the ICC's upper bound {hi:.3f}", "sidedness": side,
+                 "value": power_at(p0, p1, n_hi, alpha, side), "without_clustering": None}
+            )  # fmt: skip
+    needs = []
+    for side in sides:
+        need = n_per_arm(p0, p1, alpha, target_power, side)
+        m_need = trials_per_run_needed(need, runs, used)
+        runs_need = math.ceil(need * deff / trials_per_run - 1e-9)
+        needs.append(
+            {"sidedness": side, "effective_trials_per_arm": need,
+             "runs_needed_at_trials_per_run": runs_need,
+             "trials_per_arm_at_trials_per_run": runs_need * trials_per_run,
+             "trials_per_run_needed_at_runs": None if m_need is None else math.ceil(m_need - 1e-9),
+             "max_effective_trials_at_runs": math.inf if used == 0 else runs / used}
+        )  # fmt: skip
+    g_runs = _int_list(grid_runs, "grid runs")
+    g_trials = _int_list(grid_trials, "grid trials per run")
+    grid = []
+    for r in g_runs:
+        for m in g_trials:
+            d = design_effect(used, m)
+            grid.append(
+                {"runs_per_setting": r, "trials_per_run": m, "trials_per_arm": r * m,
+                 "design_effect": d, "effective_trials_per_arm": r * m / d,
+                 "power": power_at(p0, p1, r * m / d, alpha, primary_sidedness)}
+            )  # fmt: skip
+    return {
+        "icc": icc, "icc_used": used, "icc_source": icc_source,
+        "icc_interval": None if icc_interval is None else list(icc_interval),
+        "runs_per_setting": runs, "trials_per_run": trials_per_run, "trials_per_arm": n,
+        "design_effect": deff, "effective_trials_per_arm": n_eff,
+        "target_power": target_power, "grid_sidedness": primary_sidedness,
+        "figures": figures, "required": needs, "grid": grid, "method": CLUSTER_METHOD,
+    }  # fmt: skip

@@ -60,3 +60,89 @@ def test_bad_input():
         P.analysis(p0=0.8, p1=0.8)
     with pytest.raises(MpregError):
         P.analysis(p0=1.2)
+
+
+# ------------------------------------------------------------ training runs (design effect)
+def test_design_effect_closed_form():
+    # equal runs: 1 + (m - 1) rho
+    assert P.design_effect(0.05, 20) == pytest.approx(1.95)
+    assert P.design_effect(0.05, [20, 20, 20]) == pytest.approx(1.95)
+    # unequal runs: 1 + (sum m^2 / sum m - 1) rho = 1 + (1000 / 40 - 1) 0.1
+    assert P.design_effect(0.1, [10, 30]) == pytest.approx(3.4)
+    assert P.design_effect(0.0, [10, 30]) == 1.0
+    assert P.design_effect(1.0, 40) == pytest.approx(40.0)  # one run is one observation
+
+
+def test_clustered_power_is_statsmodels_at_the_effective_n():
+    h = proportion_effectsize(0.875, 0.825)
+    c = P.clustered(0.825, 0.875, 0.05, runs=4, trials_per_run=20, icc=0.05)
+    assert c["design_effect"] == pytest.approx(1.95)
+    n_eff = 80 / 1.95
+    assert c["effective_trials_per_arm"] == pytest.approx(n_eff)
+    one = next(f for f in c["figures"] if f["sidedness"] == "one-sided")
+    assert one["value"] == pytest.approx(
+        NormalIndPower().power(h, nobs1=n_eff, alpha=0.05, alternative="larger")
+    )
+    assert one["without_clustering"] == pytest.approx(
+        P.power_at(0.825, 0.875, 80, 0.05, "one-sided")
+    )
+    assert one["value"] < one["without_clustering"]
+    # no between-run correlation: the unclustered figures
+    c0 = P.clustered(0.825, 0.875, 0.05, runs=4, trials_per_run=20, icc=0.0)
+    assert c0["figures"][0]["value"] == pytest.approx(c0["figures"][0]["without_clustering"])
+    # the grid is monotone in runs at fixed trials per run
+    g = [x["power"] for x in c["grid"] if x["trials_per_run"] == 40]
+    assert g == sorted(g) and len(g) == len(P.DEFAULT_GRID_RUNS)
+
+
+def test_required_runs_and_trials_per_run():
+    c = P.clustered(0.8, 0.9, 0.05, runs=10, trials_per_run=20, icc=0.02)
+    one = next(q for q in c["required"] if q["sidedness"] == "one-sided")
+    need = P.n_per_arm(0.8, 0.9, 0.05, 0.8, "one-sided")
+    assert one["effective_trials_per_arm"] == pytest.approx(need)
+    deff = P.design_effect(0.02, 20)
+    r = one["runs_needed_at_trials_per_run"]
+    assert r * 20 / deff >= need > (r - 1) * 20 / deff
+    m = one["trials_per_run_needed_at_runs"]
+    assert 10 * m / P.design_effect(0.02, m) >= need > 10 * (m - 1) / P.design_effect(0.02, m - 1)
+    # with few runs no number of trials per run suffices: n_eff < runs / rho
+    few = P.clustered(0.8, 0.9, 0.05, runs=2, trials_per_run=20, icc=0.02)
+    q = next(q for q in few["required"] if q["sidedness"] == "one-sided")
+    assert q["trials_per_run_needed_at_runs"] is None
+    assert q["max_effective_trials_at_runs"] == pytest.approx(100.0)
+    # a negative estimate is planned as 0, and said so
+    neg = P.clustered(0.8, 0.9, 0.05, runs=2, trials_per_run=20, icc=-0.01)
+    assert neg["icc"] == -0.01 and neg["icc_used"] == 0.0 and neg["design_effect"] == 1.0
+
+
+@pytest.mark.parametrize("sizes", [[25, 25, 25, 25], [5, 15, 30, 50]])
+def test_design_effect_matches_a_beta_binomial_simulation(sizes):
+    """Clustered binary trials with a known ICC (beta-binomial runs): the pooled rate's
+    variance over repeated studies is the binomial variance times DEFF."""
+    import numpy as np
+    from scipy.stats import betabinom
+
+    p, rho, reps = 0.8, 0.1, 20000
+    a_plus_b = 1 / rho - 1  # beta-binomial: rho = 1 / (a + b + 1)
+    a, b = p * a_plus_b, (1 - p) * a_plus_b
+    rng = np.random.default_rng(20261215)
+    k = sum(betabinom(m, a, b).rvs(size=reps, random_state=rng) for m in sizes)
+    n = sum(sizes)
+    pooled = k / n
+    ratio = pooled.var(ddof=1) / (p * (1 - p) / n)
+    deff = P.design_effect(rho, sizes)
+    # Monte Carlo SE of a variance ratio ~ ratio * sqrt(2 / (reps - 1)) (1% here); 5 SE
+    assert ratio == pytest.approx(deff, rel=5 * (2 / (reps - 1)) ** 0.5)
+    assert abs(pooled.mean() - p) < 0.01
+    # and it is not the unclustered variance
+    assert ratio > 1.5
+
+
+def test_icc_from_variance():
+    assert P.icc_from_variance(0.016, 0.8) == pytest.approx(0.1)
+    from mpreg.ledger.errors import MpregError
+
+    with pytest.raises(MpregError, match="exceeds p"):
+        P.icc_from_variance(0.2, 0.8)
+    with pytest.raises(MpregError):
+        P.design_effect(1.5, 10)

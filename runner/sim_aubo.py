@@ -20,8 +20,9 @@ and answers them from the physics of the sim cell (:class:`mpreg.sim.env.Inserti
   Joint angles are those of the sim's DH chain (``mpreg.sim.model``); their zero may differ
   from the controller's by fixed offsets (mpreg only passes them back to
   ``forwardKinematics``).
-- ``getMath().rpyToQuaternion`` is MuJoCo's own extrinsic ``XYZ`` conversion (independent of
-  mpreg's); ``setToolDigitalOutput`` on the gripper output closes or opens the sim fingers.
+- ``getMath().rpyToQuaternion`` composes MuJoCo's axis-angle quaternions (independent of
+  mpreg's conversion); ``setToolDigitalOutput`` on the gripper output closes or opens the
+  sim fingers.
 - Arm contact with the table or the strip, or a joint at its limit, puts the controller into
   a protective stop (every later ``servoCartesian`` returns ``PROTECTIVE_STOP``), as a real
   controller's collision detection would; force and workspace limits are left to the runner,
@@ -339,11 +340,16 @@ class SimAuboRpcClient:
 
 class _Math:
     def rpyToQuaternion(self, rpy: Sequence[float]) -> list[float]:  # noqa: N802
-        """MuJoCo's extrinsic X-Y-Z Euler conversion, i.e. ``Rz @ Ry @ Rx``, as ``[w, x, y, z]``."""
+        """``Rz(rz) Ry(ry) Rx(rx)`` as ``[w, x, y, z]``, composed from MuJoCo's axis-angle
+        quaternions (independent of mpreg's own conversion)."""
         import mujoco
 
-        q = np.zeros(4)
-        mujoco.mju_euler2Quat(q, np.asarray(rpy, dtype=float), "XYZ")
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        for axis, angle in zip(np.eye(3), [float(v) for v in rpy], strict=True):
+            qa, out = np.zeros(4), np.zeros(4)
+            mujoco.mju_axisAngle2Quat(qa, axis, angle)
+            mujoco.mju_mulQuat(out, qa, q)  # each later rotation about a fixed base axis
+            q = out
         return [float(v) for v in (q if q[0] >= 0 else -q)]
 
 

@@ -274,10 +274,43 @@ def power(
     n: Annotated[
         int | None, typer.Option("--n", help="Trials per arm (default: protocol's, else 80).")
     ] = None,
+    icc: Annotated[
+        float | None,
+        typer.Option("--icc", help="Between-training-run intraclass correlation of success."),
+    ] = None,
+    between_run_variance: Annotated[
+        float | None,
+        typer.Option(
+            "--between-run-variance",
+            help="Variance of the training runs' success probabilities (ICC = it / p(1-p) at "
+            "the mean of p0 and p1).",
+        ),
+    ] = None,
+    icc_from_ledger: Annotated[
+        bool,
+        typer.Option(
+            "--icc-from-ledger",
+            help="Estimate the ICC from the ledger's training runs (the report's trials).",
+        ),
+    ] = False,
+    runs: Annotated[
+        int | None,
+        typer.Option("--runs", help="Training runs per setting (default: protocol's, else 1)."),
+    ] = None,
+    grid_runs: Annotated[
+        str | None,
+        typer.Option("--grid-runs", help="Runs per setting for the grid, e.g. 2,3,4,6,8,12."),
+    ] = None,
+    grid_trials: Annotated[
+        str | None,
+        typer.Option("--grid-trials", help="Trials per run for the grid, e.g. 10,20,40,80,160."),
+    ] = None,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
-    """Sample size per arm and power of the primary hypothesis, over a range of effects."""
+    """Sample size per arm and power of the primary hypothesis, over a range of effects;
+    with --icc, --between-run-variance or --icc-from-ledger, with the design effect of
+    training runs and a grid of runs per setting x trials per run."""
     from mpreg.analysis import power as P
     from mpreg.ledger.errors import MpregError
     from mpreg.ledger.protocol import load_protocol, locked_protocol
@@ -307,7 +340,81 @@ def power(
             if p0 is None and p1 is None
             else "given on the command line",
         )
-    emit_output(fmt, res, res["effects"], table=lambda: _print_power(res))
+    given = [x is not None for x in (icc, between_run_variance)] + [icc_from_ledger]
+    if sum(given) > 1:
+        raise MpregError("give one of --icc, --between-run-variance, --icc-from-ledger")
+    if not any(given):
+        if runs is not None or grid_runs is not None or grid_trials is not None:
+            raise MpregError(
+                "--runs and the grids need a between-run term: --icc, --between-run-variance "
+                "or --icc-from-ledger"
+            )
+        emit_output(fmt, res, res["effects"], table=lambda: _print_power(res))
+        return
+    k = runs if runs is not None else (proto.design.training_runs_per_setting if proto else 1)
+    if k < 1:
+        raise MpregError(f"--runs must be at least 1, got {k}")
+    interval, source = None, "given on the command line (--icc)"
+    if between_run_variance is not None:
+        pbar = (res["p0"] + res["p1"]) / 2
+        icc = P.icc_from_variance(between_run_variance, pbar)
+        source = (f"between-run variance {between_run_variance:g} given on the command line, "
+                  f"at p = {pbar:.4g}")  # fmt: skip
+    elif icc_from_ledger:
+        icc, interval, source = _ledger_icc(ledger)
+    grids = {
+        "grid_runs": _ints(grid_runs, "--grid-runs") or P.DEFAULT_GRID_RUNS,
+        "grid_trials": _ints(grid_trials, "--grid-trials") or P.DEFAULT_GRID_TRIALS,
+    }
+    res["clustering"] = P.clustered(
+        res["p0"], res["p1"], res["alpha"], k, res["trials_per_arm"] / k, icc,
+        res["target_power"], res["primary_sidedness"], source, interval, **grids,
+    )  # fmt: skip
+    emit_output(fmt, res, res["clustering"]["grid"], table=lambda: _print_power(res))
+
+
+def _ints(text: str | None, name: str) -> tuple[int, ...] | None:
+    """'2,3,4' -> (2, 3, 4); None for None."""
+    from mpreg.ledger.errors import MpregError
+
+    if text is None:
+        return None
+    try:
+        out = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise MpregError(f"{name} takes whole numbers separated by commas, got {text!r}") from None
+    if not out or min(out) < 1:
+        raise MpregError(f"{name} takes positive whole numbers, got {text!r}")
+    return out
+
+
+def _ledger_icc(url: str) -> tuple[float, tuple[float, float], str]:
+    """The between-run ICC of the ledger's analysed trials (as the report computes it)."""
+    from mpreg.analysis import counts as C
+    from mpreg.analysis.icc import training_run_icc
+    from mpreg.analysis.runs import training_runs
+    from mpreg.ledger.errors import MpregError
+
+    ds = C.from_ledger(url)
+    try:
+        ckpts = {int(c["id"]): c for c in ds.ledger.checkpoints()}
+        tr = training_runs(ds.cells, ckpts, [r["setting"] for r in ds.settings])
+    finally:
+        ds.ledger.close()
+    est = training_run_icc(tr["runs"])
+    if est is None:
+        raise MpregError(f"ledger {url}: no setting has two or more training runs to estimate "
+                         "an ICC from")  # fmt: skip
+    pooled = est["pooled"]
+    if pooled is None or pooled["icc"] is None:
+        why = est.get("reason") or "every trial had the same outcome"
+        raise MpregError(f"ledger {url}: the between-run ICC is undefined ({why})")
+    source = (
+        f"estimated from ledger {url}: {pooled['runs']} training runs, {pooled['trials']} "
+        f"trials in {len(pooled['settings'])} setting(s), ICC {pooled['icc']:.4f} "
+        f"[{pooled['low']:.4f}, {pooled['high']:.4f}] ({100 * pooled['confidence']:g}%)"
+    )
+    return pooled["icc"], (pooled["low"], pooled["high"]), source
 
 
 def _print_power(res: dict[str, Any]) -> None:
@@ -336,7 +443,56 @@ def _print_power(res: dict[str, Any]) -> None:
         title = f"power at {res['trials_per_arm']} per arm over a range of effects"
         emit_rows(grid, "table", list(grid[0]), title=title)
     typer.echo(f"method: {res['method']}")
+    if res.get("clustering"):
+        _print_clustering(res)
     sys.stdout.flush()
+
+
+def _print_clustering(res: dict[str, Any]) -> None:
+    c = res["clustering"]
+    head = (
+        f"training runs: ICC {c['icc']:.4g} ({c['icc_source']}); {c['runs_per_setting']} runs "
+        f"x {c['trials_per_run']:g} trials per arm: design effect {c['design_effect']:.3f}, "
+        f"effective trials per arm {c['effective_trials_per_arm']:.1f} of {c['trials_per_arm']:g}"
+    )
+    if c["icc_used"] != c["icc"]:
+        head += " (a negative ICC estimate is planned as 0)"
+    rows = [
+        {"figure": f["figure"], "sidedness": f["sidedness"], "power": f"{f['value']:.3f}",
+         "without_clustering": "" if f["without_clustering"] is None
+         else f"{f['without_clustering']:.3f}"}
+        for f in c["figures"]
+    ]  # fmt: skip
+    emit_rows(rows, "table", ["figure", "sidedness", "power", "without_clustering"], title=head)
+    m = c["trials_per_run"]
+    need = [
+        {"sidedness": q["sidedness"],
+         "effective_trials": f"{q['effective_trials_per_arm']:.1f}",
+         f"runs_at_{m:g}_per_run": q["runs_needed_at_trials_per_run"],
+         f"trials_per_run_at_{c['runs_per_setting']}_runs":
+             "unreachable (max effective "
+             f"{q['max_effective_trials_at_runs']:.1f})"
+             if q["trials_per_run_needed_at_runs"] is None
+             else q["trials_per_run_needed_at_runs"]}
+        for q in c["required"]
+    ]  # fmt: skip
+    emit_rows(need, "table", list(need[0]),
+              title=f"for {c['target_power']:.0%} power (per arm)")  # fmt: skip
+    runs_list = list(dict.fromkeys(g["runs_per_setting"] for g in c["grid"]))
+    trials_list = list(dict.fromkeys(g["trials_per_run"] for g in c["grid"]))
+    by = {(g["runs_per_setting"], g["trials_per_run"]): g for g in c["grid"]}
+    grid = [
+        {"runs_per_setting": r,
+         **{f"{m2} per run": f"{by[(r, m2)]['power']:.3f}" for m2 in trials_list}}
+        for r in runs_list
+    ]  # fmt: skip
+    emit_rows(
+        grid,
+        "table",
+        list(grid[0]),
+        title=f"{c['grid_sidedness']} power: training runs per setting x trials per run",
+    )
+    typer.echo(f"method: {c['method']}")
 
 
 def register(root: typer.Typer) -> None:

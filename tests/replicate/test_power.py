@@ -146,3 +146,113 @@ def test_icc_from_variance():
         P.icc_from_variance(0.2, 0.8)
     with pytest.raises(MpregError):
         P.design_effect(1.5, 10)
+
+
+# ------------------------------------------------------------------ the command
+def build_ledger(path, per_cell: int, checkpoints: int = 2, seed: int = 5) -> None:
+    """A real SQLite ledger: every setting x condition x checkpoint, runs differing in rate."""
+    import hashlib
+
+    import numpy as np
+
+    from mpreg.ledger.store import Ledger
+    from mpreg.ledger.vocabulary import CONDITIONS, SETTINGS
+
+    rng = np.random.default_rng(seed)
+    with Ledger.init(f"sqlite:///{path}") as lg:
+        records, s = [], 0
+        for i, setting in enumerate(SETTINGS):
+            for c in range(checkpoints):
+                sha = hashlib.sha256(f"{setting}-{c}".encode()).hexdigest()
+                cid = lg.register_checkpoint(sha, setting, training_seed=c)
+                rate = 0.5 + 0.08 * i - 0.25 * c
+                for cond in CONDITIONS:
+                    for _ in range(per_cell):
+                        s += 1
+                        records.append(
+                            {"setting": setting, "condition": cond, "seed": s, "checkpoint": cid,
+                             "success": bool(rng.random() < rate), "abort": False,
+                             "runner": "sim"}
+                        )  # fmt: skip
+        lg.append_trials(records)
+
+
+def _cli(*args):
+    from typer.testing import CliRunner
+
+    from mpreg.cli.main import app
+
+    return CliRunner().invoke(app, ["replicate", "power", *args])
+
+
+def test_power_cli_with_an_icc(tmp_path):
+    import json
+
+    proto = str(data_path("protocols", "paper-replication.toml"))
+    r = _cli("--protocol", proto, "--icc", "0.05", "--runs", "4", "--format", "json",
+             "--grid-runs", "2,4", "--grid-trials", "20,40")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    c = json.loads(r.stdout)["clustering"]
+    assert (c["runs_per_setting"], c["trials_per_run"], c["trials_per_arm"]) == (4, 20, 80)
+    assert c["design_effect"] == pytest.approx(1.95)
+    assert [(g["runs_per_setting"], g["trials_per_run"]) for g in c["grid"]] == [
+        (2, 20), (2, 40), (4, 20), (4, 40)
+    ]  # fmt: skip
+    r = _cli("--protocol", proto, "--icc", "0.05")
+    assert r.exit_code == 0 and "design effect" in r.stdout and "trials per run" in r.stdout
+    # a variance is converted at the mean of p0 and p1
+    r = _cli("--p0", "0.7", "--p1", "0.9", "--between-run-variance", "0.016", "--format", "json")
+    c = json.loads(r.stdout)["clustering"]
+    assert c["icc"] == pytest.approx(0.1) and c["runs_per_setting"] == 1
+    csv = _cli("--icc", "0.1", "--runs", "2", "--format", "csv").stdout.splitlines()
+    assert csv[0].startswith("runs_per_setting,trials_per_run")
+
+
+def test_power_cli_estimates_the_icc_from_a_ledger(tmp_path):
+    import json
+
+    from mpreg.analysis.icc import binary_icc
+
+    path = tmp_path / "l.db"
+    build_ledger(path, per_cell=10)
+    r = _cli("--icc-from-ledger", "--ledger", f"sqlite:///{path}", "--runs", "3", "--format",
+             "json")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    c = json.loads(r.stdout)["clustering"]
+    from mpreg.ledger.store import Ledger
+
+    with Ledger.open(f"sqlite:///{path}") as lg:
+        groups: dict = {}
+        for t in lg.trials():
+            g = groups.setdefault(t["setting"], {}).setdefault(t["checkpoint_id"], [0, 0])
+            g[0] += int(t["effective_success"])
+            g[1] += 1
+    expect = binary_icc({s: [tuple(v) for v in g.values()] for s, g in groups.items()})
+    assert c["icc"] == pytest.approx(expect["icc"])
+    assert c["icc_interval"] == pytest.approx([expect["low"], expect["high"]])
+    assert "estimated from ledger" in c["icc_source"]
+    assert sum("upper bound" in f["figure"] for f in c["figures"]) == 2
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--icc", "0.1", "--between-run-variance", "0.01"], "give one of"),
+        (["--runs", "3"], "need a between-run term"),
+        (["--icc", "1.5"], "must be in [0, 1]"),
+        (["--icc", "0.1", "--grid-runs", "2,x"], "whole numbers"),
+        (["--icc", "0.1", "--runs", "0"], "at least 1"),
+        (["--p0", "0.9", "--p1", "0.95", "--between-run-variance", "0.2"], "exceeds p(1 - p)"),
+    ],
+)
+def test_power_cli_refuses_in_one_line(args, message, tmp_path):
+    r = _cli(*args, "--ledger", f"sqlite:///{tmp_path / 'none.db'}")
+    assert r.exit_code == 2, r.output
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_power_cli_icc_from_a_ledger_without_repeated_runs(tmp_path):
+    path = tmp_path / "one.db"
+    build_ledger(path, per_cell=3, checkpoints=1)
+    r = _cli("--icc-from-ledger", "--ledger", f"sqlite:///{path}")
+    assert r.exit_code == 2 and "two or more training runs" in r.stderr

@@ -127,6 +127,9 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
             doc["training_runs"] = training_runs(
                 ds.cells, ckpts, [r["setting"] for r in settings], confidence
             )
+            from mpreg.analysis.icc import training_run_icc
+
+            doc["training_runs"]["icc"] = training_run_icc(doc["training_runs"]["runs"], confidence)
         if ds.ledger is not None and ds.metric_counts:
             present = [m for m, n in ds.metric_counts.items() if n]
             doc["motion"] = motion_summary(
@@ -238,6 +241,28 @@ def between_runs_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str
     return cols, rows
 
 
+def icc_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    tr = doc.get("training_runs")
+    icc = tr.get("icc") if tr else None
+    if not icc or not icc.get("pooled"):
+        return None
+    cols = ["settings", "runs", "trials", "ICC", f"{_c(doc)}% CI", "F", "p (ICC = 0)"]
+    rows = []
+    pooled = icc["pooled"]
+    n_set = len(pooled["settings"])
+    for label, r in [(f"pooled ({n_set} setting{'s' if n_set > 1 else ''})", pooled)] + [
+        (r["setting"], r) for r in icc["per_setting"]
+    ]:
+        if r.get("icc") is None:
+            rows.append([label, str(r.get("runs", "")), str(r.get("trials", "")), "undefined",
+                         "", "", ""])  # fmt: skip
+            continue
+        rows.append([label, str(r["runs"]), str(r["trials"]), num(r["icc"]),
+                     f"{num(r['low'])} to {num(r['high'])}", num(r["f"]),
+                     num(r["p_value"])])  # fmt: skip
+    return cols, rows
+
+
 def model_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
     m = doc["model"]
     if not m or not m.get("fitted"):
@@ -290,6 +315,7 @@ def sections(doc: Mapping[str, Any]) -> list[tuple[str, tuple[list[str], list[li
         ("Success by setting and condition", condition_table(doc)),
         ("Success by training run (checkpoint)", runs_table(doc)),
         ("Do a setting's training runs differ?", between_runs_table(doc)),
+        ("Between-run intraclass correlation", icc_table(doc)),
         ("Logistic model", model_table(doc)),
         ("Executed-motion metrics", motion_table(doc)),
         (
@@ -329,7 +355,7 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
             "Each checkpoint is one independent training run; its counts pool every condition "
             "it was evaluated in. Between-run test: " + "; ".join(tests) + ". Descriptive, "
             "not preregistered; a large p-value does not show that the runs agree.",
-        ]))  # fmt: skip
+        ] + _icc_lines(tr)))  # fmt: skip
     model = doc["model"]
     if model:
         if model.get("fitted"):
@@ -358,6 +384,27 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
         out.append(("Notes", list(doc["notes"])))
     out.append(("What these numbers do not show", list(doc["caveats"])))
     return out
+
+
+def _icc_lines(tr: Mapping[str, Any]) -> list[str]:
+    """What the between-run ICC is and what it does to a design (report text)."""
+    icc = tr.get("icc")
+    if not icc:
+        return []
+    lines = [f"Between-run ICC: {icc['method']}."]
+    pooled = icc.get("pooled")
+    if pooled and pooled.get("icc") is not None:
+        m = pooled["trials"] / pooled["runs"]
+        rho = max(0.0, pooled["icc"])
+        lines.append(
+            f"At the pooled ICC ({pooled['icc']:.3f}) a setting's {m:.0f} trials per run count "
+            f"as {m / (1 + (m - 1) * rho):.1f} independent trials each (design effect "
+            f"{1 + (m - 1) * rho:.2f}); `mpreg replicate power --icc-from-ledger` plans runs and "
+            "trials with it. With few runs per setting the interval is wide."
+        )
+    elif icc.get("reason"):
+        lines.append(f"Between-run ICC not estimated: {icc['reason']}.")
+    return lines
 
 
 def scope_lines(doc: Mapping[str, Any]) -> list[str]:

@@ -131,3 +131,64 @@ def test_report_block_and_refusals():
         binary_icc({"a": [(1, 4)]})
     with pytest.raises(MpregError, match="2 trials in one run"):
         binary_icc({"a": [(1, 1), (0, 1)]})
+
+
+def test_report_gives_the_between_run_icc(ledger_path, tmp_path):
+    """The report on a real ledger (2 checkpoints per setting): the ICC of its trials, in the
+    JSON, the Markdown and the HTML."""
+    from mpreg.analysis import counts as C
+    from mpreg.analysis import report as R
+    from mpreg.ledger.store import Ledger
+
+    url = f"sqlite:///{ledger_path}"
+    ds = C.from_ledger(url)
+    try:
+        doc = R.build(ds)
+    finally:
+        ds.ledger.close()
+    icc = doc["training_runs"]["icc"]
+    groups: dict = {}
+    with Ledger.open(url) as lg:
+        for t in lg.trials():
+            if t["excluded"]:
+                continue
+            g = groups.setdefault(t["setting"], {}).setdefault(t["checkpoint_id"], [0, 0])
+            g[0] += int(t["effective_success"])
+            g[1] += 1
+    expect = binary_icc({s: [tuple(v) for v in g.values()] for s, g in groups.items()})
+    assert icc["pooled"]["icc"] == pytest.approx(expect["icc"])
+    assert (icc["pooled"]["low"], icc["pooled"]["high"]) == pytest.approx(
+        (expect["low"], expect["high"])
+    )
+    assert len(icc["per_setting"]) == 5 and icc["pooled"]["runs"] == 10
+    R.write(doc, tmp_path / "out")
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "## Between-run intraclass correlation" in md and "pooled (5 settings)" in md
+    assert "Between-run intraclass correlation" in (tmp_path / "out" / "report.html").read_text()
+
+
+def test_report_without_repeated_runs_has_no_icc(tmp_path):
+    import hashlib
+
+    from mpreg.analysis import counts as C
+    from mpreg.analysis import report as R
+    from mpreg.ledger.store import Ledger
+
+    with Ledger.init(f"sqlite:///{tmp_path / 'one.db'}") as lg:
+        records = []
+        for i, setting in enumerate(("full", "neither")):
+            sha = hashlib.sha256(setting.encode()).hexdigest()
+            cid = lg.register_checkpoint(sha, setting, training_seed=0)
+            records += [
+                {"setting": setting, "condition": "seen", "seed": 10 * i + j, "checkpoint": cid,
+                 "success": j % 2 == 0, "abort": False, "runner": "sim"}
+                for j in range(6)
+            ]  # fmt: skip
+        lg.append_trials(records)
+    ds = C.from_ledger(f"sqlite:///{tmp_path / 'one.db'}")
+    try:
+        doc = R.build(ds)
+    finally:
+        ds.ledger.close()
+    assert doc["training_runs"]["icc"] is None
+    assert R.icc_table(doc) is None

@@ -156,6 +156,104 @@ def metrics_figure(motion: Mapping[str, Any]):
     return fig
 
 
+ORIGINAL_STYLE = {"color": "#8c8c8c", "fmt": "s", "mfc": "white", "label": "original"}
+REPLICATION_STYLE = {"color": "#1f4e79", "fmt": "o", "mfc": "#1f4e79", "label": "replication"}
+ORIGINAL_CAPTION = (
+    "Grey squares: the original study's published counts; blue circles: this replication's "
+    "analysed trials. Left: preregistered differences (treatment - control, percentage "
+    "points) with each hypothesis's declared interval ({methods}); right: success rates with "
+    "Wilson {conf:g}% intervals. Overlapping intervals are not a test: the between-studies "
+    "test is in the report's table."
+)
+
+
+def _pair_point(ax, y: float, est: float, low: float, high: float, style: dict, text: str,
+                xmax: float) -> None:  # fmt: skip
+    ax.errorbar(
+        est, y, xerr=[[est - low], [high - est]], fmt=style["fmt"], color=style["color"],
+        ecolor=style["color"], mfc=style["mfc"], elinewidth=1.5, capsize=3, markersize=6,
+    )  # fmt: skip
+    ax.annotate(
+        text, xy=(min(high, xmax), y), xytext=(5, 0), textcoords="offset points", va="center",
+        ha="left", fontsize=7.5, color=style["color"],
+    )  # fmt: skip
+
+
+def original_figure(comp: Mapping[str, Any]):
+    """Original beside replication: a forest plot of the preregistered differences and the
+    per-setting rates of both studies on one axis (the report's ``original_comparison``)."""
+    plt = _plt()
+    from matplotlib.lines import Line2D
+
+    hyps = comp["hypotheses"]
+    rates = comp["settings"]
+    rows = max(len(hyps), len(rates), 1)
+    fig, (ax_d, ax_r) = plt.subplots(
+        1, 2, figsize=(12.0, 0.62 * rows + 2.6), gridspec_kw={"width_ratios": [1.15, 1.0]}
+    )
+    studies = (("original", ORIGINAL_STYLE, 0.17), ("replication", REPLICATION_STYLE, -0.17))
+    bounds = [0.0]
+    for h in hyps:
+        for key, _, _ in studies:
+            if h[key] is not None:
+                bounds += [100 * h[key]["low"], 100 * h[key]["high"]]
+    lo, hi = min(bounds), max(bounds)
+    pad = 0.08 * (hi - lo or 10.0)
+    xlim_d = (lo - pad, hi + 4 * pad)
+    ys = list(range(len(hyps)))[::-1]
+    for y, h in zip(ys, hyps, strict=True):
+        for key, style, dy in studies:
+            e = h[key]
+            if e is None:
+                continue
+            est, low, high = 100 * e["estimate"], 100 * e["low"], 100 * e["high"]
+            _pair_point(ax_d, y + dy, est, low, high, style, f"{est:+.1f}", xlim_d[1])
+    ax_d.axvline(0.0, color="#444444", linewidth=0.9)
+    ax_d.set_yticks(ys)
+    ax_d.set_yticklabels([f"{h['name']}\n{h['treatment']} - {h['control']}" for h in hyps],
+                         fontsize=8)  # fmt: skip
+    ax_d.set_xlim(*xlim_d)
+    ax_d.set_ylim(-0.6, len(hyps) - 0.4)
+    ax_d.set_xlabel("Difference in success rate (percentage points)")
+    ax_d.set_title("Preregistered differences", fontsize=10)
+    ys = list(range(len(rates)))[::-1]
+    for y, r in zip(ys, rates, strict=True):
+        for key, style, dy in studies:
+            e = r[key]
+            if e is None:
+                continue
+            _pair_point(
+                ax_r, y + dy, 100 * e["rate"], 100 * e["wilson_low"], 100 * e["wilson_high"],
+                style, rate_label(e["successes"], e["trials"]), 100.0,
+            )  # fmt: skip
+    ax_r.set_yticks(ys)
+    ax_r.set_yticklabels([r["label"] for r in rates], fontsize=8)
+    ax_r.set_xlim(0.0, 128.0)
+    ax_r.set_xticks([0, 25, 50, 75, 100])
+    ax_r.set_ylim(-0.6, len(rates) - 0.4)
+    ax_r.set_xlabel("Insertion success rate (%)")
+    ax_r.set_title("Success per setting, both studies", fontsize=10)
+    for ax in (ax_d, ax_r):
+        ax.grid(axis="x", color="#dddddd", linewidth=0.8)
+        ax.set_axisbelow(True)
+        for side in ("top", "right"):
+            ax.spines[side].set_visible(False)
+    handles = [
+        Line2D([], [], color=st["color"], marker=st["fmt"], mfc=st["mfc"], linestyle="-",
+               label=st["label"])
+        for _, st, _ in studies
+    ]  # fmt: skip
+    fig.legend(handles=handles, loc="upper right", ncol=2, fontsize=8, frameon=False)
+    fig.suptitle("Original beside replication", fontsize=11, x=0.01, ha="left")
+    methods = sorted({f"{h['interval_method']}, {100 * h['confidence']:g}%" for h in hyps})
+    caption = ORIGINAL_CAPTION.format(methods="; ".join(methods) or "none",
+                                      conf=100 * comp["confidence"])  # fmt: skip
+    fig.text(0.01, 0.01, caption, fontsize=7.5, wrap=True, ha="left", va="bottom")
+    fig.tight_layout(rect=(0, 0.1, 1, 0.95))
+    fig._mpreg_caption = caption
+    return fig
+
+
 def save(fig, out_dir: str | Path, stem: str) -> list[Path]:
     """Write ``stem``.png/.pdf/.svg into out_dir; returns the paths."""
     out_dir = Path(out_dir)

@@ -21,6 +21,7 @@ from mpreg.analysis.intervals import (
     wilson,
 )
 from mpreg.analysis.pairwise import HOLM, pairwise
+from mpreg.ledger.errors import MpregError
 
 REPORT_VERSION = 1
 
@@ -101,6 +102,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         "corrections": _corrections(ds),
         "scope": ds.scope.to_dict() if ds.scope is not None else None,
         "system_comparison": None,
+        "original_comparison": None,
         "caveats": list(CAVEATS),
         "notes": list(ds.notes),
         "methods": {
@@ -139,6 +141,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
                 present,
                 ds.scope.where_sql if ds.scope is not None else None,
             )
+        doc["original_comparison"] = _original_comparison(ds, doc, confidence)
     else:
         doc["model"] = {
             "fitted": False,
@@ -153,6 +156,25 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
             "settings": [_with_interval(r, confidence) for r in ds.system_comparison],
         }
     return doc
+
+
+def _original_comparison(
+    ds: Dataset, doc: dict[str, Any], confidence: float
+) -> dict[str, Any] | None:
+    """The original beside the replication, when the ledger's locked protocol (the one the
+    report's scope analyses) names the study it replicates; None otherwise."""
+    scope = ds.scope
+    if ds.ledger is None or scope is None or scope.mode != "protocol" or not scope.protocol:
+        return None
+    from mpreg.analysis.original import comparison
+    from mpreg.ledger.protocol import locked_protocol
+
+    protocol = locked_protocol(ds.ledger, int(scope.protocol["id"])).protocol
+    try:
+        return comparison(protocol, doc["settings"], confidence)
+    except MpregError as exc:  # e.g. the named original counts are not shipped
+        doc["notes"].append(f"Original beside replication not shown: {exc}.")
+        return None
 
 
 # ------------------------------------------------------------------- tables
@@ -302,6 +324,49 @@ def system_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | 
     return cols, rows
 
 
+def _pp_ci(e: Mapping[str, Any] | None) -> str:
+    if e is None:
+        return ""
+    return f"{100 * e['estimate']:+.2f} ({100 * e['low']:+.2f} to {100 * e['high']:+.2f})"
+
+
+def original_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    oc = doc.get("original_comparison")
+    if not oc or not oc["hypotheses"]:
+        return None
+    cols = ["hypothesis", "treatment - control", "original pp (CI)", "replication pp (CI)",
+            "replication - original pp (CI)", "p (between studies)", "consistent"]  # fmt: skip
+    rows = []
+    for h in oc["hypotheses"]:
+        b = h["between_studies"]
+        rows.append([
+            f"{h['name']} ({h['role']})", f"{h['treatment']} - {h['control']}",
+            _pp_ci(h["original"]), _pp_ci(h["replication"]),
+            "" if b is None else _pp_ci({"estimate": b["difference"], "low": b["low"],
+                                         "high": b["high"]}),
+            "" if b is None else num(b["p_value"]),
+            "" if h["consistent"] is None else ("yes" if h["consistent"] else "no"),
+        ])  # fmt: skip
+    return cols, rows
+
+
+def original_rates_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    oc = doc.get("original_comparison")
+    if not oc or not oc["settings"]:
+        return None
+    cols = ["setting", "original", f"original Wilson {_c(doc)}% CI", "replication",
+            f"replication Wilson {_c(doc)}% CI"]  # fmt: skip
+
+    def cell(e: Mapping[str, Any] | None) -> list[str]:
+        if e is None:
+            return ["", ""]
+        return [f"{e['successes']}/{e['trials']} ({pct(e['rate'])}%)",
+                f"{pct(e['wilson_low'])} to {pct(e['wilson_high'])}"]  # fmt: skip
+
+    rows = [[r["label"], *cell(r["original"]), *cell(r["replication"])] for r in oc["settings"]]
+    return cols, rows
+
+
 def _c(doc: Mapping[str, Any]) -> str:
     return f"{100 * doc['confidence']:g}"
 
@@ -310,6 +375,8 @@ def sections(doc: Mapping[str, Any]) -> list[tuple[str, tuple[list[str], list[li
     """(title, table) pairs in report order; a None table is skipped."""
     return [
         ("Success by setting", setting_table(doc)),
+        ("Original beside replication: preregistered differences", original_table(doc)),
+        ("Original beside replication: success per setting", original_rates_table(doc)),
         ("2 x 2 component decomposition (percentage points)", factorial_table(doc)),
         ("Pairwise differences (descriptive)", pairwise_table(doc)),
         ("Success by setting and condition", condition_table(doc)),
@@ -378,6 +445,13 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
                 f"({c['created_at']}): {c['reason']}"
             )
         out.append(("Corrections", lines))
+    oc = doc.get("original_comparison")
+    if oc:
+        out.append(("Original beside replication", [
+            f"Replicates: {oc['replicates']} (counts: {oc['original_counts']}).",
+            f"{oc['note']} Between-studies test: {oc['between_studies_method']}; "
+            f"'consistent' when it does not reject at {oc['consistency_alpha']:g}.",
+        ]))  # fmt: skip
     if doc["system_comparison"]:
         out.append(("System comparison", [doc["system_comparison"]["note"] + "."]))
     if doc["notes"]:
@@ -477,6 +551,31 @@ PAIR_COLUMNS = ["a", "b", "difference", "low", "high", "p_value", "p_holm", "tes
 EFFECT_COLUMNS = ["name", "description", "estimate", "low", "high", "units", "method"]
 
 
+ORIGINAL_COLUMNS = [
+    "name", "role", "treatment", "control", "original_estimate", "original_low",
+    "original_high", "replication_estimate", "replication_low", "replication_high",
+    "between_studies_difference", "between_studies_low", "between_studies_high",
+    "between_studies_p", "consistent",
+]  # fmt: skip
+
+
+def _original_rows(oc: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """One flat row per hypothesis for original_comparison.csv."""
+    out = []
+    for h in oc["hypotheses"]:
+        row = {k: h[k] for k in ("name", "role", "treatment", "control", "consistent")}
+        for study in ("original", "replication"):
+            e = h[study] or {}
+            for k in ("estimate", "low", "high"):
+                row[f"{study}_{k}"] = e.get(k)
+        b = h["between_studies"] or {}
+        row.update({"between_studies_difference": b.get("difference"),
+                    "between_studies_low": b.get("low"), "between_studies_high": b.get("high"),
+                    "between_studies_p": b.get("p_value")})  # fmt: skip
+        out.append(row)
+    return out
+
+
 def build_figures(doc: Mapping[str, Any]) -> list[tuple[str, str, Any]]:
     """(stem, caption, Figure) for every figure this document supports."""
     from mpreg.analysis import figures as F
@@ -492,6 +591,10 @@ def build_figures(doc: Mapping[str, Any]) -> list[tuple[str, str, Any]]:
                 F.condition_figure(doc["conditions"], doc["confidence"]),
             )
         )
+    oc = doc.get("original_comparison")
+    if oc and (oc["hypotheses"] or oc["settings"]):
+        fig_o = F.original_figure(oc)
+        out.append(("fig_original_vs_replication", fig_o._mpreg_caption, fig_o))
     if doc["motion"]:
         out.append(
             (
@@ -556,6 +659,9 @@ def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
         tables.append(("corrections.csv", doc["corrections"]["listed"],
                        ["id", "trial_id", "action", "new_success", "operator", "reason",
                         "created_at"]))  # fmt: skip
+    if doc.get("original_comparison") and doc["original_comparison"]["hypotheses"]:
+        tables.append(("original_comparison.csv", _original_rows(doc["original_comparison"]),
+                       ORIGINAL_COLUMNS))  # fmt: skip
     if doc["system_comparison"]:
         tables.append(("system_comparison.csv", doc["system_comparison"]["settings"],
                        SETTING_COLUMNS))  # fmt: skip

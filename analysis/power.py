@@ -9,6 +9,11 @@ tests p1 != p0.
 
 With the original's 82.5% -> 87.5% (h = 0.140) at alpha 0.05: 80 trials per arm give power
 0.144 two-sided and 0.225 one-sided; 80% power needs 796 per arm two-sided, 627 one-sided.
+
+Training runs (``clustered``): an arm's trials come from r runs of m trials whose success is
+correlated within a run (intraclass correlation rho, `analysis.icc`); the pooled rate's
+variance is the binomial one times the design effect ``1 + (sum m^2 / sum m - 1) rho``, so
+power is computed at the effective n / DEFF, which can never exceed r / rho.
 """
 
 from __future__ import annotations

@@ -354,6 +354,11 @@ def power(
     k = runs if runs is not None else (proto.design.training_runs_per_setting if proto else 1)
     if k < 1:
         raise MpregError(f"--runs must be at least 1, got {k}")
+    if k > res["trials_per_arm"]:
+        raise MpregError(
+            f"{k} training runs per setting for {res['trials_per_arm']} trials per arm: each "
+            "run needs at least one trial (raise --n or lower --runs)"
+        )
     interval, source = None, "given on the command line (--icc)"
     if between_run_variance is not None:
         pbar = (res["p0"] + res["p1"]) / 2

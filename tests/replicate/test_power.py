@@ -242,6 +242,7 @@ def test_power_cli_estimates_the_icc_from_a_ledger(tmp_path):
         (["--icc", "1.5"], "must be in [0, 1]"),
         (["--icc", "0.1", "--grid-runs", "2,x"], "whole numbers"),
         (["--icc", "0.1", "--runs", "0"], "at least 1"),
+        (["--icc", "0.1", "--runs", "200", "--n", "80"], "each run needs at least one trial"),
         (["--p0", "0.9", "--p1", "0.95", "--between-run-variance", "0.2"], "exceeds p(1 - p)"),
     ],
 )

@@ -139,6 +139,9 @@ def evaluate_checkpoint(
 def main() -> None:  # pragma: no cover - a measurement script's entry point
     import argparse
 
+    import torch
+
+    torch.set_num_threads(1)  # one core per rollout process (workers are set the same way)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint")
     ap.add_argument("--protocol", default="data/protocols/sim-replication-cpu.toml")

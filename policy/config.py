@@ -281,9 +281,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # demonstrations too slowly for that budget. The squashed point differences at 1 and
         # 5 cm took `seen` success from 4/20 to 11/20 at the same budget (the failures had
         # stopped 3-7 mm beside the bore); 10/20 for each study checkpoint (docs/policy.md).
+        # Frozen: the locked v2.0.0 protocol names it, so it keeps the DDIM variant its
+        # study's checkpoints sampled with (ε recomputed from the clipped x̂₀).
         "policy": {
             "obs_mode": "state",
-            "ddim_clipped_eps": False,
+            "ddim_clipped_eps": True,
             "down_dims": [32, 64],
             "kernel_size": 5,
             "n_groups": 8,
@@ -293,32 +295,6 @@ PRESETS: dict[str, dict[str, Any]] = {
             "relative_scales_m": [0.01, 0.05],
         },
         "iterations": 12000,
-        "batch_size": 64,
-        "lr": 1e-3,
-        "warmup_steps": 200,
-        "checkpoint_every": 2000,
-        "log_every": 100,
-        "ema_max_decay": 0.999,
-        "num_threads": 1,
-    },
-    # The cpu preset with object-centric observations (policy/frames.py): states and action
-    # increments in the frame of the strip's source socket, so a displaced strip (`pose`)
-    # is no extrapolation; twice the cpu preset's iterations (its training budget is at most
-    # 2x the cpu preset's, measured side by side: docs/policy.md).
-    "cpu-object": {
-        "policy": {
-            "obs_mode": "state",
-            "ddim_clipped_eps": False,
-            "task_frame": "source_",
-            "down_dims": [32, 64],
-            "kernel_size": 5,
-            "n_groups": 8,
-            "diffusion_step_embed_dim": 32,
-            "state_hidden": [128],
-            "state_feature_dim": 64,
-            "relative_scales_m": [0.01, 0.05],
-        },
-        "iterations": 24000,
         "batch_size": 64,
         "lr": 1e-3,
         "warmup_steps": 200,
@@ -381,6 +357,28 @@ PRESETS: dict[str, dict[str, Any]] = {
         "device": "cuda",
     },
 }
+
+
+def _variant(base: dict[str, Any], **changes: Any) -> dict[str, Any]:
+    """A preset that differs from ``base`` only in ``changes`` (``policy`` merged key by key)."""
+    d = copy.deepcopy(base)
+    for k, v in changes.items():
+        if k == "policy":
+            d["policy"].update(v)
+        else:
+            d[k] = v
+    return d
+
+
+# The cpu preset with object-centric observations (policy/frames.py): states and action
+# increments in the frame of the strip's source socket, so a displaced strip (`pose`) is no
+# extrapolation; twice the cpu preset's iterations (at most 2x its training cost, measured
+# side by side: docs/policy.md, "Competence"); Chi et al.'s DDIM variant.
+PRESETS["cpu-object"] = _variant(
+    PRESETS["cpu"],
+    policy={"task_frame": "source_", "ddim_clipped_eps": False},
+    iterations=24000,
+)
 
 
 def preset(name: str, **overrides: Any) -> TrainConfig:

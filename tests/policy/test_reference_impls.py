@@ -48,7 +48,8 @@ def test_ddim_matches_diffusers_step_for_step(clipped_eps):
 
 def test_presets_use_chi_et_als_ddim_variant():
     for name, d in PRESETS.items():
-        assert d["policy"].get("ddim_clipped_eps") is False, name
+        # `cpu` is frozen under the locked v2.0.0 protocol: it keeps the variant it ran with
+        assert d["policy"].get("ddim_clipped_eps") is (name == "cpu"), name
     # checkpoints written before the field existed keep the variant they sampled with
     assert PolicyConfig().ddim_clipped_eps is True
 

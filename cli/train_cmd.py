@@ -35,7 +35,9 @@ def train_command(
     preset: Annotated[
         str | None,
         typer.Option(
-            "--preset", help="smoke, cpu or paper (default cpu; with --locked, the protocol's)."
+            "--preset",
+            help="smoke, cpu, cpu-object, cpu-image or paper (docs/policy.md; default cpu; "
+            "with --locked, the protocol's).",
         ),
     ] = None,
     out: Annotated[

@@ -100,7 +100,8 @@ def latency(name: str, device: str, reps: int = 30) -> dict[str, float]:
     }
 
 
-def train_speed(name: str, device: str, iters: int, terms: str = "full") -> dict[str, float]:
+def trainer(name: str, device: str, terms: str = "full"):
+    """A function that runs ``n`` training iterations of a preset and returns the seconds."""
     from mpreg.policy.config import LossWeights, setting_weights
     from mpreg.policy.model import Batch
 
@@ -132,21 +133,49 @@ def train_speed(name: str, device: str, iters: int, terms: str = "full") -> dict
         opt.step()
 
     step()
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(iters):
-        step()
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    dt = time.perf_counter() - t0
-    return {
-        "iterations_per_s": iters / dt,
-        "seconds_per_iteration": dt / iters,
-        "batch_size": bs,
-        "iterations_timed": iters,
-        "terms": terms,
-    }
+
+    def run(n: int) -> float:
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            step()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0
+
+    return run, bs
+
+
+def train_speeds(
+    names: list[str], device: str, iters: dict[str, int], rounds: int, terms: str
+) -> dict[str, dict[str, float]]:
+    """Seconds per iteration of each preset, interleaved: ``rounds`` rounds, each timing one
+    block of every preset in turn, so load from other jobs on a shared machine falls on all
+    of them alike; the median block is reported."""
+    runs = {n: trainer(n, device, terms) for n in names}
+    blocks: dict[str, list[float]] = {n: [] for n in names}
+    for _ in range(rounds):
+        for n in names:
+            blocks[n].append(runs[n][0](iters[n]) / iters[n])
+    out = {}
+    for n in names:
+        spi = float(np.median(blocks[n]))
+        out[n] = {
+            "iterations_per_s": 1.0 / spi,
+            "seconds_per_iteration": spi,
+            "blocks_s_per_it": blocks[n],
+            "batch_size": runs[n][1],
+            "iterations_per_block": iters[n],
+            "terms": terms,
+        }
+    return out
+
+
+def preset_iterations(name: str) -> int:
+    from mpreg.policy.config import preset
+
+    return preset(name).iterations
 
 
 def main() -> None:
@@ -156,6 +185,7 @@ def main() -> None:
     ap.add_argument("--train-iters", type=int, default=20)
     ap.add_argument("--paper-iters", type=int, default=3)
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     res: dict[str, object] = {
@@ -167,20 +197,24 @@ def main() -> None:
     if args.device.startswith("cuda"):
         res["gpu"] = torch.cuda.get_device_name(0)
     presets = ["smoke", "cpu", "cpu-object", "cpu-image"] + ([] if args.skip_paper else ["paper"])
+    iters = {n: (args.paper_iters if n == "paper" else args.train_iters) for n in presets}
     for name in presets:
-        paper = name == "paper"
-        n_lat = 5 if paper and args.device == "cpu" else 30
-        n_it = args.paper_iters if paper else args.train_iters
-        res[name] = {
-            "latency": latency(name, args.device, reps=n_lat),
-            "train_neither": train_speed(name, args.device, n_it, "neither"),
-            "train_full": train_speed(name, args.device, n_it, "full"),
-        }
-    base = res["cpu"]["train_neither"]["seconds_per_iteration"]
+        n_lat = 5 if name == "paper" and args.device == "cpu" else 30
+        res[name] = {"latency": latency(name, args.device, reps=n_lat)}
+    for terms in ("neither", "full"):
+        speeds = train_speeds(presets, args.device, iters, args.rounds, terms)
+        base = speeds["cpu"]["seconds_per_iteration"]
+        for name in presets:
+            speeds[name]["ratio_to_cpu"] = speeds[name]["seconds_per_iteration"] / base
+            res[name][f"train_{terms}"] = speeds[name]
     for name in presets:
-        for k in ("train_neither", "train_full"):
-            r = res[name][k]
-            r["ratio_to_cpu"] = r["seconds_per_iteration"] / base
+        it = preset_iterations(name)
+        r = res[name]["train_neither"]
+        r["preset_iterations"] = it
+        r["run_minutes_at_this_speed"] = it * r["seconds_per_iteration"] / 60
+        r["run_cost_ratio_to_cpu"] = r["run_minutes_at_this_speed"] / (
+            preset_iterations("cpu") * res["cpu"]["train_neither"]["seconds_per_iteration"] / 60
+        )
     json.dump(res, sys.stdout, indent=2)
     sys.stdout.write("\n")
 

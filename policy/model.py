@@ -23,6 +23,9 @@ class Batch:
     action: Tensor  # (B, H, 11) float32 raw actions
     p0: Tensor  # (B, 3) current ee position (metres)
     image: Tensor | None = None  # (B, To, H, W, 3) uint8
+    # True when obs/action/p0 are already in the policy's task frame (training converts the
+    # windows once; the per-window transform is the same bit for bit, tested)
+    in_task_frame: bool = False
 
 
 class DiffusionPolicy(nn.Module):
@@ -168,7 +171,7 @@ class DiffusionPolicy(nn.Module):
         obs = batch.obs.to(dev)
         act = batch.action.to(dev)
         p0 = batch.p0.to(dev)
-        if self.frame_ix is not None:
+        if self.frame_ix is not None and not batch.in_task_frame:
             from mpreg.policy.frames import to_task
 
             obs, act, p0, _ = to_task(obs, self.layout.groups, self.frame_ix, act, p0)

@@ -236,6 +236,12 @@ def train(
     obs_all = torch.from_numpy(win.obs)
     act_all = torch.from_numpy(win.action)
     p0_all = torch.from_numpy(win.p0)
+    in_frame = bool(pcfg.task_frame)
+    if in_frame:  # once, not per batch: the windows are fixed (same values bit for bit)
+        from mpreg.policy.frames import frame_indices, to_task
+
+        ix = frame_indices(layout, pcfg.task_frame)
+        obs_all, act_all, p0_all, _ = to_task(obs_all, layout.groups, ix, act_all, p0_all)
     end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
 
     bar = None
@@ -274,7 +280,7 @@ def train(
             if images is not None:
                 fi = win.frame_index[idx.numpy()]
                 img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
-            batch = Batch(obs_all[idx], act_all[idx], p0_all[idx], img)
+            batch = Batch(obs_all[idx], act_all[idx], p0_all[idx], img, in_frame)
             loss, terms = model.compute_loss(batch, weights, gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -113,3 +113,33 @@ def test_task_frame_needs_its_entries(demos):
     o, a = arrays_for_fit(win.obs, win.action, layout, "")
     assert o is win.obs and a is win.action
     assert np.isfinite(arrays_for_fit(win.obs, win.action, layout, "target_")[0]).all()
+
+
+def test_windows_converted_once_train_bit_for_bit_as_per_batch(demos):
+    """Training converts all windows to the task frame once; a batch's loss is identical."""
+    from mpreg.policy.config import LossWeights
+    from mpreg.policy.model import Batch
+
+    layout, win = _windows(demos)
+    cfg = preset("smoke")
+    pcfg = PolicyConfig(**{**cfg.policy.__dict__, "task_frame": "target_"})
+    fo, fa = arrays_for_fit(win.obs, win.action, layout, "target_")
+    model = DiffusionPolicy(
+        pcfg,
+        cfg.reg,
+        layout,
+        MinMax.fit(fo.reshape(-1, fo.shape[-1])),
+        MinMax.fit(fa.reshape(-1, 11), 1e-3),
+    )
+    ix = frame_indices(layout, "target_")
+    ob, ac, p0 = (torch.from_numpy(x) for x in (win.obs, win.action, win.p0))
+    Ot, At, Pt, _ = to_task(ob, layout.groups, ix, ac, p0)
+    idx = torch.randint(0, len(ob), (16,), generator=torch.Generator().manual_seed(1))
+    w = LossWeights(bc=0.1)
+    raw, _ = model.compute_loss(
+        Batch(ob[idx], ac[idx], p0[idx]), w, torch.Generator().manual_seed(2)
+    )
+    pre, _ = model.compute_loss(
+        Batch(Ot[idx], At[idx], Pt[idx], in_task_frame=True), w, torch.Generator().manual_seed(2)
+    )
+    assert torch.equal(raw, pre)

@@ -114,6 +114,13 @@ def trainer(name: str, device: str, terms: str = "full"):
     if cfg.policy.obs_mode == "image":
         images = [torch.from_numpy(ep["image"]) for ep in ds.episodes]
     bs = cfg.batch_size
+    obs, act, p0 = (torch.from_numpy(x) for x in (win.obs, win.action, win.p0))
+    in_frame = bool(cfg.policy.task_frame)
+    if in_frame:  # as policy.train does: the windows go to the task frame once
+        from mpreg.policy.frames import frame_indices, to_task
+
+        ix = frame_indices(model.layout, cfg.policy.task_frame)
+        obs, act, p0, _ = to_task(obs, model.layout.groups, ix, act, p0)
 
     def step():
         idx = torch.randint(0, len(win.obs), (bs,), generator=gen)
@@ -121,12 +128,7 @@ def trainer(name: str, device: str, terms: str = "full"):
         if images is not None:
             fi = win.frame_index[idx.numpy()]
             img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
-        b = Batch(
-            torch.from_numpy(win.obs)[idx],
-            torch.from_numpy(win.action)[idx],
-            torch.from_numpy(win.p0)[idx],
-            img,
-        )
+        b = Batch(obs[idx], act[idx], p0[idx], img, in_frame)
         loss, _ = model.compute_loss(b, w, gen)
         opt.zero_grad()
         loss.backward()

@@ -4,7 +4,8 @@
 
 For each training seed: train (resumable, one torch thread) with the protocol's `neither`
 weights (λ_eqv from ``--eqv`` when given), then ``--n`` rollouts per condition class on env
-seeds 500 000 + i under the protocol's criteria and magnitudes. Prints one JSON line per
+seeds ``--seed0`` + i (default 800 000: the seeds of docs/policy.md's final measurement)
+under the protocol's criteria and magnitudes. Prints one JSON line per
 seed (training seconds, iterations/s, success per class with Wilson 95 % intervals) and a
 pooled line; docs/policy.md quotes these lines. ``--override key=value`` changes top-level
 TrainConfig fields (``iterations=24000``) for ablations.
@@ -41,6 +42,7 @@ def main() -> None:
     ap.add_argument("--override", action="append", default=[], help="TrainConfig key=value")
     ap.add_argument("--policy", action="append", default=[], help="PolicyConfig key=value")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--seed0", type=int, default=800_000, help="first env seed of the rollouts")
     ap.add_argument("--conditions", default="", help="comma-separated (default: all)")
     ap.add_argument("--inference", action="append", default=[], help="key=value at rollout")
     ap.add_argument("--tag", default="")
@@ -84,7 +86,7 @@ def main() -> None:
         conds = [c for c in a.conditions.split(",") if c] or None
         inf = {k: _value(v) for k, v in (kv.split("=", 1) for kv in a.inference)}
         evals = evaluate_checkpoint(
-            res.checkpoint, a.protocol, conds, a.n, workers=a.workers, inference=inf
+            res.checkpoint, a.protocol, conds, a.n, a.seed0, workers=a.workers, inference=inf
         )
         row = {
             "tag": tag,
@@ -94,6 +96,7 @@ def main() -> None:
             "inference": inf,
             "weights": weights.to_dict(),
             "iterations": res.iterations,
+            "env_seed0": a.seed0,
             "train_seconds": round(secs, 1),
             "its_per_s": round((res.iterations - res.resumed_from) / max(secs, 1e-9), 2),
             "resumed_from": res.resumed_from,

@@ -53,7 +53,7 @@ def _model(name: str, device: str):
         state_indices,
         state_layout,
     )
-    from mpreg.policy.frames import arrays_for_fit
+    from mpreg.policy.frames import task_windows
     from mpreg.policy.model import DiffusionPolicy
 
     cfg = preset(name, device=device)
@@ -63,7 +63,14 @@ def _model(name: str, device: str):
     sel = state_indices(layout, cfg.policy.obs_mode)
     win = build_windows(ds, sel, layout.ee_pos, cfg.policy.obs_horizon, cfg.policy.pred_horizon)
     lay = layout.select(sel)
-    fo, fa = arrays_for_fit(win.obs, win.action, lay, cfg.policy.task_frame)
+    obs, act, p0 = task_windows(
+        torch.from_numpy(win.obs),
+        torch.from_numpy(win.action),
+        torch.from_numpy(win.p0),
+        lay,
+        cfg.policy.task_frame,
+    )
+    fo, fa = obs.numpy(), act.numpy()
     model = DiffusionPolicy(
         cfg.policy,
         cfg.reg,
@@ -71,11 +78,11 @@ def _model(name: str, device: str):
         MinMax.fit(fo.reshape(-1, fo.shape[-1]), STATE_MIN_HALF_RANGE),
         MinMax.fit(fa.reshape(-1, 11), ACTION_MIN_HALF_RANGE),
     )
-    return cfg, ds, win, model.to(device).eval()
+    return cfg, ds, win, model.to(device).eval(), (obs, act, p0)
 
 
 def latency(name: str, device: str, reps: int = 30) -> dict[str, float]:
-    cfg, ds, win, model = _model(name, device)
+    cfg, ds, win, model, _ = _model(name, device)
     obs = torch.from_numpy(win.obs[:1])
     img = None
     if cfg.policy.obs_mode == "image":
@@ -105,7 +112,7 @@ def trainer(name: str, device: str, terms: str = "full"):
     from mpreg.policy.config import LossWeights, setting_weights
     from mpreg.policy.model import Batch
 
-    cfg, ds, win, model = _model(name, device)
+    cfg, ds, win, model, (obs, act, p0) = _model(name, device)
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     gen = torch.Generator().manual_seed(0)
@@ -114,13 +121,7 @@ def trainer(name: str, device: str, terms: str = "full"):
     if cfg.policy.obs_mode == "image":
         images = [torch.from_numpy(ep["image"]) for ep in ds.episodes]
     bs = cfg.batch_size
-    obs, act, p0 = (torch.from_numpy(x) for x in (win.obs, win.action, win.p0))
-    in_frame = bool(cfg.policy.task_frame)
-    if in_frame:  # as policy.train does: the windows go to the task frame once
-        from mpreg.policy.frames import frame_indices, to_task
-
-        ix = frame_indices(model.layout, cfg.policy.task_frame)
-        obs, act, p0, _ = to_task(obs, model.layout.groups, ix, act, p0)
+    in_frame = bool(cfg.policy.task_frame)  # windows already as the network sees them
 
     def step():
         idx = torch.randint(0, len(win.obs), (bs,), generator=gen)

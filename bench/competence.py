@@ -23,11 +23,16 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def _value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
+def _pairs(items: list[str]) -> dict:
+    """``key=value`` options as a dict; each value read as JSON where it parses as JSON."""
+    out = {}
+    for kv in items:
+        k, v = kv.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
 
 
 def main() -> None:
@@ -69,9 +74,8 @@ def main() -> None:
     weights = LossWeights.from_dict(dict(w))
     if a.eqv is not None:
         weights = LossWeights.from_dict({**weights.to_dict(), "eqv": a.eqv})
-    over = dict(kv.split("=", 1) for kv in a.override)
-    over = {k: _value(v) for k, v in over.items()}
-    pol = {k: _value(v) for k, v in (kv.split("=", 1) for kv in a.policy)}
+    over = _pairs(a.override)
+    pol = _pairs(a.policy)
     if pol:
         over["policy"] = pol
     cfg = preset(a.preset, **over)
@@ -84,7 +88,7 @@ def main() -> None:
         # (a finished run directory returns at once: train() resumes from last.pt at the end)
         secs = res.seconds
         conds = [c for c in a.conditions.split(",") if c] or None
-        inf = {k: _value(v) for k, v in (kv.split("=", 1) for kv in a.inference)}
+        inf = _pairs(a.inference)
         evals = evaluate_checkpoint(
             res.checkpoint, a.protocol, conds, a.n, a.seed0, workers=a.workers, inference=inf
         )

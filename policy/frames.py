@@ -83,6 +83,20 @@ def actions_to_base(action: Tensor, R: Tensor) -> Tensor:
     return Rg.transform_actions(action, R.transpose(1, 2), "base")
 
 
+def task_windows(
+    obs: Tensor, action: Tensor, p0: Tensor | None, layout: StateLayout, prefix: str
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Training windows (tensors) as the network sees them; identity without a task frame.
+
+    Training converts its fixed windows once with this; converting each batch instead gives
+    the same values bit for bit (tested), so either path trains the same weights.
+    """
+    if not prefix:
+        return obs, action, p0
+    o, a, q, _ = to_task(obs, layout.groups, frame_indices(layout, prefix), action, p0)
+    return o, a, q
+
+
 def arrays_for_fit(
     obs: object, action: object, layout: StateLayout, prefix: str
 ) -> tuple[object, object]:
@@ -94,10 +108,5 @@ def arrays_for_fit(
         return obs, action
     import torch
 
-    o, a, _, _ = to_task(
-        torch.from_numpy(obs),
-        layout.groups,
-        frame_indices(layout, prefix),
-        torch.from_numpy(action),
-    )
+    o, a, _ = task_windows(torch.from_numpy(obs), torch.from_numpy(action), None, layout, prefix)
     return o.numpy(), a.numpy()

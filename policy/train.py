@@ -37,7 +37,7 @@ from mpreg.policy.data import (
     state_indices,
     state_layout,
 )
-from mpreg.policy.frames import arrays_for_fit
+from mpreg.policy.frames import task_windows
 
 LAST = "last.pt"
 FINAL = "policy.pt"
@@ -171,7 +171,16 @@ def train(
             "(record them with image observations or use the 'cpu' preset)"
         )
     win = build_windows(ds, sel, layout_full.ee_pos, pcfg.obs_horizon, pcfg.pred_horizon)
-    fit_obs, fit_act = arrays_for_fit(win.obs, win.action, layout, pcfg.task_frame)
+    # the windows as the network sees them (task frame: converted once, not per batch)
+    in_frame = bool(pcfg.task_frame)
+    obs_all, act_all, p0_all = task_windows(
+        torch.from_numpy(win.obs),
+        torch.from_numpy(win.action),
+        torch.from_numpy(win.p0),
+        layout,
+        pcfg.task_frame,
+    )
+    fit_obs, fit_act = obs_all.numpy(), act_all.numpy()
     state_norm = MinMax.fit(fit_obs.reshape(-1, fit_obs.shape[-1]), STATE_MIN_HALF_RANGE)
     action_norm = MinMax.fit(fit_act.reshape(-1, fit_act.shape[-1]), ACTION_MIN_HALF_RANGE)
     images = None
@@ -233,15 +242,6 @@ def train(
         )
 
     n = len(win.obs)
-    obs_all = torch.from_numpy(win.obs)
-    act_all = torch.from_numpy(win.action)
-    p0_all = torch.from_numpy(win.p0)
-    in_frame = bool(pcfg.task_frame)
-    if in_frame:  # once, not per batch: the windows are fixed (same values bit for bit)
-        from mpreg.policy.frames import frame_indices, to_task
-
-        ix = frame_indices(layout, pcfg.task_frame)
-        obs_all, act_all, p0_all, _ = to_task(obs_all, layout.groups, ix, act_all, p0_all)
     end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
 
     bar = None

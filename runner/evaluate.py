@@ -54,30 +54,27 @@ def _rollout(
     job: tuple[str, dict[str, Any], int, dict[str, Any]],
 ) -> tuple[str, bool, str, str | None]:
     """One episode in a worker (the policy and env are cached per process)."""
-    from mpreg.runner.sim_trial import _env_for
+    from mpreg.runner.sim_trial import _env_for, rollout
 
     path, env_kwargs, seed, inference = job
-    policy = _cached_policy(path)
-    _apply_inference(policy, inference)
-    env = _env_for(env_kwargs)
-    obs, info = env.reset(seed=seed)
-    policy.reset(seed=seed)
-    while True:
-        obs, _r, term, trunc, info = env.step(policy.act(obs))
-        if term or trunc:
-            out = info["outcome"]
-            return env_kwargs["condition"], bool(out.success), out.phase_reached, out.abort_reason
+    out = rollout(_cached_policy(path, inference), _env_for(env_kwargs), seed)
+    return env_kwargs["condition"], bool(out.success), out.phase_reached, out.abort_reason
 
 
-_CACHE: dict[str, Any] = {}
+_CACHE: dict[tuple[str, str], Any] = {}
 
 
-def _cached_policy(path: str) -> Any:
+def _cached_policy(path: str, inference: dict[str, Any] | None = None) -> Any:
+    """The policy at ``path`` with these inference settings, loaded once per process (one
+    entry per distinct setting, so an ablation never leaks into a later evaluation)."""
     from mpreg.policy.checkpoint import load_policy
 
-    if path not in _CACHE:
-        _CACHE[path] = load_policy(path)
-    return _CACHE[path]
+    key = (path, json.dumps(inference or {}, sort_keys=True))
+    if key not in _CACHE:
+        policy = load_policy(path)
+        _apply_inference(policy, inference or {})
+        _CACHE[key] = policy
+    return _CACHE[key]
 
 
 def evaluate_checkpoint(
@@ -96,11 +93,10 @@ def evaluate_checkpoint(
     """
     from mpreg.analysis.intervals import wilson
     from mpreg.ledger.protocol import load_protocol
-    from mpreg.policy.checkpoint import read_checkpoint
 
     proto = load_protocol(Path(protocol))
     names = conditions or list(proto.condition_names)
-    meta = read_checkpoint(checkpoint)["meta"]
+    meta = _cached_policy(str(checkpoint), inference).meta  # also refuses bad settings early
     obs_mode = meta.get("obs_mode", "state")  # the policy's sensing, not the protocol's
     jobs = []
     for c in names:

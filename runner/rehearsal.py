@@ -329,26 +329,14 @@ class ScriptedStatePolicy:
 
 
 # ---------------------------------------------------------------------- the sim twin
-_ENVS: dict[str, Any] = {}
 
 
 def sim_twin(spec: TrialSpec, policy: Any) -> dict[str, Any]:
     """The sim runner's trial for ``spec`` with this policy (``run_sim_trial`` without the
     checkpoint), as a ledger record (``runner="sim"``)."""
-    from mpreg.runner.sim_trial import outcome_record
-    from mpreg.sim.env import EnvConfig, InsertionEnv
+    from mpreg.runner.sim_trial import _env_for, outcome_record, rollout
 
-    key = json.dumps(spec.env, sort_keys=True, default=str)
-    env = _ENVS.get(key)
-    if env is None:
-        env = _ENVS[key] = InsertionEnv(EnvConfig(**spec.env))
-    obs, _info = env.reset(seed=spec.seed)
-    policy.reset(seed=spec.seed)
-    outcome = None
-    while outcome is None:
-        obs, _r, term, trunc, info = env.step(policy.act(obs))
-        if term or trunc:
-            outcome = info["outcome"]
+    outcome = rollout(policy, _env_for(spec.env), spec.seed)
     return outcome_record(spec, outcome, "", "", runner="sim")
 
 

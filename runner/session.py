@@ -171,7 +171,7 @@ def run_plan(
                 stop_if_terminated()
             finished = True
         except _Terminate:
-            pass
+            pass  # SIGTERM / a second Ctrl-C: stop here, with `finished` still False
     finally:
         signal.signal(signal.SIGINT, previous)
         signal.signal(signal.SIGTERM, previous_term)

@@ -101,15 +101,18 @@ def run_sim_trial(spec: TrialSpec) -> dict[str, Any]:
     policy = load_verified_policy(spec.checkpoint_path, spec.checkpoint_sha256, spec.setting)
     env = _env_for(spec.env)
     started = _now()
-    obs, info = env.reset(seed=spec.seed)
-    policy.reset(seed=spec.seed)
-    outcome = None
-    while outcome is None:
-        action = policy.act(obs)
-        obs, _reward, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            outcome = info["outcome"]
+    outcome = rollout(policy, env, spec.seed)
     return outcome_record(spec, outcome, started, _now(), runner="sim")
+
+
+def rollout(policy: Any, env: Any, seed: int) -> Any:
+    """One episode of ``policy`` in ``env`` from ``seed``; returns its `TrialOutcome`."""
+    obs, _info = env.reset(seed=seed)
+    policy.reset(seed=seed)
+    while True:
+        obs, _reward, terminated, truncated, info = env.step(policy.act(obs))
+        if terminated or truncated:
+            return info["outcome"]
 
 
 run_sim_trial.prepare = prepare_sim_trial  # type: ignore[attr-defined]  # run_plan's hook

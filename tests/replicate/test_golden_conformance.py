@@ -49,7 +49,7 @@ def conforming(st: Study) -> None:
 
 
 def empty(st: Study) -> None:
-    pass
+    """No trials at all: the scenario is the locked protocol and its schedule alone."""
 
 
 def missing_and_extra(st: Study) -> None:

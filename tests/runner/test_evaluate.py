@@ -29,6 +29,9 @@ def test_evaluate_checkpoint_counts_real_rollouts(trained_study, tmp_path):
     inf = {"ddim_clipped_eps": True, "action_horizon": 4, "num_inference_steps": 5}
     other = evaluate_checkpoint(ckpt, proto, ["seen"], n=1, seed0=7, inference=inf)
     assert other[0].n == 1
+    # ... and never leak into a later evaluation of the same checkpoint in this process
+    after = evaluate_checkpoint(ckpt, proto, ["seen", "pose"], n=2, seed0=7)
+    assert [(r.successes, r.phases) for r in after] == [(r.successes, r.phases) for r in res]
     with pytest.raises(MpregError, match="not an inference setting"):
         evaluate_checkpoint(ckpt, proto, ["seen"], n=1, inference={"lr": 1.0})
     with pytest.raises(MpregError, match="action_horizon"):

@@ -53,7 +53,7 @@ class StubPolicy:
         self.action = make_action(dpos=dpos, gripper=gripper)
 
     def reset(self, seed=None) -> None:
-        pass
+        """A constant action has no episode state to clear."""
 
     def act(self, obs):
         return self.action.copy()

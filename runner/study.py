@@ -48,8 +48,10 @@ def train_protocol(
         )
     todo: list[tuple[str, int, dict[str, float]]] = []
     ids: dict[tuple[str, int], int] = {}
-    for s in protocol.settings:
-        for run in range(protocol.design.training_runs_per_setting):
+    # run-major order: every setting's first run before any second run, so a study stopped
+    # part-way has trained its settings evenly
+    for run in range(protocol.design.training_runs_per_setting):
+        for s in protocol.settings:
             seed = protocol.training_seed(run)
             done = [c for c in have if c["setting"] == s.name and c["training_seed"] == seed
                     and _weights_match(dict(s.weights), c["weights"])]  # fmt: skip

@@ -12,8 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mpreg.ledger.errors import MpregError
+
+if TYPE_CHECKING:
+    from mpreg.policy.data import DemoSet
 
 
 @dataclass(frozen=True)
@@ -31,23 +35,25 @@ class PilotTerms:
 
 def pilot_terms(
     checkpoint: str | Path,
-    demos_dir: str | Path,
+    demos_dir: str | Path | DemoSet,
     batches: int = 50,
     batch_size: int = 256,
     seed: int = 0,
 ) -> PilotTerms:
     """L_diff, L_J and L_C of ``checkpoint``'s (EMA) network on its demonstrations.
 
-    The demonstrations must be those the checkpoint was trained on (their sha256 is checked);
-    batches, timesteps and noise come from one generator seeded with ``seed``.
+    ``demos_dir`` is a recorded directory or an in-memory set; it must be the set the
+    checkpoint was trained on (their sha256 is checked). Batches, timesteps and noise come
+    from one generator seeded with ``seed``.
     """
     import torch
 
     from mpreg.policy.checkpoint import build_model, checkpoint_sha256, read_checkpoint
     from mpreg.policy.config import LossWeights, TrainConfig
-    from mpreg.policy.data import build_windows, load_demo_set, state_indices, state_layout
+    from mpreg.policy.data import build_windows, state_indices, state_layout
     from mpreg.policy.frames import task_windows
     from mpreg.policy.model import Batch
+    from mpreg.policy.train import _as_demo_set
 
     if batches < 1 or batch_size < 1:
         raise MpregError("batches and batch_size must be >= 1")
@@ -55,10 +61,10 @@ def pilot_terms(
     meta = ck["meta"]
     if meta.get("obs_mode") != "state":
         raise MpregError("pilot_terms measures state-mode checkpoints only")
-    ds = load_demo_set(demos_dir)
+    ds = _as_demo_set(demos_dir)
     if meta.get("demos_sha256") and ds.sha256 != meta["demos_sha256"]:
         raise MpregError(
-            f"{demos_dir} is not the demonstration set {checkpoint} was trained on "
+            f"these demonstrations are not the set {checkpoint} was trained on "
             f"(sha256 {ds.sha256[:12]}... vs {str(meta['demos_sha256'])[:12]}...)"
         )
     cfg = TrainConfig.from_dict(meta["config"])

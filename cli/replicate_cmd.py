@@ -312,7 +312,7 @@ def power(
     with --icc, --between-run-variance or --icc-from-ledger, with the design effect of
     training runs and a grid of runs per setting x trials per run."""
     from mpreg.analysis import power as P
-    from mpreg.ledger.errors import MpregError
+    from mpreg.ledger.errors import MpregError, NotFoundError
     from mpreg.ledger.protocol import load_protocol, locked_protocol
 
     proto = None
@@ -323,7 +323,7 @@ def power(
             with _open(ledger, reading=True) as lg:
                 if lg.protocols():
                     proto = locked_protocol(lg).protocol
-        except MpregError:
+        except NotFoundError:  # no ledger yet: the defaults; a damaged one is an error
             proto = None
     if proto is not None:
         res = P.protocol_analysis(proto, p0=p0, p1=p1, alpha=alpha)

@@ -44,6 +44,7 @@ from mpreg.ledger.protocol_model import (
     Setting,
     Stopping,
 )
+from mpreg.ledger.schema import SEED_MAX
 
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
@@ -345,12 +346,13 @@ def _design(root: _Table) -> Design:
     if (
         not isinstance(seeds, list)
         or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)
+        or not all(0 <= x <= SEED_MAX for x in seeds)
         or len(seeds) != runs
         or len(set(seeds)) != len(seeds)
     ):
         raise _err(
             des_t.key("training_seeds"),
-            f"must be {runs} distinct integers (one per independent training run)",
+            f"must be {runs} distinct integers in 0..{SEED_MAX} (one per independent training run)",
         )
     demos_hash = des_t.str("demos_sha256", ANY_DEMOS).strip().lower() or ANY_DEMOS
     if demos_hash != ANY_DEMOS and not _HEX64.match(demos_hash):

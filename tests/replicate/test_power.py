@@ -257,3 +257,13 @@ def test_power_cli_icc_from_a_ledger_without_repeated_runs(tmp_path):
     build_ledger(path, per_cell=3, checkpoints=1)
     r = _cli("--icc-from-ledger", "--ledger", f"sqlite:///{path}")
     assert r.exit_code == 2 and "two or more training runs" in r.stderr
+
+
+def test_power_cli_refuses_a_damaged_ledger_instead_of_using_defaults(tmp_path):
+    bad = tmp_path / "bad.db"
+    bad.write_bytes(b"not a database" * 100)
+    r = _cli("--ledger", f"sqlite:///{bad}")
+    assert r.exit_code == 2 and "damaged" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    missing = _cli("--ledger", f"sqlite:///{tmp_path / 'none.db'}")
+    assert missing.exit_code == 0 and "source: defaults" in missing.stdout

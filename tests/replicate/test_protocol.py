@@ -100,6 +100,14 @@ def test_comment_edits_do_not_change_the_hash_value_edits_do():
         ({"design.demos_sha256": "abc"}, "design.demos_sha256: must be 64 hex digits"),
         ({"design.training_seeds": [1, 1]}, "design.training_seeds: must be 2 distinct"),
         (
+            {"design.training_seeds": [-1, 2]},
+            "design.training_seeds: must be 2 distinct integers in 0..",
+        ),
+        (
+            {"design.training_seeds": [1, 2**63]},
+            "design.training_seeds: must be 2 distinct integers in 0..",
+        ),
+        (
             {"criteria.success.task_budget_s": 0},
             "criteria.success.task_budget_s: must be a number > 0",
         ),

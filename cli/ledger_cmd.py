@@ -157,18 +157,33 @@ def correct(
 @app.command("verify")
 def verify(
     expect: Annotated[
-        str | None,
-        typer.Option(help="What `head` printed (COUNT:HASH[+COUNT:HASH]), to detect truncation."),
+        list[str] | None,
+        typer.Option(
+            help="A head `head` printed, to detect truncation or a rewrite: COUNT:HASH"
+            "[+COUNT:HASH] (trials[+corrections]) or a `head --all` line KIND COUNT:HASH "
+            "(KIND: trials, corrections, checkpoints, protocols). Repeatable; a chain may have "
+            "grown since.",
+        ),
+    ] = None,
+    expect_file: Annotated[
+        Path | None,
+        typer.Option(help="Heads to expect, one a line, as `head --all` wrote them (- : stdin)."),
     ] = None,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Recompute the hash chains; exit 1 and name the first bad row if they do not hold."""
     from mpreg.ledger.errors import CorruptLedgerError
     from mpreg.ledger.store import Ledger
+    from mpreg.ledger.verify import parse_expected_heads
 
+    expected = list(expect or ())
+    if expect_file is not None:
+        text = sys.stdin.read() if str(expect_file) == "-" else expect_file.read_text()
+        expected += text.splitlines()
+    parse_expected_heads(expected)  # a malformed head is a one-line error before opening
     try:
         with Ledger.open_for_reading(ledger, verify=True) as lg:
-            res = lg.verify(expect=expect)
+            res = lg.verify(expect=expected)
             quoted = lg.quoted_head() if res.ok else ""
     except CorruptLedgerError as exc:
         sys.stderr.write(f"mpreg: ledger verify FAILED: {exc}\n")
@@ -177,15 +192,42 @@ def verify(
         where = f" (first bad trial: {res.first_bad_id})" if res.first_bad_id else ""
         sys.stderr.write(f"mpreg: ledger verify FAILED: {res.message}{where}\n")
         raise typer.Exit(1)
+    if res.signed_zero_trials:
+        ids = res.signed_zero_trials
+        note(
+            f"note: {len(ids)} trial(s) (first: {ids[0]}) hold only with a zero metric read as "
+            "-0.0: written before mpreg stored -0.0 as 0.0 (SQLite keeps no sign of a zero); valid"
+        )
     typer.echo(f"ok {quoted}")
 
 
 @app.command("head")
-def head(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
+def head(
+    all_: Annotated[
+        bool,
+        typer.Option(
+            "--all",
+            help="After the usual line, one KIND COUNT:HASH line per chain (trials, "
+            "corrections, checkpoints, protocols).",
+        ),
+    ] = False,
+    fmt: FormatOpt = Format.table,
+    ledger: LedgerOpt = DEFAULT_LEDGER,
+) -> None:
     """Print COUNT:HASH (trials) a paper or commit can quote; +COUNT:HASH of the
-    corrections' chain is appended when the ledger has corrections."""
+    corrections' chain is appended when the ledger has corrections. `--all` adds every
+    chain's head; json and csv always carry every chain's."""
+    from mpreg.cli.common import emit_output
+
     with _open(ledger, read_only=True) as lg:
-        typer.echo(lg.quoted_head())
+        heads = lg.heads()
+        lines = lg.head_lines(heads)
+    rows = [{"chain": k, "count": n, "hash": h} for k, (n, h) in heads.items()]
+    doc = {"quoted": lines[0], **{k: {"count": n, "hash": h} for k, (n, h) in heads.items()}}
+    emit_output(
+        fmt, doc, rows, ["chain", "count", "hash"],
+        table=lambda: typer.echo("\n".join(lines if all_ else lines[:1])),
+    )  # fmt: skip
 
 
 @app.command("summary")

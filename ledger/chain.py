@@ -6,16 +6,26 @@ and a protocol's text and sha256 to their ids."""
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from mpreg.ledger.schema import CORRECTION_HASHED_COLUMNS, HASHED_COLUMNS, RECORD_HASHED_COLUMNS
+from sqlalchemy import Float
+
+from mpreg.ledger.schema import (
+    CORRECTION_HASHED_COLUMNS,
+    HASHED_COLUMNS,
+    RECORD_HASHED_COLUMNS,
+    trials,
+)
 
 GENESIS = "0" * 64
 
 
 _BOOL_POS = tuple(i for i, n in enumerate(HASHED_COLUMNS) if n in ("success", "aborted"))
+_FLOAT_POS = tuple(i for i, n in enumerate(HASHED_COLUMNS) if isinstance(trials.c[n].type, Float))
 _dumps = json.JSONEncoder(separators=(",", ":"), ensure_ascii=True, default=str).encode
 
 
@@ -41,6 +51,29 @@ def trial_hash(prev_hash: str, row: Mapping[str, Any] | Sequence[Any]) -> str:
     h.update(b"\n")
     h.update(canonical_bytes(row))
     return h.hexdigest()
+
+
+def signed_zero_match(prev_hash: str, row: Mapping[str, Any], want: str) -> bool:
+    """Whether ``want`` is the hash of ``row`` with the sign of some of its zero floats flipped.
+
+    SQLite stores a REAL -0.0 as the integer 0 and reads it back as 0.0. Before
+    ``ledger.records`` wrote every zero metric as 0.0, a trial logged with a -0.0 metric was
+    hashed over ``-0.0`` and stored as 0.0, so its stored content no longer reproduced its
+    hash. The sign of a zero is not a value the ledger holds (-0.0 == 0.0), so a row whose
+    hash is reproduced with either sign of each zero float is the row that was hashed. Only
+    the signs of zeros vary (at most 2**8 candidates, tried only for a row that does not
+    match as stored): no number, text or flag can differ from what was hashed.
+    """
+    values = [row.get(n) for n in HASHED_COLUMNS]
+    zeros = [i for i in _FLOAT_POS if type(values[i]) is float and values[i] == 0.0]
+    for k in range(1, len(zeros) + 1):
+        for flipped in itertools.combinations(zeros, k):
+            alt = list(values)
+            for i in flipped:
+                alt[i] = math.copysign(0.0, -math.copysign(1.0, values[i]))
+            if trial_hash(prev_hash, alt) == want:
+                return True
+    return False
 
 
 _CORR_BOOL = CORRECTION_HASHED_COLUMNS.index("new_success")

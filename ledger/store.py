@@ -573,21 +573,39 @@ class Ledger:
     def quoted_head(self) -> str:
         """What to quote: ``COUNT:HASH`` of the trials, plus ``+COUNT:HASH`` of the
         corrections when there are any (``verify --expect`` accepts both forms)."""
-        n, h = self.head()
-        c, ch = self.corrections_head()
-        return f"{n}:{h}" + (f"+{c}:{ch}" if c else "")
+        return _quoted(self.head(), self.corrections_head())
 
-    def _head(self, tbl: Any) -> tuple[int, str]:
+    def heads(self) -> dict[str, tuple[int, str]]:
+        """Count and head hash of every chain, in ``verify.CHAINS`` order: ``trials``,
+        ``corrections``, ``checkpoints``, ``protocols`` (the genesis hash for an empty one)."""
+        from mpreg.ledger.verify import CHAINS
+
         with self.engine.connect() as conn:
-            row = conn.execute(
-                select(tbl.c.id, tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)
-            ).first()
-            n = conn.execute(select(func.count()).select_from(tbl)).scalar_one()
+            return {k: self._head(S.metadata.tables[k], conn) for k in CHAINS}
+
+    def head_lines(self, heads: Mapping[str, tuple[int, str]] | None = None) -> list[str]:
+        """What to quote for every chain (``heads``: what ``heads()`` returned, else read
+        now): ``quoted_head()`` first (as ``mpreg ledger head`` always prints it), then one
+        ``KIND COUNT:HASH`` line per chain. ``verify(expect=...)`` accepts the list, or any
+        of its lines."""
+        heads = self.heads() if heads is None else heads
+        first = _quoted(heads["trials"], heads["corrections"])
+        return [first, *(f"{k} {n}:{h}" for k, (n, h) in heads.items())]
+
+    def _head(self, tbl: Any, conn: Connection | None = None) -> tuple[int, str]:
+        if conn is None:
+            with self.engine.connect() as c:
+                return self._head(tbl, c)
+        row = conn.execute(select(tbl.c.id, tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)).first()
+        n = conn.execute(select(func.count()).select_from(tbl)).scalar_one()
         return int(n), (row[1] if row else GENESIS)
 
-    def verify(self, expect: str | None = None, batch: int = 20_000) -> VerifyResult:
+    def verify(
+        self, expect: str | Sequence[str] | None = None, batch: int = 20_000
+    ) -> VerifyResult:
         """Verify the file, every hash chain and the append-only guard (``ledger.verify``);
-        ``expect`` is what ``quoted_head`` printed, to detect truncation."""
+        ``expect``: quoted heads (what ``quoted_head`` or ``head_lines`` printed: one text or
+        several), each a prefix the chain must still carry (truncation, rewrites)."""
         from mpreg.ledger.verify import verify
 
         return verify(self, expect=expect, batch=batch)
@@ -798,6 +816,11 @@ class Ledger:
         """The ledger's own metadata (schema version, creation time)."""
         with self.engine.connect() as conn:
             return {k: v for k, v in conn.execute(select(S.ledger_meta)).fetchall()}
+
+
+def _quoted(trials: tuple[int, str], corrections: tuple[int, str]) -> str:
+    (n, h), (c, ch) = trials, corrections
+    return f"{n}:{h}" + (f"+{c}:{ch}" if c else "")
 
 
 def _chained(conn: Connection, tbl: Any, row: Mapping[str, Any]) -> dict[str, str]:

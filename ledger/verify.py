@@ -3,10 +3,15 @@
 ``verify`` checks, in order: the SQLite file's structure (``PRAGMA integrity_check``); the
 trials' chain from genesis; the append-only triggers (their definitions, and, when the ledger
 is writable, that an UPDATE and a DELETE on each immutable table that has rows is refused,
-inside a savepoint that is rolled back); a quoted head (``--expect``); the corrections'
-chain; and the checkpoints' and protocols' chains (which bind a checkpoint's sha256 to its
-id, so trials cannot be re-attributed to another policy, and a locked protocol's text and
-sha256 to its id). It reports the first thing that does not hold.
+inside a savepoint that is rolled back); the trials' quoted head (``--expect``); the
+corrections' chain; and the checkpoints' and protocols' chains (which bind a checkpoint's
+sha256 to its id, so trials cannot be re-attributed to another policy, and a locked
+protocol's text and sha256 to its id), each against its quoted head when one is given. It
+reports the first thing that does not hold.
+
+A trial row that reproduces its hash only with a zero metric read as -0.0 is valid
+(``chain.signed_zero_match``: SQLite ledgers written before -0.0 was stored as 0.0); the
+result lists such trials in ``signed_zero_trials``.
 """
 
 from __future__ import annotations
@@ -20,7 +25,13 @@ from sqlalchemy import func, select
 from sqlalchemy.engine import Connection
 
 from mpreg.ledger import schema as S
-from mpreg.ledger.chain import GENESIS, correction_hash, record_hash, trial_hash
+from mpreg.ledger.chain import (
+    GENESIS,
+    correction_hash,
+    record_hash,
+    signed_zero_match,
+    trial_hash,
+)
 from mpreg.ledger.engine import WRITE_OPTION
 from mpreg.ledger.errors import (
     CorruptLedgerError,
@@ -48,6 +59,9 @@ class VerifyResult:
     first_bad_id: int | None = None
     message: str = "chain valid"
     kind: str | None = None
+    # trials whose hash holds only with a zero metric read as -0.0 (``chain.signed_zero_match``:
+    # written to SQLite before -0.0 was stored as 0.0); valid, listed so a reader can see them
+    signed_zero_trials: tuple[int, ...] = ()
 
 
 class _Failed(Exception):
@@ -68,16 +82,31 @@ def sqlite_check(conn: Connection, quick: bool = False, max_errors: int = 5) -> 
     return [ln for ln in lines if ln and not ln.startswith("***")] or found
 
 
+CHAINS = ("trials", "corrections", "checkpoints", "protocols")
+_NOUN = {"trials": "trial", "corrections": "correction", "checkpoints": "checkpoint",
+         "protocols": "protocol"}  # fmt: skip
+_HEX = re.compile(r"[0-9a-f]{64}")
+_EXPECT_FORMS = (
+    "COUNT:HASH, COUNT:HASH+COUNT:HASH (trials, then corrections) or KIND COUNT:HASH "
+    f"(KIND one of {', '.join(CHAINS)})"
+)
+
+
+def _pair(text: str) -> tuple[int, str]:
+    count_s, hash_s = text.split(":", 1)
+    count_s, hash_s = count_s.strip(), hash_s.strip().lower()
+    if not (count_s.isascii() and count_s.isdigit()) or not _HEX.fullmatch(hash_s):
+        raise ValueError
+    return int(count_s), hash_s
+
+
 def parse_expect(expect: str) -> tuple[int, str, tuple[int, str] | None]:
     """``COUNT:HASH`` or ``COUNT:HASH+CCOUNT:CHASH`` (trials, then corrections)."""
     parts = expect.strip().split("+")
     try:
         if len(parts) > 2:
             raise ValueError
-        pairs = []
-        for part in parts:
-            count_s, hash_s = part.split(":", 1)
-            pairs.append((int(count_s), hash_s.strip().lower()))
+        pairs = [_pair(part) for part in parts]
     except ValueError:
         raise LedgerError(
             f"--expect must be COUNT:HASH or COUNT:HASH+COUNT:HASH, got {expect!r}"
@@ -85,15 +114,49 @@ def parse_expect(expect: str) -> tuple[int, str, tuple[int, str] | None]:
     return pairs[0][0], pairs[0][1], (pairs[1] if len(pairs) == 2 else None)
 
 
-def verify(ledger: Ledger, expect: str | None = None, batch: int = 20_000) -> VerifyResult:
+def parse_expected_heads(expect: str | Sequence[str] | None) -> dict[str, tuple[int, str]]:
+    """Quoted heads by chain, from one or more texts that ``quoted_head`` or ``head_lines``
+    printed: ``COUNT:HASH[+COUNT:HASH]`` (trials[, corrections]) or ``KIND COUNT:HASH`` (also
+    ``KIND=COUNT:HASH``). Blank texts are skipped; one chain quoted twice must agree."""
+    texts = [expect] if isinstance(expect, str) else list(expect or ())
+    out: dict[str, tuple[int, str]] = {}
+    for text in texts:
+        text = text.strip()
+        if not text:
+            continue
+        kind, sep, rest = text.replace("=", " ", 1).partition(" ")
+        found: list[tuple[str, tuple[int, str]]]
+        if sep and kind.lower() in CHAINS:
+            try:
+                found = [(kind.lower(), _pair(rest))]
+            except ValueError:
+                raise LedgerError(f"--expect must be {_EXPECT_FORMS}, got {text!r}") from None
+        elif sep:
+            raise LedgerError(f"--expect must be {_EXPECT_FORMS}, got {text!r}")
+        else:
+            n, h, corr = parse_expect(text)
+            found = [("trials", (n, h))] + ([("corrections", corr)] if corr else [])
+        for k, pair in found:
+            if out.setdefault(k, pair) != pair:
+                raise LedgerError(f"--expect quotes two different {k} heads")
+    return out
+
+
+def verify(
+    ledger: Ledger, expect: str | Sequence[str] | None = None, batch: int = 20_000
+) -> VerifyResult:
     """Verify the ledger (see the module docstring); the first failure, or ok with the head.
 
     ``expect`` is what ``quoted_head`` printed, ``COUNT:HASH`` (trials) optionally followed
-    by ``+COUNT:HASH`` (corrections): a chain shorter than its count, or whose row at COUNT
-    does not carry HASH, has been truncated or rewritten.
+    by ``+COUNT:HASH`` (corrections), or a list of such texts and of ``KIND COUNT:HASH``
+    lines as ``head_lines`` prints them (any of trials, corrections, checkpoints,
+    protocols). A quoted head is a prefix: the ledger may have grown since, but a chain
+    shorter than COUNT, or whose record at COUNT does not carry HASH, has been truncated or
+    rewritten (which a rewrite that recomputed every later hash cannot hide).
     """
-    exp = parse_expect(expect) if expect else None
-    state = {"count": 0, "head": GENESIS}
+    exp = parse_expected_heads(expect)
+    exp_trials = exp.get("trials")
+    state: dict[str, Any] = {"count": 0, "head": GENESIS, "signed_zero": []}
     try:
         with ledger.engine.connect() as conn:
             if ledger.dialect == "sqlite":
@@ -103,7 +166,9 @@ def verify(ledger: Ledger, expect: str | None = None, batch: int = 20_000) -> Ve
                         "file",
                         f"the database file is damaged: {problems[0]} (PRAGMA integrity_check)",
                     )
-            seen_at_expected = _verify_trials(conn, state, exp[0] if exp else None, batch)
+            seen_at_expected = _verify_trials(
+                conn, state, exp_trials[0] if exp_trials else None, batch
+            )
             bad = trigger_problems(conn, ledger.dialect)
             if bad:
                 raise _Failed("triggers", f"append-only triggers altered ({bad[0]}): records "
@@ -113,12 +178,12 @@ def verify(ledger: Ledger, expect: str | None = None, batch: int = 20_000) -> Ve
             if bad:
                 raise _Failed("triggers", f"append-only triggers do not hold ({bad[0]}): "
                               "records may have been edited")  # fmt: skip
-        if exp is not None:
-            _check_expected(state["count"], exp[0], exp[1], seen_at_expected)
+        if exp_trials is not None:
+            _check_expected(state["count"], exp_trials[0], exp_trials[1], seen_at_expected)
         with ledger.engine.connect() as conn:
-            _verify_corrections(conn, exp[2] if exp else None)
+            _verify_corrections(conn, exp.get("corrections"))
             for table in (S.checkpoints, S.protocols):
-                _verify_records(conn, table)
+                _verify_records(conn, table, exp.get(table.name))
     except _Failed as f:
         return VerifyResult(False, state["count"], state["head"], f.first_bad_id, f.message, f.kind)
     except LedgerError:
@@ -133,7 +198,9 @@ def verify(ledger: Ledger, expect: str | None = None, batch: int = 20_000) -> Ve
         if err is None:
             raise
         raise err from exc
-    return VerifyResult(True, state["count"], state["head"])
+    return VerifyResult(
+        True, state["count"], state["head"], signed_zero_trials=tuple(state["signed_zero"])
+    )
 
 
 def _cause(exc: BaseException) -> str:
@@ -157,7 +224,8 @@ def _rows(conn: Connection, table: Any, batch: int) -> Iterator[Any]:
 
 def _verify_trials(conn: Connection, state: dict, exp_count: int | None, batch: int) -> str | None:
     """Recompute the trials' chain; returns the hash found at ``exp_count`` (if reached)."""
-    prev, n, expected_id, at_expected = GENESIS, 0, 1, None
+    prev, n, expected_id = GENESIS, 0, 1
+    at_expected = GENESIS if exp_count == 0 else None
     for r in _rows(conn, S.trials, batch):
         m = r._mapping
         rid = int(m["id"])
@@ -169,7 +237,10 @@ def _verify_trials(conn: Connection, state: dict, exp_count: int | None, batch: 
             raise _Failed("trials", f"trial {rid}: previous-hash link broken", rid)
         h = trial_hash(prev, m)
         if h != m["hash"]:
-            raise _Failed("trials", f"trial {rid}: content does not match its hash", rid)
+            if not signed_zero_match(prev, m, m["hash"]):
+                raise _Failed("trials", f"trial {rid}: content does not match its hash", rid)
+            h = m["hash"]
+            state["signed_zero"].append(rid)
         prev, n, expected_id = h, n + 1, rid + 1
         state["count"], state["head"] = n, prev
         if exp_count is not None and n == exp_count:
@@ -177,15 +248,23 @@ def _verify_trials(conn: Connection, state: dict, exp_count: int | None, batch: 
     return at_expected
 
 
-def _check_expected(n: int, exp_count: int, exp_hash: str, seen: str | None) -> None:
+def _check_expected(
+    n: int, exp_count: int, exp_hash: str, seen: str | None, kind: str = "trials"
+) -> None:
+    """The chain of ``kind`` (``n`` records, hash ``seen`` at record ``exp_count``) against a
+    quoted head: it must reach ``exp_count`` and carry ``exp_hash`` there."""
+    bad_id = kind == "trials"
     if n < exp_count:
         raise _Failed(
-            "expect", f"ledger has {n} trials, expected at least {exp_count}: truncated", n + 1
-        )
+            "expect", f"ledger has {n} {kind}, expected at least {exp_count}: truncated",
+            n + 1 if bad_id else None,
+        )  # fmt: skip
     if seen != exp_hash:
+        where = f"{_NOUN[kind]} {exp_count}" if exp_count else f"the empty {kind} chain"
         raise _Failed(
-            "expect", f"trial {exp_count} does not carry the expected head hash", exp_count
-        )
+            "expect", f"{where} does not carry the expected head hash",
+            exp_count if bad_id and exp_count else None,
+        )  # fmt: skip
 
 
 def _verify_corrections(conn: Connection, expect: tuple[int, str] | None) -> None:
@@ -196,7 +275,8 @@ def _verify_corrections(conn: Connection, expect: tuple[int, str] | None) -> Non
         .select_from(c.outerjoin(t, t.c.id == c.c.trial_id))
         .order_by(c.c.id)
     ).fetchall()  # fmt: skip
-    prev, at_expected = GENESIS, None
+    prev = GENESIS
+    at_expected = GENESIS if expect is not None and expect[0] == 0 else None
     for i, r in enumerate(rows, start=1):
         m = r._mapping
         cid = int(m["id"])
@@ -216,23 +296,16 @@ def _verify_corrections(conn: Connection, expect: tuple[int, str] | None) -> Non
         if expect is not None and i == expect[0]:
             at_expected = h
     if expect is not None:
-        if len(rows) < expect[0]:
-            raise _Failed(
-                "expect",
-                f"ledger has {len(rows)} corrections, expected at least {expect[0]}: truncated",
-            )
-        if at_expected != expect[1]:
-            raise _Failed("expect", f"correction {expect[0]} does not carry the expected head hash")
+        _check_expected(len(rows), expect[0], expect[1], at_expected, "corrections")
 
 
-_RECORD_NAMES = {"checkpoints": "checkpoint", "protocols": "protocol"}
-
-
-def _verify_records(conn: Connection, table: Any) -> None:
-    """Recompute a checkpoints' or protocols' chain (id, identity and content of each row)."""
+def _verify_records(conn: Connection, table: Any, expect: tuple[int, str] | None = None) -> None:
+    """Recompute a checkpoints' or protocols' chain (id, identity and content of each row),
+    then hold it against its quoted head (``expect``: count and hash), if one is given."""
     kind = table.name
-    name = _RECORD_NAMES[kind]
-    prev = GENESIS
+    name = _NOUN[kind]
+    prev, n = GENESIS, 0
+    at_expected = GENESIS if expect is not None and expect[0] == 0 else None
     for i, r in enumerate(_rows(conn, table, 5_000), start=1):
         m = r._mapping
         rid = int(m["id"])
@@ -245,7 +318,11 @@ def _verify_records(conn: Connection, table: Any) -> None:
             raise _Failed(
                 kind, f"{name} {rid}: content (sha256 {m['sha256'][:12]}) does not match its hash"
             )
-        prev = h
+        prev, n = h, i
+        if expect is not None and i == expect[0]:
+            at_expected = h
+    if expect is not None:
+        _check_expected(n, expect[0], expect[1], at_expected, kind)
 
 
 # ----------------------------------------------------------------- append-only triggers

@@ -502,7 +502,12 @@ def _check_observation(out: _Collector, ctx: _Context) -> None:
 
 def _check_interruption(out: _Collector, ctx: _Context) -> None:
     """interruption: interrupted trials logged under the rule `rerun`; slots started more than
-    once, or started and never logged, judged by the interruption rule."""
+    once, or started and never logged, judged by the interruption rule.
+
+    A slot whose trial is a rehearsal (the real-robot path against the AUBO simulator) was
+    logged, by the rehearsal that claimed and started it: its starts are the rehearsal's, not
+    an interrupted trial of the study (``rehearsal`` reports the slot). A start with no trial
+    after it cannot be told apart and is judged by the rule."""
     p = ctx.p
     if p.interruption.rule == "rerun":
         for t in ctx.attached:
@@ -515,7 +520,10 @@ def _check_interruption(out: _Collector, ctx: _Context) -> None:
                 )  # fmt: skip
     if not hasattr(ctx.ledger, "slot_start_counts") or not ctx.slots:
         return
-    starts = ctx.ledger.slot_start_counts(ctx.pid)
+    rehearsed = {t["slot_id"] for t in ctx.rehearsal if t["slot_id"] is not None}
+    starts = {
+        sid: k for sid, k in ctx.ledger.slot_start_counts(ctx.pid).items() if sid not in rehearsed
+    }
     trial_of = {t["slot_id"]: int(t["id"]) for t in ctx.attached if t["slot_id"] is not None}
     rerun = [sid for sid, k in starts.items() if k > 1 and sid in trial_of]
     lost = [sid for sid in starts if sid not in trial_of]

@@ -262,8 +262,8 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
     """A Dataset from a ledger: trial-level cells, corrections applied and listed.
 
     On a ledger with a locked protocol only the protocol's trials are analysed (see
-    `mpreg.analysis.scope`; ``all_trials`` analyses every trial); ``Dataset.scope`` says
-    what was left out and why.
+    `mpreg.analysis.scope`; ``all_trials`` analyses every trial but rehearsals, which no
+    scope analyses); ``Dataset.scope`` says what was left out and why.
     """
     from mpreg.analysis.scope import trial_scope
     from mpreg.ledger.store import Ledger
@@ -281,10 +281,16 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
         ledger.close()
         if scope.recorded == 0:
             raise MpregError(f"ledger {ledger.url} has no trials")
+        if scope.mode == "all":  # every trial is a rehearsal: never study evidence
+            raise MpregError(
+                f"ledger {ledger.url}: all {scope.recorded} of its trials are rehearsals (the "
+                "real-robot path on the AUBO simulator), never study evidence"
+            )
         why = "; ".join(f"{n} {k}" for k, n in scope.left_out.items())
         raise MpregError(
             f"ledger {ledger.url}: none of its {scope.recorded} trials belongs to locked "
-            f"protocol {scope.protocol['id']} ({why}); --all-trials analyses every trial"
+            f"protocol {scope.protocol['id']} ({why}); --all-trials analyses every trial but "
+            "rehearsals"
         )
     corrections = _scoped_corrections(ledger, scope.where_sql)
     excluded = sum(c["excluded"] for c in cells)

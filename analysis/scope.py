@@ -6,15 +6,18 @@ On a ledger with a locked protocol, the *analysed* trials are the protocol's: at
 and in a setting and condition it declares. Every other trial is left out, for one reason
 (first that applies, in this order):
 
-- ``rehearsal``: run on the AUBO simulator (``runner = 'rehearsal'``), never part of a protocol;
+- ``rehearsal``: run on the AUBO simulator (``runner = 'rehearsal'``), never study evidence
+  (left out in every scope, "all" included);
 - ``undeclared_cell``: attached, but in a setting or condition the protocol does not declare;
 - ``other_protocol``: logged under another locked protocol (an earlier or later version);
 - ``before_lock``: recorded before the protocol was locked, without a protocol or slot;
 - ``unattached``: recorded after the lock without the protocol's id or one of its slots.
 
-Without a locked protocol, or when asked for all trials, every trial is analysed. The rule is
-one SQL ``CASE`` expression over the ``trials`` table, so the report's aggregates (SQL, any
-size) and the verdict's and check's trial lists (Python) sort trials by the same text.
+Without a locked protocol, or when asked for all trials (``--all-trials``), every trial is
+analysed except the rehearsals, which are never study evidence and are left out (and counted)
+under every scope. The rule is one SQL ``CASE`` expression over the ``trials`` table, so the
+report's aggregates (SQL, any size) and the verdict's and check's trial lists (Python) sort
+trials by the same text.
 """
 
 from __future__ import annotations
@@ -26,12 +29,17 @@ from mpreg.ledger.errors import MpregError
 
 ANALYSED = "analysed"
 REASONS: dict[str, str] = {
-    "rehearsal": "run on the AUBO simulator (rehearsal), never part of a protocol",
+    "rehearsal": "run on the AUBO simulator (rehearsal), never study evidence",
     "undeclared_cell": "attached to the protocol but in a setting or condition it does not declare",
     "other_protocol": "logged under another locked protocol version",
     "before_lock": "recorded before the protocol was locked, without a protocol or slot",
     "unattached": "recorded after the lock without the protocol's id or one of its slots",
 }
+
+
+# The "all" scope: every trial but the rehearsals (the first branch of `scope_case_sql`).
+REHEARSAL_WHEN = "WHEN runner = 'rehearsal' THEN 'rehearsal'"
+ALL_CASE_SQL = f"CASE {REHEARSAL_WHEN} ELSE '{ANALYSED}' END"
 
 
 def _lit(value: str) -> str:
@@ -57,8 +65,7 @@ def scope_case_sql(
         f"(protocol_id = {pid} OR slot_id IN (SELECT id FROM slots WHERE protocol_id = {pid}))"
     )
     return (
-        "CASE"
-        " WHEN runner = 'rehearsal' THEN 'rehearsal'"
+        f"CASE {REHEARSAL_WHEN}"
         f" WHEN {attached} THEN CASE WHEN setting IN ({in_settings})"
         f" AND condition IN ({in_conditions}) THEN '{ANALYSED}' ELSE 'undeclared_cell' END"
         " WHEN protocol_id IS NOT NULL THEN 'other_protocol'"
@@ -71,12 +78,12 @@ def scope_case_sql(
 class Scope:
     """The trials an analysis covers, and what it leaves out (counts per reason)."""
 
-    mode: str  # "protocol": the locked protocol's trials; "all": every trial in the ledger
+    mode: str  # "protocol": the locked protocol's trials; "all": every trial but rehearsals
     recorded: int  # trials in the ledger
     analysed: int  # trials in scope (before exclusions by correction)
     left_out: dict[str, int] = field(default_factory=dict)  # reason -> trials (non-zero only)
     protocol: dict[str, Any] | None = None  # id, title, version, sha256 (mode "protocol")
-    case_sql: str | None = None  # the CASE expression (mode "protocol")
+    case_sql: str | None = None  # the CASE expression (None: every trial, rehearsals too)
 
     @property
     def where_sql(self) -> str | None:
@@ -102,7 +109,7 @@ class Scope:
         return describe(self.to_dict(), hint)
 
 
-ALL_TRIALS_HINT = "--all-trials analyses every trial"
+ALL_TRIALS_HINT = "--all-trials analyses every trial but rehearsals"
 
 
 def describe(scope: dict[str, Any], hint: str | None = None) -> list[str]:
@@ -118,6 +125,11 @@ def describe(scope: dict[str, Any], hint: str | None = None) -> list[str]:
         if not scope["left_out"]:
             head += "; none left out"
         lines = [head + (f" ({hint})." if hint else ".")]
+    elif scope["left_out"]:
+        lines = [
+            f"Analysed: every trial in the ledger except rehearsals ({scope['analysed']} of "
+            f"{scope['recorded']})."
+        ]
     else:
         lines = [f"Analysed: every trial in the ledger ({scope['recorded']})."]
     for r in scope["left_out"]:
@@ -127,14 +139,22 @@ def describe(scope: dict[str, Any], hint: str | None = None) -> list[str]:
 
 def trial_scope(ledger: Any, protocol_id: int | None = None, all_trials: bool = False) -> Scope:
     """The analysed trials of this ledger: its locked protocol's (the one in force, or
-    ``protocol_id``), or every trial when it has none or ``all_trials`` is given."""
+    ``protocol_id``), or every trial but the rehearsals when it has none or ``all_trials`` is
+    given."""
     rows = ledger.protocols()
     with ledger.engine.connect() as conn:
         recorded = int(conn.exec_driver_sql("SELECT COUNT(*) FROM trials").scalar() or 0)
         if all_trials or not rows:
             if protocol_id is not None and not all_trials:
                 raise MpregError(f"no locked protocol with id {protocol_id}")
-            return Scope("all", recorded, recorded)
+            rehearsals = int(
+                conn.exec_driver_sql(
+                    "SELECT COUNT(*) FROM trials WHERE runner = 'rehearsal'"
+                ).scalar()
+                or 0
+            )
+            left = {"rehearsal": rehearsals} if rehearsals else {}
+            return Scope("all", recorded, recorded - rehearsals, left, None, ALL_CASE_SQL)
         from mpreg.ledger.protocol import locked_protocol
 
         lp = locked_protocol(ledger, protocol_id)

@@ -49,6 +49,7 @@ def rehearse(
     import math
 
     from mpreg.runner.rehearsal import format_summary, rehearse
+    from mpreg.runner.session import stop_notice
 
     url = out if "://" in out else f"sqlite:///{out}"
     if url.startswith("sqlite:///") and Path(url[len("sqlite:///") :]).exists():
@@ -79,6 +80,13 @@ def rehearse(
     for line in format_summary(res.summary):
         note(line)
     emit_json({"ledger": res.ledger_url, "block": res.block, **res.summary})
+    stopped = stop_notice(res.run)
+    if stopped is not None:  # as `mpreg run` stops; the scratch ledger keeps what was logged
+        note(
+            f"{stopped[1]}; the rehearsal ledger {out} keeps the {len(res.trials)} trial(s) "
+            "logged (a new rehearsal needs a new --out)"
+        )
+        sys.exit(stopped[0])
     if not res.passed:
         sys.exit(1)
 

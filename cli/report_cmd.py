@@ -42,7 +42,8 @@ def register(app: App) -> None:
             typer.Option(
                 "--all-trials",
                 help="With a ledger that has a locked protocol: analyse every trial, not only "
-                "the protocol's (the default; what is left out is reported).",
+                "the protocol's (the default; what is left out is reported). Rehearsals (the "
+                "real-robot path on the AUBO simulator) are never analysed.",
             ),
         ] = False,
         counts: Annotated[

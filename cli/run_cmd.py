@@ -97,7 +97,7 @@ def run(
     from mpreg.ledger.store import Ledger
     from mpreg.runner.plan import plan_adhoc, plan_schedule
     from mpreg.runner.progress import RichProgress
-    from mpreg.runner.session import run_plan
+    from mpreg.runner.session import run_plan, stop_notice
 
     adhoc = [setting, condition, trials, checkpoint]
     with Ledger.open(ledger) as lg:
@@ -164,12 +164,10 @@ def run(
         "trials": dict(summary.trials),
         "head": head,
     })  # fmt: skip
-    if summary.terminated:
-        note("stopped by SIGTERM; the trials in flight were abandoned; rerun to continue")
-        sys.exit(143)
-    if summary.stopped_early:
-        note("stopped by Ctrl-C after logging the trials in flight; rerun to continue")
-        sys.exit(130)
+    stopped = stop_notice(summary)
+    if stopped is not None:
+        note(f"{stopped[1]}; rerun to continue")
+        sys.exit(stopped[0])
 
 
 def _emit_summary(fmt: Format, doc: dict[str, Any]) -> None:

@@ -430,6 +430,7 @@ class RehearsalResult:
     timing: list[dict[str, Any]]
     summary: dict[str, Any]
     passed: bool
+    run: Any = None  # the session's RunSummary (``terminated``/``stopped_early`` by a signal)
 
 
 def scratch_ledger(source_url: str, scratch_url: str) -> tuple[int, Any]:
@@ -477,7 +478,12 @@ def rehearse(
     simulator, in a scratch
     ledger, and judge it: every slot logged, no controller or runner error, the connection
     check passed, (paced) at most ``max_missed_fraction`` of the servo targets late; the sim
-    runner's outcomes on the same slots are reported next to the rehearsal's."""
+    runner's outcomes on the same slots are reported next to the rehearsal's.
+
+    A SIGTERM or Ctrl-C during the run stops it as it stops the study runner (``run_plan``:
+    no further slot; SIGTERM abandons the trial in flight, Ctrl-C logs it first): the sim
+    runner's comparison is then skipped, the summary has ``terminated``/``stopped_early``,
+    and ``RehearsalResult.run`` says how it stopped (`session.stop_notice`)."""
     from mpreg.ledger.store import Ledger
     from mpreg.runner.executors import SerialExecutor
     from mpreg.runner.plan import Plan, plan_schedule
@@ -507,20 +513,22 @@ def rehearse(
         try:
             fn.preflight(plan.specs)  # (earlier blocks' slots stay pending in the scratch ledger)
             t0 = time.monotonic()
-            run_plan(lg, plan, SerialExecutor(), fn, runner=REHEARSAL)
+            run = run_plan(lg, plan, SerialExecutor(), fn, runner=REHEARSAL)
             wall = time.monotonic() - t0
         finally:
             fn.close()
         trials = lg.trials()
     sim_records = []
-    if compare_sim:
+    if compare_sim and not run.stopped_early:  # a stop runs nothing further
         from mpreg.runner.sim_trial import run_sim_trial
 
         sim_records = [run_sim_trial(s) for s in plan.specs]
     codes = {int(s["id"]): str(s["blind_code"]) for s in slots}
     summary = summarise(trials, cell, plan.blinded, wall, len(plan.specs), max_missed_fraction,
                         sim_records, codes)  # fmt: skip
-    return RehearsalResult(scratch_url, block, trials, cell.sessions, summary, summary["passed"])
+    summary.update(stopped_early=run.stopped_early, terminated=run.terminated)
+    return RehearsalResult(scratch_url, block, trials, cell.sessions, summary, summary["passed"],
+                           run)  # fmt: skip
 
 
 def summarise(

@@ -39,6 +39,16 @@ class RunSummary:
     terminated: bool = False  # stopped by SIGTERM: the trials in flight were abandoned
 
 
+def stop_notice(summary: RunSummary) -> tuple[int, str] | None:
+    """How a session stopped by a signal ends its command: (exit status, message), the same
+    for `mpreg run` and `mpreg rehearse`; None when it was not stopped."""
+    if summary.terminated:
+        return 143, "stopped by SIGTERM; the trials in flight were abandoned"
+    if summary.stopped_early:
+        return 130, "stopped by Ctrl-C after logging the trials in flight"
+    return None
+
+
 class _Terminate(BaseException):
     """Raised by the SIGTERM handler to leave whatever the session is waiting on."""
 

@@ -349,3 +349,32 @@ def test_interruptions_from_slot_starts(study, make_study):
     st.append(recs[:-1])
     devs = [d for d in st.check() if d.kind == "interruption"]
     assert devs and devs[0].severity == VIOLATION and "never logged" in devs[0].message
+
+
+def test_slots_held_by_rehearsal_trials_are_not_interrupted_trials(make_study):
+    """A slot a rehearsal claimed, started and logged (``mpreg run --robot sim``, or every slot
+    of an ``mpreg rehearse`` scratch ledger) is reported as a rehearsal, not as a trial of the
+    study that was interrupted; a start with no trial at all still is one."""
+    from mpreg.analysis.conformance import check
+    from mpreg.ledger.claims import Claimant
+
+    st = make_study(protocol_text(**{"interruption.rule": "record"}))
+    recs = st.records()
+    for s in st.slots:  # each runner claims (and marks started) its slot before the rollout
+        assert st.ledger.claim_slot(s["id"], Claimant.current())
+    st.ledger.mark_started([st.slots[1]["id"]])  # a rehearsal killed, then rehearsed again
+    rehearsed = st.append([dict(r, runner="rehearsal") for r in recs[:2]])
+    st.append(recs[2:-1])  # the last slot's study trial was killed: never logged
+    devs = check(st.ledger)
+    interrupted = [d for d in devs if d.kind == "interruption"]
+    last = st.slots[-1]["position"]
+    assert [(d.severity, d.message) for d in interrupted] == [
+        (
+            VIOLATION,
+            f"1 slot(s) started but never logged (interrupted; positions {last}): the rule "
+            "`record` requires logging them",
+        )
+    ]
+    (rehearsal,) = [d for d in devs if d.kind == "rehearsal"]
+    assert rehearsal.severity == VIOLATION
+    assert rehearsal.trials == tuple(sorted(t["id"] for t in rehearsed))

@@ -220,3 +220,63 @@ def test_scope_is_the_same_on_every_backend(ledger_url, make_trial):
     doc = _report(ledger_url)
     assert _totals(doc["settings"]) == {s: t for s, t in _totals(v["settings"]).items() if t[1]}
     assert doc["scope"] == v["scope"]
+
+
+def test_rehearsal_trials_are_left_out_of_a_ledger_without_protocol(tmp_path, make_trial):
+    """Rehearsals (real path on the AUBO simulator) are never study evidence: without a
+    locked protocol the report analyses every other trial and counts them as left out."""
+    from mpreg.ledger.store import Ledger
+
+    url = f"sqlite:///{tmp_path / 'free.db'}"
+    with Ledger.init(url) as lg:
+        lg.append_trials([make_trial(seed=i, success=False) for i in range(3)])
+        rehearsal = lg.append_trial(make_trial(seed=9, runner="rehearsal", duration_s=99.0))
+        lg.correct(rehearsal["id"], "exclude", "rehearsal logged by mistake", "tester")
+    doc = _report(url)
+    assert doc["scope"] == {
+        "trials": "all",
+        "protocol": None,
+        "recorded": 4,
+        "analysed": 3,
+        "left_out": [{"reason": "rehearsal", "trials": 1, "why": REASONS["rehearsal"]}],
+    }
+    assert _totals(doc["settings"]) == {"full": (0, 3)}  # the rehearsal's success is not in
+    assert doc["corrections"]["listed"] == []  # nor is its correction
+    rows = [r for r in doc["motion"]["per_setting"] if r["metric"] == "duration_s"]
+    assert sum(r["n"] for r in rows) == 3
+    md = R.markdown(doc)
+    assert "Analysed: every trial in the ledger except rehearsals (3 of 4)." in md
+    assert "Left out: 1 trial(s) run on the AUBO simulator" in md
+    with Ledger.open(url) as lg:
+        assert scope_of_trials(lg, trial_scope(lg))[rehearsal["id"]] == "rehearsal"
+
+
+def test_a_ledger_of_rehearsals_only_has_nothing_to_report(tmp_path, make_trial):
+    from mpreg.ledger.store import Ledger
+
+    url = f"sqlite:///{tmp_path / 'r.db'}"
+    with Ledger.init(url) as lg:
+        lg.append_trials([make_trial(seed=i, runner="rehearsal") for i in range(2)])
+    with pytest.raises(MpregError, match="all 2 of its trials are rehearsals") as err:
+        C.from_ledger(url)
+    assert "\n" not in str(err.value)
+
+
+def test_all_trials_still_leaves_rehearsals_out(study):
+    """--all-trials analyses every study trial, attached to the protocol or not; rehearsals
+    stay out (and are reported) under both scopes."""
+    study.append(study.records(COUNTS))
+    _free_trial(study)
+    _free_trial(study, runner="rehearsal")
+    _free_trial(study, runner="rehearsal", protocol_id=study.pid)
+    rehearsal = {"reason": "rehearsal", "trials": 2, "why": REASONS["rehearsal"]}
+    doc = _report(study.url)
+    assert rehearsal in doc["scope"]["left_out"]
+    assert sum(r["trials"] for r in doc["settings"]) == len(study.slots)
+    every = _report(study.url, all_trials=True)
+    assert every["scope"]["trials"] == "all" and every["scope"]["left_out"] == [rehearsal]
+    assert every["scope"]["analysed"] == len(study.slots) + 1
+    assert sum(r["trials"] for r in every["settings"]) == len(study.slots) + 1
+    r = CliRunner().invoke(app, ["report", "--ledger", study.url, "--all-trials", "-f", "csv"])
+    assert r.exit_code == 0, r.output
+    assert "Left out: 2 trial(s) run on the AUBO simulator" in r.stderr

@@ -355,3 +355,91 @@ def test_a_person_can_answer_the_prompts_against_the_simulator(tmp_path):
 def test_sim_host_names():
     assert is_sim_host("sim") and is_sim_host("sim://aubo") and is_sim_host(" SIM ")
     assert not is_sim_host("192.168.0.50") and not is_sim_host("simhost.lab")
+
+
+# ---------------------------------------------------------------------- the scratch ledger
+def _study_copy(trained_study, tmp_path):
+    from mpreg.ledger.protocol import locked_protocol
+
+    study = tmp_path / "study.db"
+    shutil.copy(trained_study["template"], study)
+    url = f"sqlite:///{study}"
+    with Ledger.open(url) as lg:
+        locked = locked_protocol(lg)
+        store_schedule(lg, locked.id, locked.protocol)
+    return url
+
+
+def test_check_of_a_rehearsal_ledger_reports_no_interruption(trained_study, tmp_path):
+    """Every slot a completed rehearsal ran was claimed, started and logged (as a rehearsal):
+    `replicate check` must not call it started but never logged."""
+    from mpreg.runner.rehearsal import rehearse
+
+    scratch = f"sqlite:///{tmp_path / 'rehearsal.db'}"
+    res = rehearse(_study_copy(trained_study, tmp_path), scratch, limit=2, compare_sim=False,
+                   out=io.StringIO())  # fmt: skip
+    assert res.passed and len(res.trials) == 2
+    with Ledger.open(scratch) as lg:
+        pid = lg.latest_protocol()["id"]
+        assert sorted(lg.slot_start_counts(pid).values()) == [1, 1]  # the rehearsal's starts
+        devs = check(lg)
+    assert not [d for d in devs if d.kind == "interruption"], devs
+    (held,) = [d for d in devs if d.kind == "rehearsal"]
+    assert held.severity == "violation" and held.trials == tuple(t["id"] for t in res.trials)
+
+
+@pytest.mark.parametrize(
+    ("how", "code", "logged", "message"),
+    [
+        ("SIGTERM", 143, 1, "stopped by SIGTERM; the trials in flight were abandoned"),
+        ("SIGINT", 130, 2, "stopped by Ctrl-C after logging the trials in flight"),
+    ],
+)
+def test_a_signal_stops_the_rehearsal_like_the_study_runner(
+    trained_study, tmp_path, monkeypatch, how, code, logged, message
+):
+    """A real SIGTERM / Ctrl-C during the second trial: no further slot starts, no sim-runner
+    comparison runs, and `mpreg rehearse` exits as `mpreg run` does (143 / 130), keeping the
+    trials it logged in the scratch ledger."""
+    import os
+    import signal
+
+    import mpreg.runner.rehearsal as R
+    import mpreg.runner.sim_trial as sim_trial
+
+    make = R.make_rehearsal_fn
+    resets = []
+
+    def signalling_fn(*args, **kwargs):
+        fn = make(*args, **kwargs)
+        reset = fn.on_reset
+
+        def on_reset(spec, drawn):
+            resets.append(spec.slot_id)
+            if len(resets) == 2:  # the operator's second reset: the trial is under way
+                os.kill(os.getpid(), getattr(signal, how))
+            reset(spec, drawn)
+
+        fn.on_reset = on_reset
+        return fn
+
+    def no_sim_runner(_spec):
+        raise AssertionError("the sim-runner comparison ran after the stop")
+
+    monkeypatch.setattr(R, "make_rehearsal_fn", signalling_fn)
+    monkeypatch.setattr(sim_trial, "run_sim_trial", no_sim_runner)
+    scratch = tmp_path / "rehearsal.db"
+    study = _study_copy(trained_study, tmp_path)
+    res = CliRunner().invoke(app, ["rehearse", "--ledger", study, "--out", str(scratch),
+                                   "--no-paced", "--limit", "4"])  # fmt: skip
+    assert res.exit_code == code, res.output
+    assert message in res.stderr and "Traceback" not in res.output
+    summary = json.loads(res.stdout)
+    assert summary["trials"] == logged and not summary["passed"] and "sim_runner" not in summary
+    assert summary["terminated"] is (how == "SIGTERM") and summary["stopped_early"] is True
+    assert len(resets) == 2  # no slot after the signal was handed out
+    with Ledger.open(f"sqlite:///{scratch}") as lg:  # the scratch ledger keeps what was logged
+        pid = lg.latest_protocol()["id"]
+        assert lg.count() == logged and lg.verify().ok
+        assert sorted(lg.slot_start_counts(pid)) == sorted(resets)
+        assert len(lg.pending_slots(pid)) == len(lg.slots(pid)) - logged

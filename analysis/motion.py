@@ -40,10 +40,13 @@ def load_metrics(
     settings: Sequence[str],
     metrics: Sequence[str] | None = None,
     where: str | None = None,
+    extra: Sequence[str] = (),
 ):
     """Kept trials' metrics as arrays: (setting codes, success 0/1, values[n, len(metrics)]).
 
-    Setting codes index ``settings``. Uncorrected trials are fetched in one query through the
+    Setting codes index ``settings``. ``extra``: numeric SQL expressions over a trials row
+    (e.g. ``checkpoint_id``) read with each trial and appended to ``values`` after the metric
+    columns; they do not select trials. Uncorrected trials are fetched in one query through the
     DB-API cursor (no per-row ORM work), setting and outcome packed into one integer in SQL;
     the few corrected trials are fetched by id and their corrections applied here. ``where``
     (a predicate on trials rows, `mpreg.analysis.scope`) limits the trials read.
@@ -62,7 +65,7 @@ def load_metrics(
     any_metric = " OR ".join(f"{m} IS NOT NULL" for m in metrics)
     if where:
         any_metric = f"{any_metric}) AND ({where}"
-    cols = ", ".join(metrics)
+    cols = ", ".join([*metrics, *extra])
     corrected = sorted({int(c["trial_id"]) for c in corrections})
     excluded = {int(c["trial_id"]) for c in corrections if c["action"] == "exclude"}
     relabel: dict[int, int] = {}
@@ -75,7 +78,7 @@ def load_metrics(
         cur = conn.connection.driver_connection.cursor()
         try:
             cur.execute(main_sql)
-            main = np.array(cur.fetchall(), dtype=float).reshape(-1, 1 + len(metrics))
+            main = np.array(cur.fetchall(), dtype=float).reshape(-1, 1 + len(metrics) + len(extra))
             extra = []
             if corrected:
                 ids = ", ".join(str(i) for i in corrected)

@@ -99,6 +99,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         "model": None,
         "training_runs": None,
         "motion": None,
+        "mechanism": None,
         "corrections": _corrections(ds),
         "scope": ds.scope.to_dict() if ds.scope is not None else None,
         "system_comparison": None,
@@ -141,6 +142,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
                 present,
                 ds.scope.where_sql if ds.scope is not None else None,
             )
+            doc["mechanism"] = _mechanism(ds, doc, present, confidence)
         doc["original_comparison"] = _original_comparison(ds, doc, confidence)
     else:
         doc["model"] = {
@@ -158,18 +160,58 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
     return doc
 
 
+def _scope_protocol(ds: Dataset) -> Any:
+    """The locked protocol the report's scope analyses (its trials), or None."""
+    scope = ds.scope
+    if ds.ledger is None or scope is None or scope.mode != "protocol" or not scope.protocol:
+        return None
+    from mpreg.ledger.protocol import locked_protocol
+
+    return locked_protocol(ds.ledger, int(scope.protocol["id"])).protocol
+
+
+def _mechanism(
+    ds: Dataset, doc: dict[str, Any], metrics: Sequence[str], confidence: float
+) -> dict[str, Any] | None:
+    """The executed-motion mechanism block (analysis/mechanism.py) on the analysed trials:
+    the protocol's hypotheses' pairs, else the report's pairwise pairs (a treated, b control)."""
+    from mpreg.analysis.mechanism import mechanism
+
+    protocol = _scope_protocol(ds)
+    if protocol is not None:
+        hyps = [protocol.primary, *protocol.secondary]
+        pairs = [{"name": h.name, "treatment": h.treatment, "control": h.control} for h in hyps]
+        pairs_from = "the locked protocol's hypotheses (treatment vs control)"
+    else:
+        pairs = [{"name": f"{r['a']} vs {r['b']}", "treatment": r["a"], "control": r["b"]}
+                 for r in doc["pairwise"]]  # fmt: skip
+        pairs_from = (
+            "no locked protocol in scope: every pair of the report's pairwise comparisons "
+            "(a as treatment, b as control)"
+        )
+    return mechanism(
+        ds.ledger.engine,
+        ds.corrections,
+        [r["setting"] for r in doc["settings"]],
+        [str(c["condition"]) for c in ds.conditions],
+        pairs,
+        pairs_from,
+        metrics,
+        ds.scope.where_sql if ds.scope is not None else None,
+        confidence,
+    )
+
+
 def _original_comparison(
     ds: Dataset, doc: dict[str, Any], confidence: float
 ) -> dict[str, Any] | None:
     """The original beside the replication, when the ledger's locked protocol (the one the
     report's scope analyses) names the study it replicates; None otherwise."""
-    scope = ds.scope
-    if ds.ledger is None or scope is None or scope.mode != "protocol" or not scope.protocol:
+    protocol = _scope_protocol(ds)
+    if protocol is None:
         return None
     from mpreg.analysis.original import comparison
-    from mpreg.ledger.protocol import locked_protocol
 
-    protocol = locked_protocol(ds.ledger, int(scope.protocol["id"])).protocol
     try:
         return comparison(protocol, doc["settings"], confidence)
     except MpregError as exc:  # e.g. the named original counts are not shipped
@@ -311,6 +353,68 @@ def motion_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | 
     return cols, rows
 
 
+def _est_ci(e: Mapping[str, Any] | None, digits: int = 4) -> str:
+    """'estimate (low to high)' of an effect dict, '' when absent."""
+    if not e or e.get("estimate") is None:
+        return ""
+    lo, hi = e.get("low"), e.get("high")
+    ci = "" if lo is None or hi is None else f" ({lo:+.{digits}g} to {hi:+.{digits}g})"
+    return f"{e['estimate']:+.{digits}g}{ci}"
+
+
+def _arm_text(a: Mapping[str, Any]) -> str:
+    if a.get("median") is None:
+        return f"n {a['n']}"
+    return f"{a['median']:.4g} ({a['q1']:.4g} to {a['q3']:.4g}), n {a['n']}, {a['checkpoints']} ck"
+
+
+def mechanism_fall_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    mech = doc.get("mechanism")
+    if not mech or not mech["comparisons"]:
+        return None
+    cols = ["comparison", "metric", "treatment median (IQR)", "control median (IQR)",
+            "MW p (trials independent)", "rank-biserial r",
+            f"treatment - control mean, clustered {_c(doc)}% CI", "p (clustered)"]  # fmt: skip
+    rows = []
+    for r in mech["comparisons"]:
+        mw, d = r["mann_whitney"] or {}, r["difference"]
+        rows.append([
+            f"{r['name']} ({r['treatment']} - {r['control']})", r["metric"],
+            _arm_text(r["treatment_arm"]), _arm_text(r["control_arm"]),
+            num(mw.get("p_value"), 4), num(mw.get("rank_biserial")),
+            _est_ci(d) if d["estimated"] else f"not estimated: {d['reason']}",
+            num(d.get("p_value"), 4),
+        ])  # fmt: skip
+    return cols, rows
+
+
+def mechanism_mediation_table(
+    doc: Mapping[str, Any],
+) -> tuple[list[str], list[list[str]]] | None:
+    mech = doc.get("mechanism")
+    if not mech or not mech["comparisons"]:
+        return None
+    cols = ["comparison", "metric", f"ACME ({_c(doc)}% CI)", "p", "ADE (CI)", "p",
+            "total effect (CI)", "p", "proportion mediated (CI)", "trials",
+            "checkpoints"]  # fmt: skip
+    rows = []
+    for r in mech["comparisons"]:
+        m = r["mediation"]
+        label = f"{r['name']} ({r['treatment']} - {r['control']})"
+        if not m["estimated"]:
+            rows.append([label, r["metric"], f"not estimated: {m['reason']}",
+                         *[""] * 8])  # fmt: skip
+            continue
+        rows.append([
+            label, r["metric"],
+            _est_ci(m["acme"], 3), num(m["acme"]["p_value"]),
+            _est_ci(m["ade"], 3), num(m["ade"]["p_value"]),
+            _est_ci(m["total"], 3), num(m["total"]["p_value"]),
+            _est_ci(m["proportion_mediated"], 3), str(m["n_trials"]), str(m["n_checkpoints"]),
+        ])  # fmt: skip
+    return cols, rows
+
+
 def system_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
     sc = doc["system_comparison"]
     if not sc:
@@ -385,6 +489,11 @@ def sections(doc: Mapping[str, Any]) -> list[tuple[str, tuple[list[str], list[li
         ("Between-run intraclass correlation", icc_table(doc)),
         ("Logistic model", model_table(doc)),
         ("Executed-motion metrics", motion_table(doc)),
+        ("Executed motion: did the metric fall under treatment?", mechanism_fall_table(doc)),
+        (
+            "Executed motion: does the metric mediate success? (descriptive)",
+            mechanism_mediation_table(doc),
+        ),
         (
             "Earlier non-concurrent system comparison (excluded from component attribution)",
             system_table(doc),
@@ -431,6 +540,23 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
         else:
             lines = [f"Not fitted: {model['reason']}."]
         out.append(("Logistic model", lines))
+    mech = doc.get("mechanism")
+    if mech:
+        lines = [
+            f"Comparisons: {mech['pairs_from']}; metrics: {', '.join(mech['metrics'])}.",
+            f"Medians/IQR and the Mann-Whitney test: {mech['methods']['mann_whitney']}.",
+            f"Difference of means: {mech['methods']['difference']}.",
+            f"Mediation: {mech['methods']['mediation']}.",
+            mech["independence_note"],
+        ]
+        for r in mech["comparisons"]:
+            for d in r["mediation"].get("dropped_conditions") or []:
+                lines.append(
+                    f"{r['name']}, {r['metric']}: condition {d['condition']!r} left out of the "
+                    f"mediation fit ({d['successes']}/{d['trials']} successes: one outcome only)."
+                )
+        lines.append(mech["caveat"])
+        out.append(("Executed-motion mechanism", lines))
     corr = doc["corrections"]
     if corr["applied"]:
         lines = [
@@ -655,6 +781,10 @@ def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
         tables.append(("metrics_association.csv", doc["motion"]["association"],
                        ["metric", "setting", "n_success", "n_failure", "median_success",
                         "median_failure", "u", "p_value", "rank_biserial"]))  # fmt: skip
+    if doc.get("mechanism"):
+        from mpreg.analysis.mechanism import CSV_COLUMNS, csv_rows
+
+        tables.append(("mechanism.csv", csv_rows(doc["mechanism"]), CSV_COLUMNS))
     if doc["corrections"]["listed"]:
         tables.append(("corrections.csv", doc["corrections"]["listed"],
                        ["id", "trial_id", "action", "new_success", "operator", "reason",

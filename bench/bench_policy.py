@@ -45,31 +45,14 @@ def _demos(image: bool, size: int):
 
 def _model(name: str, device: str):
     from mpreg.policy.config import preset
-    from mpreg.policy.data import (
-        ACTION_MIN_HALF_RANGE,
-        STATE_MIN_HALF_RANGE,
-        MinMax,
-        build_windows,
-        state_indices,
-        state_layout,
-    )
-    from mpreg.policy.frames import task_windows
+    from mpreg.policy.data import ACTION_MIN_HALF_RANGE, STATE_MIN_HALF_RANGE, MinMax
     from mpreg.policy.model import DiffusionPolicy
+    from mpreg.policy.train import network_windows
 
     cfg = preset(name, device=device)
     ds = _demos(cfg.policy.obs_mode == "image", cfg.policy.image_size[0])
-    names = ds.meta["state_names"]
-    layout = state_layout(names, len(names))
-    sel = state_indices(layout, cfg.policy.obs_mode)
-    win = build_windows(ds, sel, layout.ee_pos, cfg.policy.obs_horizon, cfg.policy.pred_horizon)
-    lay = layout.select(sel)
-    obs, act, p0 = task_windows(
-        torch.from_numpy(win.obs),
-        torch.from_numpy(win.action),
-        torch.from_numpy(win.p0),
-        lay,
-        cfg.policy.task_frame,
-    )
+    nw = network_windows(ds, cfg)
+    win, lay, obs, act, p0 = nw.windows, nw.layout, nw.obs, nw.action, nw.p0
     fo, fa = obs.numpy(), act.numpy()
     model = DiffusionPolicy(
         cfg.policy,

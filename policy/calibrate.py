@@ -50,10 +50,8 @@ def pilot_terms(
 
     from mpreg.policy.checkpoint import build_model, checkpoint_sha256, read_checkpoint
     from mpreg.policy.config import LossWeights, TrainConfig
-    from mpreg.policy.data import build_windows, state_indices, state_layout
-    from mpreg.policy.frames import task_windows
     from mpreg.policy.model import Batch
-    from mpreg.policy.train import _as_demo_set
+    from mpreg.policy.train import _as_demo_set, network_windows
 
     if batches < 1 or batch_size < 1:
         raise MpregError("batches and batch_size must be >= 1")
@@ -71,20 +69,8 @@ def pilot_terms(
     model = build_model(meta)
     model.load_state_dict(ck["state_dict"])
     model.eval()
-    s_dim = int(meta["state_dim"])
-    layout_full = state_layout(meta.get("state_names"), s_dim, cfg.reg.wrench_frame)
-    sel = state_indices(layout_full, cfg.policy.obs_mode)
-    layout = layout_full.select(sel)
-    win = build_windows(
-        ds, sel, layout_full.ee_pos, cfg.policy.obs_horizon, cfg.policy.pred_horizon
-    )
-    obs, act, p0 = task_windows(
-        torch.from_numpy(win.obs),
-        torch.from_numpy(win.action),
-        torch.from_numpy(win.p0),
-        layout,
-        cfg.policy.task_frame,
-    )
+    nw = network_windows(ds, cfg)
+    obs, act, p0 = nw.obs, nw.action, nw.p0
     probe = LossWeights(jerk=1.0, curvature=1.0)  # computes both terms; weights unused here
     gen = torch.Generator().manual_seed(int(seed))
     sums = {"diff": 0.0, "jerk": 0.0, "curvature": 0.0}

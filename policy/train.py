@@ -122,6 +122,40 @@ def _as_demo_set(demos: Any) -> DemoSet:
     return load_demo_set(demos)
 
 
+@dataclass
+class NetworkWindows:
+    """A demonstration set's training windows as the network sees them (task frame applied)."""
+
+    layout_full: Any  # StateLayout of the recorded state
+    sel: list[int]  # the state entries the policy observes
+    layout: Any  # StateLayout of those entries
+    windows: Any  # policy.data.Windows (raw, base frame)
+    obs: Any  # (N, To, S_sel) tensor
+    action: Any  # (N, H, 11) tensor
+    p0: Any  # (N, 3) tensor
+
+
+def network_windows(ds: DemoSet, cfg: TrainConfig) -> NetworkWindows:
+    """Every training window of ``ds`` for ``cfg``'s policy, converted to its task frame once."""
+    import torch
+
+    pcfg = cfg.policy
+    meta_ds = dict(getattr(ds, "meta", {}) or {})
+    s_dim = int(np.asarray(ds.episodes[0]["state"]).shape[1])
+    layout_full = state_layout(meta_ds.get("state_names"), s_dim, cfg.reg.wrench_frame)
+    sel = state_indices(layout_full, pcfg.obs_mode)
+    layout = layout_full.select(sel)
+    win = build_windows(ds, sel, layout_full.ee_pos, pcfg.obs_horizon, pcfg.pred_horizon)
+    obs, act, p0 = task_windows(
+        torch.from_numpy(win.obs),
+        torch.from_numpy(win.action),
+        torch.from_numpy(win.p0),
+        layout,
+        pcfg.task_frame,
+    )
+    return NetworkWindows(layout_full, sel, layout, win, obs, act, p0)
+
+
 def train(
     cfg: TrainConfig,
     demos_dir: str | Path | DemoSet,
@@ -160,26 +194,18 @@ def train(
     ds = _as_demo_set(demos_dir)
     meta_ds = dict(getattr(ds, "meta", {}) or {})
     demos_sha = str(getattr(ds, "sha256", "") or "")
+    nw = network_windows(ds, cfg)
     s_dim = int(np.asarray(ds.episodes[0]["state"]).shape[1])
-    layout_full = state_layout(meta_ds.get("state_names"), s_dim, cfg.reg.wrench_frame)
-    sel = state_indices(layout_full, pcfg.obs_mode)
-    layout = layout_full.select(sel)
+    layout_full, sel, layout, win = nw.layout_full, nw.sel, nw.layout, nw.windows
     has_images = all(ep.get("image") is not None for ep in ds.episodes)
     if pcfg.obs_mode == "image" and not has_images:
         raise MpregError(
             "this preset uses image observations but the demonstrations have none "
             "(record them with image observations or use the 'cpu' preset)"
         )
-    win = build_windows(ds, sel, layout_full.ee_pos, pcfg.obs_horizon, pcfg.pred_horizon)
     # the windows as the network sees them (task frame: converted once, not per batch)
     in_frame = bool(pcfg.task_frame)
-    obs_all, act_all, p0_all = task_windows(
-        torch.from_numpy(win.obs),
-        torch.from_numpy(win.action),
-        torch.from_numpy(win.p0),
-        layout,
-        pcfg.task_frame,
-    )
+    obs_all, act_all, p0_all = nw.obs, nw.action, nw.p0
     fit_obs, fit_act = obs_all.numpy(), act_all.numpy()
     state_norm = MinMax.fit(fit_obs.reshape(-1, fit_obs.shape[-1]), STATE_MIN_HALF_RANGE)
     action_norm = MinMax.fit(fit_act.reshape(-1, fit_act.shape[-1]), ACTION_MIN_HALF_RANGE)

@@ -23,18 +23,40 @@ def quickstart(
     protocol: Annotated[
         Path | None, typer.Option(help="Protocol TOML (default: the shipped smoke protocol).")
     ] = None,
+    competence: Annotated[
+        bool,
+        typer.Option(
+            help="Step 10: train one `neither` policy with the cpu preset (minutes) and roll it "
+            "out on `seen`, so the quickstart shows what a trained policy does."
+        ),
+    ] = True,
+    competence_iterations: Annotated[
+        int | None,
+        typer.Option(min=1, help="Step 10's training iterations (default: the preset's, 12 000)."),
+    ] = None,
+    competence_trials: Annotated[
+        int, typer.Option(min=1, help="Step 10's rollouts on `seen`.")
+    ] = 20,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
     fmt: FormatOpt = Format.table,
 ) -> None:
     """Reproduce Fig. 2, then run a small preregistered study end to end in a fresh ledger.
 
     Steps: the paper's counts -> Fig. 2; sample ledger; demos -> train -> lock -> schedule ->
-    run -> check -> report -> verdict; prints where everything is and the ledger head.
+    run -> check -> report -> verdict; then one `neither` policy trained with the cpu preset
+    and rolled out on `seen`; prints where everything is and the ledger head.
     """
     from mpreg.runner.quickstart import QuickstartConfig, print_summary, run_quickstart
 
     cfg = QuickstartConfig(
-        out=out, demos=demos, iterations=iterations, workers=workers, progress=not quiet
+        out=out,
+        demos=demos,
+        iterations=iterations,
+        workers=workers,
+        progress=not quiet,
+        competence=competence,
+        competence_iterations=competence_iterations,
+        competence_trials=competence_trials,
     )
     if protocol is not None:
         cfg.protocol = protocol
@@ -61,6 +83,12 @@ def _tables(result: dict[str, Any], cols: list[str]) -> None:
                 "low": h.get("low"), "high": h.get("high"), "p_value": h.get("p_value")}
                for h in result["verdict"].get("hypotheses", [])],
               fmt, title="Quickstart verdict")  # fmt: skip
+    c = result.get("competence")
+    if c:
+        emit_rows([{k: c[k] for k in ("setting", "preset", "iterations", "condition",
+                                      "successes", "trials", "rate", "wilson_low",
+                                      "wilson_high")}],
+                  fmt, title="A trained policy (outside the ledger)")  # fmt: skip
 
 
 def register(app: typer.Typer) -> None:

@@ -1,4 +1,5 @@
-"""The quickstart: the paper's Fig. 2 from its counts, then a small preregistered study.
+"""The quickstart: the paper's Fig. 2 from its counts, a small preregistered study, then one
+competent policy.
 
 Every step calls the same Python API the CLI commands wrap, in the one-way order
 protocol -> schedule -> run (policy x env) -> ledger -> analysis -> report. The returned
@@ -27,6 +28,13 @@ class QuickstartConfig:
     workers: int = 0  # 0: one per core
     protocol: Path = field(default_factory=lambda: data_path("protocols", "smoke.toml"))
     progress: bool = True
+    # step 10: one `neither` policy trained long enough to solve part of the task, measured
+    # outside the ledger (the smoke study's policies train for seconds and do not)
+    competence: bool = True
+    competence_preset: str = "cpu"  # measured: 10/20 and 10/20 on `seen` (docs/policy.md)
+    competence_iterations: int | None = None  # None: the preset's (cpu: 12 000)
+    competence_trials: int = 20  # rollouts on `seen`
+    competence_seed0: int = 950_000  # env seeds, used for nothing else
 
 
 def _say(msg: str) -> None:
@@ -40,6 +48,52 @@ def _report(ds: Any, out: Path) -> dict[str, Any]:
     doc = R.build(ds)
     R.write(doc, out)
     return doc
+
+
+def _competence(cfg: QuickstartConfig, demos_dir: Path, out: Path) -> dict[str, Any]:
+    """Train one `neither` policy with a CPU preset on the same demonstrations, then roll it
+    out on `seen` under the shipped study protocol's criteria (no ledger: a demonstration of
+    what a trained policy does, not a trial of any study)."""
+    import os
+
+    from mpreg.policy.config import DEFAULT_BC, LossWeights, preset
+    from mpreg.policy.train import train
+    from mpreg.runner.evaluate import evaluate_checkpoint
+
+    overrides = {"num_threads": 0}  # the quickstart has the machine to itself
+    if cfg.competence_iterations is not None:
+        overrides["iterations"] = cfg.competence_iterations
+    tcfg = preset(cfg.competence_preset, **overrides)
+    # the setting as the studies run it without the consistency term (it doubles the cost)
+    weights = LossWeights(bc=DEFAULT_BC)
+    if out.exists():  # recreated, like the study
+        shutil.rmtree(out)
+    res = train(tcfg, demos_dir, out / "checkpoint", "neither", 0, weights=weights,
+                progress=cfg.progress)  # fmt: skip
+    protocol = data_path("protocols", "sim-replication-v3.toml")
+    workers = min(cfg.workers or os.cpu_count() or 1, cfg.competence_trials)
+    (seen,) = evaluate_checkpoint(
+        res.checkpoint, protocol, ["seen"], cfg.competence_trials, cfg.competence_seed0, workers
+    )
+    return {
+        "preset": cfg.competence_preset,
+        "setting": "neither",
+        "weights": weights.to_dict(),
+        "training_seed": 0,
+        "iterations": tcfg.iterations,
+        "train_seconds": round(res.seconds, 1),
+        "checkpoint": str(res.checkpoint),
+        "sha256": res.sha256,
+        "criteria": str(protocol),
+        "condition": "seen",
+        "env_seed0": cfg.competence_seed0,
+        "successes": seen.successes,
+        "trials": seen.n,
+        "rate": seen.successes / seen.n,
+        "wilson_low": seen.wilson[0],
+        "wilson_high": seen.wilson[1],
+        "failure_phases": seen.phases,
+    }
 
 
 def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
@@ -62,17 +116,18 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
     from mpreg.sim.demos import record_demos
 
     t0 = time.monotonic()
+    N = 10 if cfg.competence else 9
     out = Path(cfg.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {"out": str(out), "steps": {}}
 
-    _say("1/9 the paper's Fig. 2 and table from its published counts (data/paper/)")
+    _say(f"1/{N} the paper's Fig. 2 and table from its published counts (data/paper/)")
     paper_dir = out / "paper"
     paper = _report(from_paper(), paper_dir)
     result["paper"] = {"dir": str(paper_dir), "settings": paper["settings"],
                        "factorial": paper["factorial"]}  # fmt: skip
 
-    _say("2/9 a ledger of the synthetic sample trials: import, verify, summarise")
+    _say(f"2/{N} a ledger of the synthetic sample trials: import, verify, summarise")
     sample_db = out / "sample.db"
     sample_db.unlink(missing_ok=True)
     with Ledger.init(f"sqlite:///{sample_db}") as lg:
@@ -92,7 +147,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
     url = f"sqlite:///{study / 'ledger.db'}"
     protocol = load_protocol(Path(cfg.protocol))
 
-    _say(f"3/9 record {cfg.demos} scripted demonstrations in the sim cell")
+    _say(f"3/{N} record {cfg.demos} scripted demonstrations in the sim cell")
     demos = record_demos(
         study / "demos",
         n=cfg.demos,
@@ -101,12 +156,12 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         progress=cfg.progress,
     )
 
-    _say("4/9 lock the protocol (before any data)")
+    _say(f"4/{N} lock the protocol (before any data)")
     with Ledger.init(url) as lg:
         locked = lock(lg, protocol)
     result["protocol"] = {"path": str(cfg.protocol), "sha256": locked.sha256}
 
-    _say("5/9 train every setting x training seed with the protocol's weights")
+    _say(f"5/{N} train every setting x training seed with the protocol's weights")
     train_protocol(
         url,
         study / "demos",
@@ -115,11 +170,11 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         progress=cfg.progress,
     )
 
-    _say("6/9 build the randomised, blinded schedule")
+    _say(f"6/{N} build the randomised, blinded schedule")
     with Ledger.open(url) as lg:
         slots = store_schedule(lg, locked.id, locked.protocol)
 
-    _say(f"7/9 run {len(slots)} scheduled trials in the sim cell")
+    _say(f"7/{N} run {len(slots)} scheduled trials in the sim cell")
     with Ledger.open(url) as lg:
         plan = plan_schedule(lg)
         workers = cfg.workers or os.cpu_count() or 1
@@ -128,7 +183,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
     if summary_run.terminated:  # SIGTERM: the workers are ended; stop here, not report
         raise SystemExit(143)
 
-    _say("8/9 check the ledger against the protocol; report")
+    _say(f"8/{N} check the ledger against the protocol; report")
     with Ledger.open(url) as lg:
         devs = check(lg)
     study_report = study / "report"
@@ -139,7 +194,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         if ds.ledger is not None:
             ds.ledger.close()
 
-    _say("9/9 the preregistered verdict")
+    _say(f"9/{N} the preregistered verdict")
     with Ledger.open(url) as lg:
         v = verdict(lg, allow_deviations=True)
         count, head = lg.head()
@@ -151,8 +206,13 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         "check": {"deviations": [d.to_dict() for d in devs], **summary(devs)},
         "report": {"dir": str(study_report), "settings": doc["settings"]},
         "verdict": v,
-        "seconds": round(time.monotonic() - t0, 1),
     })  # fmt: skip
+    if cfg.competence:
+        it = cfg.competence_iterations or "the preset's"
+        _say(f"10/{N} one `neither` policy, {cfg.competence_preset} preset ({it} iterations), "
+             f"{cfg.competence_trials} rollouts on `seen` (outside the ledger)")  # fmt: skip
+        result["competence"] = _competence(cfg, study / "demos", out / "competence")
+    result["seconds"] = round(time.monotonic() - t0, 1)
     return result
 
 
@@ -175,4 +235,12 @@ def print_summary(result: dict[str, Any]) -> None:
             result["check"]["violations"], result["check"]["warnings"]),
         "  ledger head           : {}".format(result["ledger"]["head"]),
     ]  # fmt: skip
+    c = result.get("competence")
+    if c:
+        lines.append(
+            "  a trained policy      : {setting}, {preset} preset, {iterations} iterations: "
+            "{successes}/{trials} on {condition} (Wilson 95 % {lo:.0f}-{hi:.0f} %)".format(
+                lo=100 * c["wilson_low"], hi=100 * c["wilson_high"], **c
+            )
+        )
     sys.stderr.write("\n".join(lines) + "\n")

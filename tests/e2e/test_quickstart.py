@@ -9,6 +9,8 @@ from typer.testing import CliRunner
 
 from mpreg.cli.main import app
 from mpreg.ledger.store import Ledger
+from mpreg.policy.checkpoint import checkpoint_sha256, read_checkpoint
+from mpreg.runner.evaluate import evaluate_checkpoint
 
 runner = CliRunner()
 
@@ -26,6 +28,10 @@ def test_quickstart_end_to_end(tmp_path):
             "--iterations",
             "5",
             "--workers",
+            "2",
+            "--competence-iterations",
+            "5",
+            "--competence-trials",
             "2",
             "-q",
             "-f",
@@ -79,3 +85,18 @@ def test_quickstart_end_to_end(tmp_path):
     s = {r["setting"]: r for r in doc["settings"]}
     expected = s["jerk_only"]["rate"] - s["neither"]["rate"]
     assert abs(primary["estimate"] - expected) < 1e-12
+
+    # 3. step 10: one `neither` policy of the cpu preset, rolled out on `seen` outside the ledger
+    c = result["competence"]
+    assert (c["preset"], c["setting"], c["iterations"], c["trials"]) == ("cpu", "neither", 5, 2)
+    assert checkpoint_sha256(c["checkpoint"]) == c["sha256"]
+    meta = read_checkpoint(c["checkpoint"])["meta"]
+    assert meta["demos_sha256"] == result["demos"]["sha256"]
+    assert meta["weights"]["eqv"] == 0 and meta["setting"] == "neither"
+    (again,) = evaluate_checkpoint(
+        c["checkpoint"], c["criteria"], ["seen"], 2, c["env_seed0"], workers=1
+    )
+    assert again.successes == c["successes"] and again.phases == c["failure_phases"]
+    assert count == len(slots)  # step 10 logged nothing in the study's ledger
+    with Ledger.open(url) as lg:
+        assert lg.head() == (count, head)

@@ -60,7 +60,7 @@ def _competence(cfg: QuickstartConfig, demos_dir: Path, out: Path) -> dict[str, 
     from mpreg.policy.train import train
     from mpreg.runner.evaluate import evaluate_checkpoint
 
-    overrides = {"num_threads": 0}  # the quickstart has the machine to itself
+    overrides: dict[str, Any] = {}  # the preset's one torch thread: no oversubscription
     if cfg.competence_iterations is not None:
         overrides["iterations"] = cfg.competence_iterations
     tcfg = preset(cfg.competence_preset, **overrides)

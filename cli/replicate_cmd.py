@@ -173,6 +173,35 @@ def check(
         raise typer.Exit(1)
 
 
+# ----------------------------------------------------------------------------- status
+STATUS_COLUMNS = ["setting", "training_run", "training_seed", "checkpoint_id", "sha256",
+                  "registered_at"]  # fmt: skip
+
+
+@app.command("status")
+def status(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
+    """How far the locked study has got: trainings registered, schedule, slots with a trial
+    (never an outcome: safe to run during the study)."""
+    from mpreg.runner.study import study_status
+
+    with _open(ledger, reading=True) as lg:
+        doc = study_status(lg)
+    rows = [{**r, "sha256": (r["sha256"] or "")[:12] or None} for r in doc["trainings"]["runs"]]
+    p, tr = doc["protocol"], doc["trainings"]
+
+    def table() -> None:
+        emit_rows(rows, "table", STATUS_COLUMNS,
+                  title=f"protocol {p['id']} v{p['version']} ({p['sha256'][:12]}, locked "
+                        f"{p['locked_at']}): {tr['registered']} of {tr['expected']} trainings "
+                        "registered")  # fmt: skip
+        sc, t = doc["schedule"], doc["trials"]
+        typer.echo(f"schedule: {sc['slots']} of {sc['expected']} slots stored; trials: "
+                   f"{t['logged']} logged, {t['pending']} pending")  # fmt: skip
+        typer.echo(f"next: {doc['next']}")
+
+    emit_output(fmt, doc, doc["trainings"]["runs"], STATUS_COLUMNS, table=table)
+
+
 # ----------------------------------------------------------------------------- verdict
 @app.command("verdict")
 def verdict(

@@ -33,7 +33,6 @@ def train_protocol(
     from mpreg.ledger.store import Ledger
     from mpreg.policy.config import preset
     from mpreg.policy.train import register
-    from mpreg.runner.plan import _weights_match
 
     with Ledger.open(ledger_url) as lg:
         locked = locked_protocol(lg)
@@ -53,10 +52,9 @@ def train_protocol(
     for run in range(protocol.design.training_runs_per_setting):
         for s in protocol.settings:
             seed = protocol.training_seed(run)
-            done = [c for c in have if c["setting"] == s.name and c["training_seed"] == seed
-                    and _weights_match(dict(s.weights), c["weights"])]  # fmt: skip
-            if done:
-                ids[(s.name, seed)] = int(done[-1]["id"])
+            done = registered_checkpoint(have, s.name, seed, dict(s.weights))
+            if done is not None:
+                ids[(s.name, seed)] = int(done["id"])
             else:
                 todo.append((s.name, seed, dict(s.weights)))
     jobs = [(cfg, str(demos_dir), str(Path(out_root) / name / f"seed{seed}"), name, seed, w,
@@ -67,6 +65,66 @@ def train_protocol(
             on_done(name, seed, result)
     return [ids[(s.name, protocol.training_seed(r))] for s in protocol.settings
             for r in range(protocol.design.training_runs_per_setting)]  # fmt: skip
+
+
+def registered_checkpoint(
+    checkpoints: list[dict[str, Any]], setting: str, seed: int, weights: dict[str, float]
+) -> dict[str, Any] | None:
+    """The latest registered checkpoint of (setting, training seed) with these weights."""
+    from mpreg.runner.plan import _weights_match
+
+    done = [c for c in checkpoints if c["setting"] == setting and c["training_seed"] == seed
+            and not c["external"] and _weights_match(weights, c["weights"])]  # fmt: skip
+    return done[-1] if done else None
+
+
+def study_status(ledger: Any) -> dict[str, Any]:
+    """How far the locked study has got, from the ledger alone: its protocol, which trainings
+    are registered, the schedule, and how many slots have a trial. No outcome is shown (the
+    protocols forbid interim looks), so the evaluator may run it at any time."""
+    from mpreg.ledger.protocol import locked_protocol
+
+    lp = locked_protocol(ledger)
+    protocol = lp.protocol
+    have = ledger.checkpoints()
+    rows = []
+    for run in range(protocol.design.training_runs_per_setting):
+        seed = protocol.training_seed(run)
+        for s in protocol.settings:
+            ck = registered_checkpoint(have, s.name, seed, dict(s.weights))
+            rows.append({
+                "setting": s.name, "training_run": run, "training_seed": seed,
+                "checkpoint_id": None if ck is None else int(ck["id"]),
+                "sha256": None if ck is None else ck["sha256"],
+                "registered_at": None if ck is None else ck["registered_at"],
+            })  # fmt: skip
+    registered = sum(r["checkpoint_id"] is not None for r in rows)
+    slots = ledger.slots(lp.id)
+    pending = len(ledger.pending_slots(lp.id)) if slots else 0
+    expected_slots = (
+        len(protocol.settings) * len(protocol.condition_names) * protocol.design.trials_per_cell
+    )
+    if registered < len(rows):
+        step = "train what is missing: mpreg train --locked --demos DIR --ledger URL"
+    elif not slots:
+        step = "store the schedule: mpreg replicate schedule --ledger URL"
+    elif pending:
+        step = "run the pending slots: mpreg run --runner sim --ledger URL"
+    else:
+        step = "every slot has a trial: mpreg replicate check, report, verdict"
+    return {
+        "protocol": {
+            "id": lp.id,
+            "title": protocol.identity.title,
+            "version": protocol.identity.version,
+            "sha256": lp.sha256,
+            "locked_at": lp.locked_at,
+        },  # fmt: skip
+        "trainings": {"expected": len(rows), "registered": registered, "runs": rows},
+        "schedule": {"slots": len(slots), "expected": expected_slots},
+        "trials": {"logged": len(slots) - pending, "pending": pending},
+        "next": step,
+    }
 
 
 def _train_job(job: tuple) -> Any:

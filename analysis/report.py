@@ -174,21 +174,22 @@ def _mechanism(
     ds: Dataset, doc: dict[str, Any], metrics: Sequence[str], confidence: float
 ) -> dict[str, Any] | None:
     """The executed-motion mechanism block (analysis/mechanism.py) on the analysed trials:
-    the protocol's hypotheses' pairs, else the report's pairwise pairs (a treated, b control)."""
+    the locked protocol's hypotheses' pairs, else the paper's (the shipped protocol's H1-H5)."""
     from mpreg.analysis.mechanism import mechanism
 
     protocol = _scope_protocol(ds)
-    if protocol is not None:
-        hyps = [protocol.primary, *protocol.secondary]
-        pairs = [{"name": h.name, "treatment": h.treatment, "control": h.control} for h in hyps]
-        pairs_from = "the locked protocol's hypotheses (treatment vs control)"
-    else:
-        pairs = [{"name": f"{r['a']} vs {r['b']}", "treatment": r["a"], "control": r["b"]}
-                 for r in doc["pairwise"]]  # fmt: skip
+    pairs_from = "the locked protocol's hypotheses (treatment vs control)"
+    if protocol is None:  # the paper's own comparisons, as the shipped protocol states them
+        from mpreg.data import data_path
+        from mpreg.ledger.protocol import load_protocol
+
+        protocol = load_protocol(data_path("protocols", "paper-replication.toml"))
         pairs_from = (
-            "no locked protocol in scope: every pair of the report's pairwise comparisons "
-            "(a as treatment, b as control)"
+            "no locked protocol in scope: the paper's hypotheses H1-H5 as "
+            "data/protocols/paper-replication.toml states them (treatment vs control)"
         )
+    hyps = [protocol.primary, *protocol.secondary]
+    pairs = [{"name": h.name, "treatment": h.treatment, "control": h.control} for h in hyps]
     return mechanism(
         ds.ledger.engine,
         ds.corrections,

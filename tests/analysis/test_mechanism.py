@@ -161,10 +161,12 @@ def test_report_has_the_mechanism_section(ledger_path, tmp_path):
     finally:
         ds.ledger.close()
     mech = doc["mechanism"]
-    assert mech["metrics"] == ["executed_jerk_rms"] and "pairwise" in mech["pairs_from"]
+    assert mech["metrics"] == ["executed_jerk_rms"] and "paper's hypotheses" in mech["pairs_from"]
+    # no protocol in scope: the paper's H1-H5 (data/protocols/paper-replication.toml)
     assert [(r["treatment"], r["control"]) for r in mech["comparisons"]] == [
-        (p["a"], p["b"]) for p in doc["pairwise"]
-    ]
+        ("jerk_only", "neither"), ("full", "neither"), ("full", "jerk_only"),
+        ("curvature_only", "neither"), ("jerk_only", "generic"),
+    ]  # fmt: skip
     first = mech["comparisons"][0]
     assert first["treatment_arm"]["n"] == 80 and first["treatment_arm"]["checkpoints"] == 2
     assert first["difference"]["estimated"] and first["mediation"]["estimated"]
@@ -181,7 +183,7 @@ def test_report_has_the_mechanism_section(ledger_path, tmp_path):
     R.write(doc, out)
     with (out / "mechanism.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 10 and list(rows[0]) == M.CSV_COLUMNS
+    assert len(rows) == 5 and list(rows[0]) == M.CSV_COLUMNS
     assert float(rows[0]["acme"]) == pytest.approx(first["mediation"]["acme"]["estimate"])
 
 

@@ -358,25 +358,13 @@ def test_sim_host_names():
 
 
 # ---------------------------------------------------------------------- the scratch ledger
-def _study_copy(trained_study, tmp_path):
-    from mpreg.ledger.protocol import locked_protocol
-
-    study = tmp_path / "study.db"
-    shutil.copy(trained_study["template"], study)
-    url = f"sqlite:///{study}"
-    with Ledger.open(url) as lg:
-        locked = locked_protocol(lg)
-        store_schedule(lg, locked.id, locked.protocol)
-    return url
-
-
-def test_check_of_a_rehearsal_ledger_reports_no_interruption(trained_study, tmp_path):
+def test_check_of_a_rehearsal_ledger_reports_no_interruption(study_ledger, tmp_path):
     """Every slot a completed rehearsal ran was claimed, started and logged (as a rehearsal):
     `replicate check` must not call it started but never logged."""
     from mpreg.runner.rehearsal import rehearse
 
     scratch = f"sqlite:///{tmp_path / 'rehearsal.db'}"
-    res = rehearse(_study_copy(trained_study, tmp_path), scratch, limit=2, compare_sim=False,
+    res = rehearse(study_ledger, scratch, limit=2, compare_sim=False,
                    out=io.StringIO())  # fmt: skip
     assert res.passed and len(res.trials) == 2
     with Ledger.open(scratch) as lg:
@@ -396,7 +384,7 @@ def test_check_of_a_rehearsal_ledger_reports_no_interruption(trained_study, tmp_
     ],
 )
 def test_a_signal_stops_the_rehearsal_like_the_study_runner(
-    trained_study, tmp_path, monkeypatch, how, code, logged, message
+    study_ledger, tmp_path, monkeypatch, how, code, logged, message
 ):
     """A real SIGTERM / Ctrl-C during the second trial: no further slot starts, no sim-runner
     comparison runs, and `mpreg rehearse` exits as `mpreg run` does (143 / 130), keeping the
@@ -429,7 +417,7 @@ def test_a_signal_stops_the_rehearsal_like_the_study_runner(
     monkeypatch.setattr(R, "make_rehearsal_fn", signalling_fn)
     monkeypatch.setattr(sim_trial, "run_sim_trial", no_sim_runner)
     scratch = tmp_path / "rehearsal.db"
-    study = _study_copy(trained_study, tmp_path)
+    study = study_ledger
     res = CliRunner().invoke(app, ["rehearse", "--ledger", study, "--out", str(scratch),
                                    "--no-paced", "--limit", "4"])  # fmt: skip
     assert res.exit_code == code, res.output

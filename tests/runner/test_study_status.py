@@ -21,7 +21,7 @@ TWO_RUNS = {
 
 
 class _Stop(Exception):
-    pass
+    """Raised from on_done to interrupt train_protocol part-way, as a kill would."""
 
 
 def test_status_follows_a_study_trained_in_parts(trained_study, fast_protocol, tmp_path):

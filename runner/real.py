@@ -15,12 +15,16 @@ measured. Environment: ``MPREG_OPERATOR``, ``MPREG_AUBO_CALIBRATION`` (calibrati
 from __future__ import annotations
 
 import atexit
+import contextlib
 import getpass
 import json
 import math
 import os
+import signal
+import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -196,7 +200,8 @@ def rollout(
     sleep: Callable[[float], None] = time.sleep,
     clock: Callable[[], float] = time.monotonic,
 ) -> RolloutLog:
-    """Run one policy episode on the arm; always leaves servo mode (stops the arm on abort)."""
+    """Run one policy episode on the arm; always leaves servo mode (and stops the arm on an
+    abort, an SDK error or an interruption, which is then re-raised)."""
     crit = {**DEFAULT_CRITERIA, **{k: v for k, v in spec.env.items() if k in DEFAULT_CRITERIA}}
     obs_mode = spec.env.get("obs_mode", "state")
     control_hz, policy_hz = int(backend.config.control_hz), int(crit["policy_hz"])
@@ -224,6 +229,11 @@ def rollout(
     # take is absorbed by the sleeps, so the stream keeps the controller's rate); a stream
     # more than the controller's lookahead behind restarts it rather than bursting targets.
     catch_up = max(float(backend.config.lookahead_time), dt)
+    # Whatever ends the rollout, the arm is left out of servo mode; an abort, an SDK error or
+    # an interruption (SIGTERM, a second Ctrl-C) also stops it (stopLine) before this returns
+    # or the interruption unwinds. An interrupted trial is not a result: nothing is returned,
+    # the session logs nothing and leaves the slot to the protocol's interruption rule.
+    interrupted = False
     try:
         backend.start_servo()
         next_t = clock()
@@ -283,17 +293,50 @@ def rollout(
     except Exception as exc:  # noqa: BLE001 - an SDK error mid-trial: stop, let the operator judge
         log.abort_reason = "runner_error"
         log.error = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
+    except BaseException:  # SIGTERM (the session's _Terminate) or a second Ctrl-C: stop, unwind
+        interrupted = True
+        raise
     finally:
-        if log.abort_reason is not None:
-            log.stop_errors = backend.stop()
-        else:
-            try:
-                backend.stop_servo()
-            except Exception as exc:  # noqa: BLE001
-                log.stop_errors = [str(exc)] + backend.stop()
+        with _signals_deferred():  # a further signal must not cut the stop short
+            if interrupted or log.abort_reason is not None:
+                log.stop_errors = backend.stop()
+            else:
+                try:
+                    backend.stop_servo()
+                except Exception as exc:  # noqa: BLE001
+                    log.stop_errors = [str(exc)] + backend.stop()
+            if interrupted and log.stop_errors:  # no operator prompt follows: say it now
+                with contextlib.suppress(OSError):
+                    sys.stderr.write(f"mpreg: {stop_warning(log.stop_errors)}\n")
+                    sys.stderr.flush()
         log.wall_s = clock() - t0
     log.phase_guess = PHASES[min(phase, PHASES.index("insert"))]
     return log
+
+
+def stop_warning(errors: Sequence[str]) -> str:
+    """The one line telling the operator that stopping the arm failed."""
+    text = " ".join("; ".join(errors).split())[:500]
+    return f"WARNING: stopping the arm reported errors: {text} -- use the emergency stop"
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM while the arm is being stopped; any that arrived are raised
+    again afterwards, to the handlers that were in place (the session's)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread can set handlers (and only it runs them)
+        return
+    caught: list[int] = []
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, lambda n, _f: caught.append(n)) for s in sigs}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
+        for n in caught:
+            signal.raise_signal(n)
 
 
 def _phase_update(
@@ -436,11 +479,7 @@ class RealTrialRunner:
             elif log.abort_reason is None:
                 remark = "task budget reached"
             if log.stop_errors:
-                self.console.say(
-                    "  WARNING: stopping the arm reported errors: "
-                    + "; ".join(log.stop_errors)
-                    + " -- use the emergency stop"
-                )
+                self.console.say(f"  {stop_warning(log.stop_errors)}")
             answer = self.console.ask_outcome(
                 runner_abort=log.abort_reason if log.error is None else None,
                 phase_guess=log.phase_guess, remark=remark)  # fmt: skip

@@ -98,6 +98,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         "conditions": conditions,
         "model": None,
         "training_runs": None,
+        "run_level": None,
         "motion": None,
         "mechanism": None,
         "corrections": _corrections(ds),
@@ -133,6 +134,12 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
             from mpreg.analysis.icc import training_run_icc
 
             doc["training_runs"]["icc"] = training_run_icc(doc["training_runs"]["runs"], confidence)
+            from mpreg.analysis.run_level import run_level
+
+            pairs, pairs_from = _preregistered_pairs(ds)
+            doc["run_level"] = run_level(
+                doc["training_runs"]["runs"], pairs, pairs_from, confidence
+            )
         if ds.ledger is not None and ds.metric_counts:
             present = [m for m, n in ds.metric_counts.items() if n]
             doc["motion"] = motion_summary(
@@ -170,13 +177,10 @@ def _scope_protocol(ds: Dataset) -> Any:
     return locked_protocol(ds.ledger, int(scope.protocol["id"])).protocol
 
 
-def _mechanism(
-    ds: Dataset, doc: dict[str, Any], metrics: Sequence[str], confidence: float
-) -> dict[str, Any] | None:
-    """The executed-motion mechanism block (analysis/mechanism.py) on the analysed trials:
-    the locked protocol's hypotheses' pairs, else the paper's (the shipped protocol's H1-H5)."""
-    from mpreg.analysis.mechanism import mechanism
-
+def _preregistered_pairs(ds: Dataset) -> tuple[list[dict[str, Any]], str]:
+    """The preregistered comparisons and where they come from: the locked protocol's
+    hypotheses (the report's scope), else the paper's (the shipped protocol's H1-H5).
+    Each pair: name, role, treatment, control, alternative, alpha."""
     protocol = _scope_protocol(ds)
     pairs_from = "the locked protocol's hypotheses (treatment vs control)"
     if protocol is None:  # the paper's own comparisons, as the shipped protocol states them
@@ -188,8 +192,24 @@ def _mechanism(
             "no locked protocol in scope: the paper's hypotheses H1-H5 as "
             "data/protocols/paper-replication.toml states them (treatment vs control)"
         )
-    hyps = [protocol.primary, *protocol.secondary]
-    pairs = [{"name": h.name, "treatment": h.treatment, "control": h.control} for h in hyps]
+    hyps = [("primary", protocol.primary)] + [("secondary", h) for h in protocol.secondary]
+    pairs = [
+        {"name": h.name, "role": role, "treatment": h.treatment, "control": h.control,
+         "alternative": h.alternative, "alpha": h.alpha}
+        for role, h in hyps
+    ]  # fmt: skip
+    return pairs, pairs_from
+
+
+def _mechanism(
+    ds: Dataset, doc: dict[str, Any], metrics: Sequence[str], confidence: float
+) -> dict[str, Any] | None:
+    """The executed-motion mechanism block (analysis/mechanism.py) on the analysed trials,
+    for the preregistered comparisons (`_preregistered_pairs`)."""
+    from mpreg.analysis.mechanism import mechanism
+
+    pairs, pairs_from = _preregistered_pairs(ds)
+    pairs = [{k: p[k] for k in ("name", "treatment", "control")} for p in pairs]
     return mechanism(
         ds.ledger.engine,
         ds.corrections,
@@ -326,6 +346,41 @@ def icc_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | Non
                      f"{num(r['low'])} to {num(r['high'])}", num(r["f"]),
                      num(r["p_value"])])  # fmt: skip
     return cols, rows
+
+
+def _pp(x: float | None) -> str:
+    return "" if x is None else f"{100 * x:+.2f}"
+
+
+def run_level_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
+    rl = doc.get("run_level")
+    if not rl or not rl["comparisons"]:
+        return None
+    cols = ["comparison", "alternative", "runs (treatment/control)", "treatment run rates %",
+            "control run rates %", "mean difference (pp)", f"Welch {_c(doc)}% CI (pp)",
+            "one-sided bound (pp)", "t (df)", "p"]  # fmt: skip
+    rows = []
+    for r in rl["comparisons"]:
+        rates = [", ".join(pct(x["rate"], 1) for x in r[k]) for k in
+                 ("treatment_runs", "control_runs")]  # fmt: skip
+        row = [f"{r['name']} ({r['treatment']} - {r['control']})", r["alternative"],
+               f"{r['runs_treatment']}/{r['runs_control']}", *rates]  # fmt: skip
+        if not r["estimated"]:
+            rows.append(row + [_pp(_mean_diff(r)), f"not estimated: {r['reason']}", "", "", ""])
+            continue
+        bound = "" if r["bound"] is None else f"{r['bound_side']} {_pp(r['bound'])}"
+        rows.append(row + [
+            _pp(r["difference"]), f"{_pp(r['low'])} to {_pp(r['high'])}", bound,
+            f"{r['t']:.3f} ({r['df']:.2f})", num(r["p_value"], 4),
+        ])  # fmt: skip
+    return cols, rows
+
+
+def _mean_diff(r: Mapping[str, Any]) -> float | None:
+    """Treatment minus control mean run rate when both arms have runs (else None)."""
+    if r["mean_treatment"] is None or r["mean_control"] is None:
+        return None
+    return r["mean_treatment"] - r["mean_control"]
 
 
 def model_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | None:
@@ -488,6 +543,10 @@ def sections(doc: Mapping[str, Any]) -> list[tuple[str, tuple[list[str], list[li
         ("Success by training run (checkpoint)", runs_table(doc)),
         ("Do a setting's training runs differ?", between_runs_table(doc)),
         ("Between-run intraclass correlation", icc_table(doc)),
+        (
+            "Run-level sensitivity analysis (post hoc, not preregistered)",
+            run_level_table(doc),
+        ),
         ("Logistic model", model_table(doc)),
         ("Executed-motion metrics", motion_table(doc)),
         ("Executed motion: did the metric fall under treatment?", mechanism_fall_table(doc)),
@@ -533,6 +592,11 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
             "it was evaluated in. Between-run test: " + "; ".join(tests) + ". Descriptive, "
             "not preregistered; a large p-value does not show that the runs agree.",
         ] + _icc_lines(tr)))  # fmt: skip
+    rl = doc.get("run_level")
+    if rl:
+        out.append(("Run-level sensitivity analysis (not preregistered)", [
+            f"Comparisons: {rl['pairs_from']}.", f"Method: {rl['method']}.", rl["note"],
+        ]))  # fmt: skip
     model = doc["model"]
     if model:
         if model.get("fitted"):
@@ -763,6 +827,11 @@ def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
         tables.append(("training_runs.csv", doc["training_runs"]["runs"],
                        ["setting", "checkpoint_id", "checkpoint", "training_seed", "successes",
                         "trials", "rate", "wilson_low", "wilson_high"]))  # fmt: skip
+    if doc.get("run_level"):
+        from mpreg.analysis.run_level import CSV_COLUMNS as RUN_LEVEL_COLUMNS
+        from mpreg.analysis.run_level import csv_rows as run_level_rows
+
+        tables.append(("run_level.csv", run_level_rows(doc["run_level"]), RUN_LEVEL_COLUMNS))
     if doc["model"] and doc["model"].get("fitted"):
         tables.append(
             (

@@ -2,9 +2,9 @@
 mediate success?
 
 For each preregistered comparison (treatment vs control setting: the locked protocol's
-hypotheses, else every pair of the report's settings) and each of `MECHANISM_METRICS` that
-the ledger records, over the report's analysed trials (same scope, corrections applied, read by
-`mpreg.analysis.motion.load_metrics`):
+hypotheses, else the paper's H1-H5 as paper-replication.toml states them) and each of
+`MECHANISM_METRICS` that the ledger records, over the report's analysed trials (same scope,
+corrections applied, read by `mpreg.analysis.motion.load_metrics`):
 
 1. **Did the metric fall?** Median and IQR per arm; Mann-Whitney U, two-sided (scipy
    ``mannwhitneyu``), treatment vs control, with rank-biserial r = 2U/(n_t n_c) - 1 (positive:

@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# Regenerates docs/results/ from scratch: the simulated replication mpreg ran.
+# Regenerates study v2.0.0 from scratch (superseded by study v3, run_study.sh): the simulated
+# replication under data/protocols/sim-replication-cpu.toml v2.0.0, as it ran. Its report
+# goes to runs/study-v2/results/ (RESULTS=...), not docs/results/, which holds study v3; the
+# committed v2.0.0 files are in git history (docs/results/README.md, "Superseded").
 # About 45 minutes on 2 CPU cores (10 trainings of ~7.5 min, two at a time; 400 trials).
 # Usage: bash docs/results/run_study_v2.sh   (from the repository root, after `make demo`)
 set -euo pipefail
 MPREG=${MPREG:-.venv/bin/mpreg}
 OUT=${OUT:-runs/study}
-RESULTS=docs/results
+RESULTS=${RESULTS:-runs/study-v2/results}
 PROTOCOL=data/protocols/sim-replication-cpu.toml
 LEDGER="sqlite:///$OUT/ledger.db"
 # A fresh start: no demonstrations, checkpoints or ledger from an earlier run are reused.

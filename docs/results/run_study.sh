@@ -46,4 +46,10 @@ $MPREG replicate verdict --ledger "$LEDGER" > "$RESULTS/verdict.txt"
 $MPREG replicate power --protocol "$PROTOCOL" --icc-from-ledger --ledger "$LEDGER" \
   --format json > "$RESULTS/power.json"
 $MPREG ledger head --ledger "$LEDGER" | tee "$RESULTS/ledger_head.txt"
+$MPREG ledger head --all --ledger "$LEDGER" > "$RESULTS/ledger_heads.txt"
+# what ran (protocol, every training with its checkpoint sha256 and time, schedule; no
+# outcome), and the locked protocol's sha256 again, so a resumed run has it too
+$MPREG replicate status --ledger "$LEDGER" --format json > "$RESULTS/status.json"
+${PYTHON:-.venv/bin/python} -c 'import json, sys; print(json.load(open(sys.argv[1]))["protocol"]["sha256"])' \
+  "$RESULTS/status.json" > "$RESULTS/protocol_sha256.txt"
 $MPREG ledger export --ledger "$LEDGER" --out "$RESULTS/trials.csv"

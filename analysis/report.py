@@ -249,6 +249,15 @@ def num(x: float | None, digits: int = 3) -> str:
     return "" if x is None else f"{x:.{digits}f}"
 
 
+def pval(p: float | None, digits: int = 3) -> str:
+    """A p-value at ``digits`` decimals; one that would round to zero is shown as a bound
+    ("<0.001"), never as "0.000" (a p-value is never zero)."""
+    if p is None:
+        return ""
+    floor = 10.0**-digits
+    return f"<{floor:.{digits}f}" if p < floor / 2 else f"{p:.{digits}f}"
+
+
 def setting_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
     cols = ["setting", "successes/trials", "rate %", f"Wilson {_c(doc)}% CI"]
     rows = [
@@ -276,7 +285,7 @@ def pairwise_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
     cols = ["a", "b", "a - b (pp)", f"Newcombe {_c(doc)}% CI (pp)", "p", "p (Holm)"]
     rows = [
         [r["a"], r["b"], f"{100 * r['difference']:+.2f}",
-         f"{100 * r['low']:+.2f} to {100 * r['high']:+.2f}", num(r["p_value"]), num(r["p_holm"])]
+         f"{100 * r['low']:+.2f} to {100 * r['high']:+.2f}", pval(r["p_value"]), pval(r["p_holm"])]
         for r in doc["pairwise"]
     ]  # fmt: skip
     return cols, rows
@@ -320,7 +329,7 @@ def between_runs_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str
     cols = ["setting", "runs", "rate % (lowest to highest run)", "p (equal success across runs)"]
     rows = [
         [t["setting"], str(t["runs"]), f"{pct(t['min_rate'])} to {pct(t['max_rate'])}",
-         num(t["p_value"])]
+         pval(t["p_value"])]
         for t in tr["between_runs"]
     ]  # fmt: skip
     return cols, rows
@@ -344,7 +353,7 @@ def icc_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | Non
             continue
         rows.append([label, str(r["runs"]), str(r["trials"]), num(r["icc"]),
                      f"{num(r['low'])} to {num(r['high'])}", num(r["f"]),
-                     num(r["p_value"])])  # fmt: skip
+                     pval(r["p_value"])])  # fmt: skip
     return cols, rows
 
 
@@ -371,7 +380,7 @@ def run_level_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]
         bound = "" if r["bound"] is None else f"{r['bound_side']} {_pp(r['bound'])}"
         rows.append(row + [
             _pp(r["difference"]), f"{_pp(r['low'])} to {_pp(r['high'])}", bound,
-            f"{r['t']:.3f} ({r['df']:.2f})", num(r["p_value"], 4),
+            f"{r['t']:.3f} ({r['df']:.2f})", pval(r["p_value"], 4),
         ])  # fmt: skip
     return cols, rows
 
@@ -390,7 +399,7 @@ def model_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] | N
     cols = ["term", "log-odds", "SE", f"{_c(doc)}% CI", "odds ratio", "p"]
     rows = [
         [c["term"], num(c["estimate"]), num(c["se"]), f"{num(c['low'])} to {num(c['high'])}",
-         num(c["odds_ratio"]), num(c["p_value"])]
+         num(c["odds_ratio"]), pval(c["p_value"])]
         for c in m["coefficients"]
     ]  # fmt: skip
     return cols, rows
@@ -437,9 +446,9 @@ def mechanism_fall_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[s
         rows.append([
             f"{r['name']} ({r['treatment']} - {r['control']})", r["metric"],
             _arm_text(r["treatment_arm"]), _arm_text(r["control_arm"]),
-            num(mw.get("p_value"), 4), num(mw.get("rank_biserial")),
+            pval(mw.get("p_value"), 4), num(mw.get("rank_biserial")),
             _est_ci(d) if d["estimated"] else f"not estimated: {d['reason']}",
-            num(d.get("p_value"), 4),
+            pval(d.get("p_value"), 4),
         ])  # fmt: skip
     return cols, rows
 
@@ -463,9 +472,9 @@ def mechanism_mediation_table(
             continue
         rows.append([
             label, r["metric"],
-            _est_ci(m["acme"], 3), num(m["acme"]["p_value"]),
-            _est_ci(m["ade"], 3), num(m["ade"]["p_value"]),
-            _est_ci(m["total"], 3), num(m["total"]["p_value"]),
+            _est_ci(m["acme"], 3), pval(m["acme"]["p_value"]),
+            _est_ci(m["ade"], 3), pval(m["ade"]["p_value"]),
+            _est_ci(m["total"], 3), pval(m["total"]["p_value"]),
             _est_ci(m["proportion_mediated"], 3), str(m["n_trials"]), str(m["n_checkpoints"]),
         ])  # fmt: skip
     return cols, rows
@@ -504,7 +513,7 @@ def original_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] 
             _pp_ci(h["original"]), _pp_ci(h["replication"]),
             "" if b is None else _pp_ci({"estimate": b["difference"], "low": b["low"],
                                          "high": b["high"]}),
-            "" if b is None else num(b["p_value"]),
+            "" if b is None else pval(b["p_value"]),
             "" if h["consistent"] is None else ("yes" if h["consistent"] else "no"),
         ])  # fmt: skip
     return cols, rows

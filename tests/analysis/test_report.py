@@ -225,3 +225,22 @@ def test_report_files_are_byte_identical_across_runs(ledger_path, tmp_path):
     assert names == sorted(p.name for p in outs[1].iterdir()) and "fig2_success.svg" in names
     for name in names:
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+
+
+def test_a_p_value_that_rounds_to_zero_is_shown_as_a_bound(tmp_path):
+    """A p-value is never zero: the tables say "<0.001", not "0.000" (the JSON keeps it)."""
+    from mpreg.analysis.report import pval
+
+    assert pval(None) == "" and pval(0.0123) == "0.012" and pval(0.0005) == "0.001"
+    assert pval(0.00049) == "<0.001" and pval(0.0) == "<0.001"
+    assert pval(0.00004, 4) == "<0.0001" and pval(0.00006, 4) == "0.0001"
+    p = tmp_path / "c.csv"
+    p.write_text("setting,successes,trials\nhigh,190,200\nlow,10,200\n")
+    doc = run_json("--counts", str(p))
+    assert 0 < doc["pairwise"][0]["p_value"] < 1e-6
+    out = tmp_path / "out"
+    res = runner.invoke(app, ["report", "--counts", str(p), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    lines = (out / "report.md").read_text().splitlines()
+    row = next(x for x in lines if x.startswith("| high | low |"))
+    assert row.endswith("| <0.001 | <0.001 |") and "0.000 |" not in row

@@ -49,7 +49,7 @@ def rehearse(
     import math
 
     from mpreg.runner.rehearsal import format_summary, rehearse
-    from mpreg.runner.session import stop_notice
+    from mpreg.runner.session import SessionInterrupted, stop_notice
 
     url = out if "://" in out else f"sqlite:///{out}"
     if url.startswith("sqlite:///") and Path(url[len("sqlite:///") :]).exists():
@@ -72,6 +72,13 @@ def rehearse(
             calibration_path=measured,
             compare_sim=compare_sim,
         )
+    except SessionInterrupted as stop:  # a second Ctrl-C: the scratch ledger keeps the trials
+        code, message = stop_notice(stop.summary)
+        note(
+            f"{message}; the rehearsal ledger {out} keeps the {stop.summary.logged} trial(s) "
+            "logged (a new rehearsal needs a new --out)"
+        )
+        sys.exit(code)
     except Exception:  # nothing half-written: a failed rehearsal leaves no scratch files
         for p in (db, measured):
             if p is not None:

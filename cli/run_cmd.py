@@ -97,7 +97,7 @@ def run(
     from mpreg.ledger.store import Ledger
     from mpreg.runner.plan import plan_adhoc, plan_schedule
     from mpreg.runner.progress import RichProgress
-    from mpreg.runner.session import run_plan, stop_notice
+    from mpreg.runner.session import SessionInterrupted, run_plan, stop_notice
 
     adhoc = [setting, condition, trials, checkpoint]
     with Ledger.open(ledger) as lg:
@@ -150,6 +150,8 @@ def run(
         note(f"running {len(plan.specs)} trials ({label}, {type(ex).__name__})")
         try:
             summary = run_plan(lg, plan, ex, fn, RichProgress(enabled=not quiet), runner=label)
+        except SessionInterrupted as stop:  # a second Ctrl-C: end as the other stops do
+            summary = stop.summary
         finally:
             close = getattr(fn, "close", None)
             if close is not None:

@@ -37,6 +37,7 @@ class RunSummary:
     trial_ids: list[int] = field(default_factory=list)
     skipped: int = 0  # slots another runner claimed or logged first
     terminated: bool = False  # stopped by SIGTERM: the trials in flight were abandoned
+    second_interrupt: bool = False  # stopped by a second Ctrl-C: likewise abandoned
 
 
 def stop_notice(summary: RunSummary) -> tuple[int, str] | None:
@@ -44,6 +45,11 @@ def stop_notice(summary: RunSummary) -> tuple[int, str] | None:
     for `mpreg run` and `mpreg rehearse`; None when it was not stopped."""
     if summary.terminated:
         return 143, "stopped by SIGTERM; the trials in flight were abandoned"
+    if summary.second_interrupt:
+        return 130, (
+            f"stopped by a second Ctrl-C after logging {summary.logged} trial(s); "
+            "the trials in flight were abandoned, not logged"
+        )
     if summary.stopped_early:
         return 130, "stopped by Ctrl-C after logging the trials in flight"
     return None
@@ -51,6 +57,15 @@ def stop_notice(summary: RunSummary) -> tuple[int, str] | None:
 
 class _Terminate(BaseException):
     """Raised by the SIGTERM handler to leave whatever the session is waiting on."""
+
+
+class SessionInterrupted(KeyboardInterrupt):
+    """A second Ctrl-C stopped the session: raised by `run_plan` once it has cleaned up (no
+    write cut in half, the workers ended), with the ``summary`` of what it logged."""
+
+    def __init__(self, summary: RunSummary) -> None:
+        super().__init__("stopped by a second Ctrl-C")
+        self.summary = summary
 
 
 def _append_slot_trial(ledger: Ledger, record: dict[str, Any]) -> dict[str, Any] | None:
@@ -137,12 +152,16 @@ def run_plan(
         if state["hits"] == 1:
             executor.stop()
             summary.stopped_early = True
-        else:
-            raise KeyboardInterrupt
+        else:  # a second Ctrl-C: leave at once, as SIGTERM does (never mid-write)
+            summary.second_interrupt = True
+            stop_now()
 
     def on_sigterm(_sig, _frame) -> None:
         executor.stop()
         summary.stopped_early = summary.terminated = True
+        stop_now()
+
+    def stop_now() -> None:
         if state["writing"]:
             state["term"] = True
         else:
@@ -190,4 +209,6 @@ def run_plan(
             executor.close()
         else:  # SIGTERM, a second Ctrl-C or an error: end the workers, do not wait for them
             executor.terminate()
+    if summary.second_interrupt and not summary.terminated:
+        raise SessionInterrupted(summary)  # callers stop as on any KeyboardInterrupt
     return summary

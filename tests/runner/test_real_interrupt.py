@@ -186,7 +186,7 @@ def test_another_signal_during_the_stop_does_not_cut_it_short(url, calibration):
     [
         ("SIGTERM", 143, "stopped by SIGTERM; the trials in flight were abandoned"),
         ("SIGINT", 130, "stopped by Ctrl-C after logging the trials in flight"),
-        ("SIGINT SIGINT", 130, ""),  # the second Ctrl-C: click's KeyboardInterrupt status
+        ("SIGINT SIGINT", 130, "stopped by a second Ctrl-C after logging 0 trial(s)"),
     ],
 )
 def test_mpreg_run_real_exits_as_the_sim_runner(url, calibration, monkeypatch, how, code, message):

@@ -12,6 +12,20 @@ from mpreg.data import data_path
 FAST_BUDGET = 3.0
 
 
+def scripted(answers):
+    """An operator ``input_fn`` answering from a list; fails loudly if the flow asks for more."""
+    it = iter(answers)
+
+    def input_fn(_prompt: str = "") -> str:
+        try:
+            return next(it)
+        except StopIteration:
+            raise AssertionError("the operator flow asked for more input than scripted") from None
+
+    input_fn.remaining = it  # type: ignore[attr-defined]
+    return input_fn
+
+
 def fast_protocol_text(**replace: str) -> str:
     text = data_path("protocols", "smoke.toml").read_text()
     text = text.replace("task_budget_s = 25.0", f"task_budget_s = {FAST_BUDGET}")

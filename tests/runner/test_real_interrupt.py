@@ -27,7 +27,7 @@ from mpreg.runner.plan import plan_schedule
 from mpreg.runner.session import run_plan
 from mpreg.sim.spaces import make_action
 
-from .conftest import fast_protocol_text
+from .conftest import fast_protocol_text, scripted
 
 HOST = "192.168.0.50"
 
@@ -49,18 +49,6 @@ class SignallingPolicy:
             for sig in self.signals:
                 os.kill(os.getpid(), sig)
         return self.action.copy()
-
-
-def scripted(answers):
-    it = iter(answers)
-
-    def input_fn(_prompt: str = "") -> str:
-        try:
-            return next(it)
-        except StopIteration:
-            raise AssertionError("the operator flow asked for more input than scripted") from None
-
-    return input_fn
 
 
 @pytest.fixture

@@ -33,6 +33,8 @@ from mpreg.runner.real import make_real_trial_fn
 from mpreg.runner.session import run_plan
 from mpreg.sim.spaces import make_action
 
+from .conftest import scripted
+
 HOST = "192.168.0.50"
 
 
@@ -50,20 +52,6 @@ class StubPolicy:
     def act(self, obs):
         self.observations.append(obs)
         return self.action.copy()
-
-
-def scripted(answers):
-    """An ``input_fn`` answering from a list; fails loudly if the flow asks for more."""
-    it = iter(answers)
-
-    def input_fn(_prompt: str = "") -> str:
-        try:
-            return next(it)
-        except StopIteration:
-            raise AssertionError("the operator flow asked for more input than scripted") from None
-
-    input_fn.remaining = it  # type: ignore[attr-defined]
-    return input_fn
 
 
 @pytest.fixture

@@ -126,7 +126,11 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         from mpreg.analysis.runs import training_runs
 
         doc["model"] = logistic_model(ds.cells, confidence)
+        protocol = _scope_protocol(ds)  # read once: run level, mechanism and original use it
+        pairs: list[dict[str, Any]] = []
+        pairs_from = ""
         if ds.ledger is not None:
+            pairs, pairs_from = _preregistered_pairs(protocol)
             ckpts = {int(c["id"]): c for c in ds.ledger.checkpoints()}
             doc["training_runs"] = training_runs(
                 ds.cells, ckpts, [r["setting"] for r in settings], confidence
@@ -136,7 +140,6 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
             doc["training_runs"]["icc"] = training_run_icc(doc["training_runs"]["runs"], confidence)
             from mpreg.analysis.run_level import run_level
 
-            pairs, pairs_from = _preregistered_pairs(ds)
             doc["run_level"] = run_level(
                 doc["training_runs"]["runs"], pairs, pairs_from, confidence
             )
@@ -149,8 +152,8 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
                 present,
                 ds.scope.where_sql if ds.scope is not None else None,
             )
-            doc["mechanism"] = _mechanism(ds, doc, present, confidence)
-        doc["original_comparison"] = _original_comparison(ds, doc, confidence)
+            doc["mechanism"] = _mechanism(ds, doc, present, pairs, pairs_from, confidence)
+        doc["original_comparison"] = _original_comparison(protocol, doc, confidence)
     else:
         doc["model"] = {
             "fitted": False,
@@ -177,11 +180,10 @@ def _scope_protocol(ds: Dataset) -> Any:
     return locked_protocol(ds.ledger, int(scope.protocol["id"])).protocol
 
 
-def _preregistered_pairs(ds: Dataset) -> tuple[list[dict[str, Any]], str]:
-    """The preregistered comparisons and where they come from: the locked protocol's
-    hypotheses (the report's scope), else the paper's (the shipped protocol's H1-H5).
-    Each pair: name, role, treatment, control, alternative, alpha."""
-    protocol = _scope_protocol(ds)
+def _preregistered_pairs(protocol: Any) -> tuple[list[dict[str, Any]], str]:
+    """The preregistered comparisons and where they come from: the hypotheses of the locked
+    protocol in scope (`_scope_protocol`), else, for None, the paper's (the shipped
+    protocol's H1-H5). Each pair: name, role, treatment, control, alternative, alpha."""
     pairs_from = "the locked protocol's hypotheses (treatment vs control)"
     if protocol is None:  # the paper's own comparisons, as the shipped protocol states them
         from mpreg.data import data_path
@@ -202,13 +204,17 @@ def _preregistered_pairs(ds: Dataset) -> tuple[list[dict[str, Any]], str]:
 
 
 def _mechanism(
-    ds: Dataset, doc: dict[str, Any], metrics: Sequence[str], confidence: float
+    ds: Dataset,
+    doc: dict[str, Any],
+    metrics: Sequence[str],
+    pairs: Sequence[Mapping[str, Any]],
+    pairs_from: str,
+    confidence: float,
 ) -> dict[str, Any] | None:
     """The executed-motion mechanism block (analysis/mechanism.py) on the analysed trials,
     for the preregistered comparisons (`_preregistered_pairs`)."""
     from mpreg.analysis.mechanism import mechanism
 
-    pairs, pairs_from = _preregistered_pairs(ds)
     pairs = [{k: p[k] for k in ("name", "treatment", "control")} for p in pairs]
     return mechanism(
         ds.ledger.engine,
@@ -224,11 +230,10 @@ def _mechanism(
 
 
 def _original_comparison(
-    ds: Dataset, doc: dict[str, Any], confidence: float
+    protocol: Any, doc: dict[str, Any], confidence: float
 ) -> dict[str, Any] | None:
     """The original beside the replication, when the ledger's locked protocol (the one the
-    report's scope analyses) names the study it replicates; None otherwise."""
-    protocol = _scope_protocol(ds)
+    report's scope analyses, `_scope_protocol`) names the study it replicates; else None."""
     if protocol is None:
         return None
     from mpreg.analysis.original import comparison

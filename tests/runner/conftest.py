@@ -26,6 +26,42 @@ def scripted(answers):
     return input_fn
 
 
+def signal_in_second_rehearsal_trial(monkeypatch, *signals: int, must_stop: bool = False):
+    """Patch `mpreg rehearse` so that the operator's second reset (its second trial under way)
+    sends this process ``signals``, and the sim-runner comparison fails the test if it runs.
+    ``must_stop``: the trial must not go on after the signals. Returns the slot ids reset."""
+    import os
+
+    import mpreg.runner.rehearsal as R
+    import mpreg.runner.sim_trial as sim_trial
+
+    make = R.make_rehearsal_fn
+    resets: list[int] = []
+
+    def signalling_fn(*args, **kwargs):
+        fn = make(*args, **kwargs)
+        reset = fn.on_reset
+
+        def on_reset(spec, drawn):
+            resets.append(spec.slot_id)
+            if len(resets) == 2:
+                for sig in signals:
+                    os.kill(os.getpid(), sig)
+                if must_stop:
+                    raise AssertionError("the signals did not stop the trial")
+            reset(spec, drawn)
+
+        fn.on_reset = on_reset
+        return fn
+
+    def no_sim_runner(_spec):
+        raise AssertionError("the sim-runner comparison ran after the stop")
+
+    monkeypatch.setattr(R, "make_rehearsal_fn", signalling_fn)
+    monkeypatch.setattr(sim_trial, "run_sim_trial", no_sim_runner)
+    return resets
+
+
 def fast_protocol_text(**replace: str) -> str:
     text = data_path("protocols", "smoke.toml").read_text()
     text = text.replace("task_budget_s = 25.0", f"task_budget_s = {FAST_BUDGET}")

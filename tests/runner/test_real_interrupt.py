@@ -41,7 +41,7 @@ class SignallingPolicy:
         self.action = make_action(dpos=(0.001, 0.0, 0.0))
 
     def reset(self, seed=None) -> None:
-        pass
+        """Nothing to reset: the step is constant; the step count runs on across trials."""
 
     def act(self, _obs):
         self.steps += 1

@@ -43,7 +43,7 @@ from mpreg.runner.sim_aubo import (
 from mpreg.sim.env import HOME_ROT, HOME_TCP
 from mpreg.sim.spaces import make_action
 
-from .conftest import fast_protocol_text
+from .conftest import fast_protocol_text, signal_in_second_rehearsal_trial
 
 
 class StubPolicy:
@@ -389,33 +389,9 @@ def test_a_signal_stops_the_rehearsal_like_the_study_runner(
     """A real SIGTERM / Ctrl-C during the second trial: no further slot starts, no sim-runner
     comparison runs, and `mpreg rehearse` exits as `mpreg run` does (143 / 130), keeping the
     trials it logged in the scratch ledger."""
-    import os
     import signal
 
-    import mpreg.runner.rehearsal as R
-    import mpreg.runner.sim_trial as sim_trial
-
-    make = R.make_rehearsal_fn
-    resets = []
-
-    def signalling_fn(*args, **kwargs):
-        fn = make(*args, **kwargs)
-        reset = fn.on_reset
-
-        def on_reset(spec, drawn):
-            resets.append(spec.slot_id)
-            if len(resets) == 2:  # the operator's second reset: the trial is under way
-                os.kill(os.getpid(), getattr(signal, how))
-            reset(spec, drawn)
-
-        fn.on_reset = on_reset
-        return fn
-
-    def no_sim_runner(_spec):
-        raise AssertionError("the sim-runner comparison ran after the stop")
-
-    monkeypatch.setattr(R, "make_rehearsal_fn", signalling_fn)
-    monkeypatch.setattr(sim_trial, "run_sim_trial", no_sim_runner)
+    resets = signal_in_second_rehearsal_trial(monkeypatch, getattr(signal, how))
     scratch = tmp_path / "rehearsal.db"
     study = study_ledger
     res = CliRunner().invoke(app, ["rehearse", "--ledger", study, "--out", str(scratch),

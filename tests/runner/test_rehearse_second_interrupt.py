@@ -5,16 +5,15 @@ which still verifies; the study ledger is only read."""
 from __future__ import annotations
 
 import hashlib
-import os
 import signal
 from pathlib import Path
 
 from typer.testing import CliRunner
 
-import mpreg.runner.rehearsal as R
-import mpreg.runner.sim_trial as sim_trial
 from mpreg.cli.main import app
 from mpreg.ledger.store import Ledger
+
+from .conftest import signal_in_second_rehearsal_trial
 
 
 def _digest(path: Path) -> str:
@@ -24,29 +23,10 @@ def _digest(path: Path) -> str:
 def test_a_second_ctrl_c_mid_trial_stops_the_rehearsal_with_the_one_line_message(
     study_ledger, tmp_path, monkeypatch
 ):
-    make = R.make_rehearsal_fn
-    resets = []
-
-    def signalling_fn(*args, **kwargs):
-        fn = make(*args, **kwargs)
-        reset = fn.on_reset
-
-        def on_reset(spec, drawn):  # the first trial ends and is logged; Ctrl-C twice in the 2nd
-            resets.append(spec.slot_id)
-            if len(resets) == 2:
-                os.kill(os.getpid(), signal.SIGINT)
-                os.kill(os.getpid(), signal.SIGINT)
-                raise AssertionError("the second Ctrl-C did not stop the trial")
-            reset(spec, drawn)
-
-        fn.on_reset = on_reset
-        return fn
-
-    def no_sim_runner(_spec):
-        raise AssertionError("the sim-runner comparison ran after the stop")
-
-    monkeypatch.setattr(R, "make_rehearsal_fn", signalling_fn)
-    monkeypatch.setattr(sim_trial, "run_sim_trial", no_sim_runner)
+    # the first trial ends and is logged; Ctrl-C twice in the second
+    resets = signal_in_second_rehearsal_trial(
+        monkeypatch, signal.SIGINT, signal.SIGINT, must_stop=True
+    )
     study_db = Path(study_ledger[len("sqlite:///") :])
     with Ledger.open(study_ledger) as lg:
         study_before = (lg.count(), lg.slot_start_counts(lg.latest_protocol()["id"]))

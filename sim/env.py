@@ -1,4 +1,13 @@
-"""The unplug-transfer-insert environment (Gymnasium-style API, no gymnasium dependency).
+"""The unplug-transfer-insert environment: a `gymnasium.Env` (registered as
+``mpreg/UnplugInsert-v0`` by ``mpreg.sim.gym_env``), the one env mpreg's runner, demo recorder
+and the AUBO simulator stand-in use.
+
+Spaces: ``observation_space`` is a ``Dict`` with ``state`` (float32 vector, names in
+``state_names``) and, in image mode, ``image`` (uint8 H x W x 3 from the eye-in-hand camera);
+``action_space`` is a ``Box`` of the 11-D action layout (``mpreg.sim.spaces``).
+``reset(seed=...)`` is deterministic under the seed; ``reset()`` without one draws the episode
+seed from the env's ``np_random`` (Gymnasium's convention). ``render_mode="rgb_array"`` makes
+``render()`` return the eye-in-hand camera's frame.
 
 Control: every policy step the 11-D action moves the commanded TCP target (see
 ``mpreg.sim.spaces``); the target is interpolated linearly at the controller rate and tracked
@@ -21,12 +30,15 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import gymnasium  # noqa: E402
 import mujoco  # noqa: E402
+from gymnasium import spaces as gspaces  # noqa: E402
 
 from mpreg.ledger.errors import MpregError  # noqa: E402
 from mpreg.ledger.vocabulary import PHASES  # noqa: E402
 from mpreg.sim import spaces  # noqa: E402
-from mpreg.sim.conditions import magnitudes, make_condition  # noqa: E402
+from mpreg.sim.conditions import magnitudes as condition_magnitudes  # noqa: E402
+from mpreg.sim.conditions import make_condition  # noqa: E402
 from mpreg.sim.metrics import trial_metrics  # noqa: E402
 from mpreg.sim.model import (  # noqa: E402
     FINGER_MAX_OPEN,
@@ -97,10 +109,56 @@ def _yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
-class InsertionEnv:
+RENDER_MODES = ("rgb_array",)
+EPISODE_SEED_MAX = 2**31 - 1  # reset() without a seed draws the episode seed below this
+
+
+def action_space() -> gspaces.Box:
+    """The 11-D action as a Box: translation increment within the per-step cap (m), the 6-D
+    rotation increment's entries in [-1, 1], gripper and compliance codes in [0, 1]."""
+    t, low, high = (
+        spaces.MAX_TRANSLATION_STEP,
+        np.empty(spaces.ACTION_DIM),
+        np.empty(spaces.ACTION_DIM),
+    )
+    low[spaces.TRANSLATION], high[spaces.TRANSLATION] = -t, t
+    low[spaces.ROTATION], high[spaces.ROTATION] = -1.0, 1.0
+    low[[spaces.GRIPPER, spaces.COMPLIANCE]] = 0.0
+    high[[spaces.GRIPPER, spaces.COMPLIANCE]] = 1.0
+    return gspaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+
+def observation_space(n_state: int, image_size: int | None) -> gspaces.Dict:
+    """``state`` (unbounded float32: poses and wrench have no hard limit) and, with an image
+    size, the eye-in-hand ``image`` (uint8 H x W x 3)."""
+    parts: dict[str, gspaces.Space] = {
+        "state": gspaces.Box(-np.inf, np.inf, shape=(n_state,), dtype=np.float32)
+    }
+    if image_size is not None:
+        parts["image"] = gspaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
+    return gspaces.Dict(parts)
+
+
+class InsertionEnv(gymnasium.Env):
     """Unplug the plug from the source socket, carry it, insert it into the target socket."""
 
-    def __init__(self, config: EnvConfig | None = None, **overrides: Any) -> None:
+    metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES), "render_fps": 10}
+
+    def __init__(
+        self,
+        config: EnvConfig | None = None,
+        render_mode: str | None = None,
+        magnitudes: dict[str, Any] | None = None,
+        **overrides: Any,
+    ) -> None:
+        """Build the cell for a condition; ``magnitudes`` (the condition's named magnitudes,
+        as a protocol declares them) is ``condition_overrides`` under Gymnasium's kwargs."""
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise MpregError(
+                f"render_mode must be one of {RENDER_MODES} or None, not {render_mode!r}"
+            )
+        if magnitudes is not None:
+            overrides["condition_overrides"] = dict(magnitudes)
         cfg = config or EnvConfig()
         if overrides:
             cfg = EnvConfig(**{**asdict(cfg), **overrides})
@@ -155,7 +213,14 @@ class InsertionEnv:
         privileged = cfg.obs_mode == "state"
         self.state_names = state_names(privileged)
         self.action_names = spaces.ACTION_NAMES
-        self.metadata: dict[str, Any] = {
+        self.render_mode = render_mode
+        self.action_space = action_space()
+        self.observation_space = observation_space(
+            len(self.state_names), cfg.image_size if cfg.obs_mode == "image" else None
+        )
+        self.metadata = {
+            "render_modes": list(RENDER_MODES),
+            "render_fps": cfg.policy_hz,
             "obs_mode": cfg.obs_mode,
             "privileged_state": privileged,
             "policy_hz": cfg.policy_hz,
@@ -166,7 +231,7 @@ class InsertionEnv:
             "action_names": list(self.action_names),
             "action_dim": spaces.ACTION_DIM,
             "condition": cfg.condition,
-            "condition_magnitudes": magnitudes(self.condition),
+            "condition_magnitudes": condition_magnitudes(self.condition),
             "config": asdict(cfg),
         }
         self._episode_ready = False
@@ -215,7 +280,13 @@ class InsertionEnv:
         return np.concatenate([raw_f + g_sensor, raw_t + t_static])
 
     # ------------------------------------------------------------------ API
-    def reset(self, seed: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode from ``seed`` (None: drawn from ``np_random``); ``options`` unused."""
+        super().reset(seed=seed)
+        if seed is None:
+            seed = int(self.np_random.integers(0, EPISODE_SEED_MAX))
         m, d = self.model, self.data
         seed = int(seed)
         rng_pose = np.random.default_rng([seed, 0])
@@ -256,7 +327,7 @@ class InsertionEnv:
         self._max_force = 0.0
         self._cond_params = {
             "condition": self.config.condition,
-            **magnitudes(self.condition),
+            **condition_magnitudes(self.condition),
             "strip_x": sx,
             "strip_y": sy,
             "strip_yaw": syaw,
@@ -371,6 +442,7 @@ class InsertionEnv:
         return contact_force, abort
 
     def close(self) -> None:
+        """Free the renderer (the MuJoCo model and data go with the object)."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

@@ -228,7 +228,8 @@ def test_help_imports_nothing_heavy():
         "sys.argv = ['mpreg', '--help']\n"
         "from mpreg.cli.main import app\n"
         "try:\n    app()\nexcept SystemExit:\n    pass\n"
-        "heavy = [m for m in ('torch', 'mujoco', 'matplotlib', 'statsmodels', 'pandas')"
+        "heavy = [m for m in ('torch', 'mujoco', 'matplotlib', 'statsmodels', 'pandas',"
+        " 'gymnasium', 'datasette', 'playwright')"
         " if m in sys.modules]\n"
         "print('HEAVY', heavy)\n"
     )

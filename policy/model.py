@@ -28,6 +28,20 @@ class Batch:
     in_task_frame: bool = False
 
 
+@dataclass
+class LossInputs:
+    """One training step's inputs on the device, random draws included (`loss_inputs`)."""
+
+    obs: Tensor  # (B, To, S) raw state, task frame
+    action: Tensor  # (B, H, 11) raw actions, task frame
+    p0: Tensor  # (B, 3)
+    images: Tensor | None  # (B, To, 3, ch, cw) float, cropped
+    t: Tensor  # (B,) diffusion timesteps
+    noise: Tensor  # (B, H, 11)
+    rot: Tensor | None = None  # (B, 3, 3) SE(3) rotation of L_eqv (when active)
+    trans: Tensor | None = None  # (B, 3) its translation
+
+
 class DiffusionPolicy(nn.Module):
     def __init__(
         self,
@@ -166,6 +180,18 @@ class DiffusionPolicy(nn.Module):
         Terms with weight 0 are not computed, so a setting enables exactly its terms. Every
         auxiliary term acts on the x̂₀ estimate weighted by ᾱ_t (see regularizers.py).
         """
+        active = weights.active()
+        x = self.loss_inputs(batch, active, generator)
+        total, terms = self.loss_terms(x, active, {n: getattr(weights, n) for n in active})
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def loss_inputs(
+        self, batch: Batch, active: tuple[str, ...], generator: torch.Generator | None = None
+    ) -> LossInputs:
+        """One step's batch on the device in the task frame, with every random draw of the
+        step taken from ``generator`` in a fixed order (crops, timesteps, noise, SE(3)), so
+        the loss itself (`loss_terms`) is deterministic and can be batched over ensemble
+        members by ``torch.func.vmap`` while each member keeps its own random stream."""
         reg = self.reg
         dev = self.s_centre.device
         obs = batch.obs.to(dev)
@@ -179,16 +205,34 @@ class DiffusionPolicy(nn.Module):
         images = None
         if self.image_enc is not None and batch.image is not None:
             images = self.prepare_images(batch.image, True, generator).to(dev)
-        x0 = self.norm_action(act)
         t = torch.randint(0, self.schedule.num_steps, (bsz,), generator=generator).to(dev)
-        noise = torch.randn(x0.shape, generator=generator).to(dev)
+        noise = torch.randn(act.shape, generator=generator).to(dev)
+        rot = trans = None
+        if "eqv" in active:
+            rot, trans = R.random_se3(
+                bsz,
+                math.radians(reg.eqv_max_angle_deg),
+                reg.eqv_max_translation_m,
+                generator,
+                axis=reg.eqv_axis,
+            )
+            rot, trans = rot.to(dev), trans.to(dev)
+        return LossInputs(obs, act, p0, images, t, noise, rot, trans)
+
+    def loss_terms(
+        self, x: LossInputs, active: tuple[str, ...], scale: dict[str, float | Tensor]
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """(total loss, per-term tensors) of one step's drawn inputs; no randomness and no
+        Python branch on tensor values (``scale``: each active term's weight)."""
+        reg = self.reg
+        obs, act, p0, images, t, noise = x.obs, x.action, x.p0, x.images, x.t, x.noise
+        x0 = self.norm_action(act)
         x_t = self.schedule.add_noise(x0, noise, t)
         cond = self.encode(obs, images)
         eps_hat = self.unet(x_t, t, cond)
         l_diff = (eps_hat - noise).pow(2).mean()
         total = l_diff
         terms: dict[str, Tensor] = {"diff": l_diff}
-        active = weights.active()
         if active:
             ab = self.schedule.alpha_bar(t)
             w = R.noise_level_weight(ab)
@@ -214,10 +258,12 @@ class DiffusionPolicy(nn.Module):
                 c = R.generic_matching_scale(self.a_half[0:3] / reg.length_unit_m, ACTION_DIM)
                 terms["generic"] = (w * c * R.generic_smoothness(x0_hat)).mean()
             if "eqv" in active:
-                terms["eqv"] = self._eqv_loss(obs, act, p0, images, t, noise, x0_hat, w, generator)
+                terms["eqv"] = self._eqv_loss(
+                    obs, act, p0, images, t, noise, x0_hat, w, x.rot, x.trans
+                )
             for name in active:
-                total = total + getattr(weights, name) * terms[name]
-        return total, {k: float(v.detach()) for k, v in terms.items()}
+                total = total + scale[name] * terms[name]
+        return total, terms
 
     def _eqv_loss(
         self,
@@ -229,14 +275,16 @@ class DiffusionPolicy(nn.Module):
         noise: Tensor,
         x0_hat: Tensor,
         w: Tensor,
-        generator: torch.Generator | None,
+        Rm: Tensor,
+        tr: Tensor,
     ) -> Tensor:
-        """L_eqv: ‖x̂₀(g·input) − g·x̂₀(input)‖², g a bounded random SE(3) transform.
+        """L_eqv: ‖x̂₀(g·input) − g·x̂₀(input)‖², g = (Rm, tr) a bounded random SE(3) transform.
 
         g rotates about the current end-effector position (angle ≤ eqv_max_angle_deg, about
         the vertical axis by default: gravity and the task's upright sockets break tilt
         symmetry, so tilted copies would be out of distribution; ``eqv_axis="any"`` samples
-        uniform axes) and translates by ‖t‖ ≤ eqv_max_translation_m. It acts on the raw pose
+        uniform axes) and translates by ‖t‖ ≤ eqv_max_translation_m (drawn in
+        `loss_inputs`). It acts on the raw pose
         observations (state groups of the layout) and on the actions (`transform_actions`);
         images cannot be transformed and are passed unchanged. The transformed input is the
         transformed clean chunk noised with the *same* ε and t. The target g·x̂₀(input) is
@@ -244,15 +292,6 @@ class DiffusionPolicy(nn.Module):
         the in-distribution prediction and never drags the latter.
         """
         reg = self.reg
-        bsz = obs.shape[0]
-        Rm, tr = R.random_se3(
-            bsz,
-            math.radians(reg.eqv_max_angle_deg),
-            reg.eqv_max_translation_m,
-            generator,
-            axis=reg.eqv_axis,
-        )
-        Rm, tr = Rm.to(obs.device), tr.to(obs.device)
         obs_g = R.transform_state(obs, self.layout.groups, Rm, p0, tr)
         act_g = R.transform_actions(act, Rm, reg.increment_frame)
         x_t_g = self.schedule.add_noise(self.norm_action(act_g), noise, t)

@@ -156,6 +156,105 @@ def network_windows(ds: DemoSet, cfg: TrainConfig) -> NetworkWindows:
     return NetworkWindows(layout_full, sel, layout, win, obs, act, p0)
 
 
+@dataclass
+class Prepared:
+    """What every training of one config on one demonstration set shares (computed once)."""
+
+    ds: DemoSet
+    meta_ds: dict[str, Any]
+    demos_sha: str
+    nw: NetworkWindows
+    s_dim: int
+    state_norm: MinMax
+    action_norm: MinMax
+    images: list[Any] | None
+
+    @property
+    def layout(self) -> Any:
+        return self.nw.layout
+
+
+def check_device(device: str) -> None:
+    """Refuse a CUDA device on a machine without one (one line, before any work)."""
+    import torch
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise MpregError(f"device {device!r} requested but CUDA is not available")
+
+
+def prepare(cfg: TrainConfig, demos_dir: str | Path | DemoSet) -> Prepared:
+    """Check ``cfg`` and the demonstrations, and build the network's windows and norms."""
+    import torch
+
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    pcfg = cfg.policy
+    if pcfg.pred_horizon % (2 ** (len(pcfg.down_dims) - 1)):
+        raise MpregError("pred_horizon must be divisible by 2**(len(down_dims)-1)")
+    check_device(cfg.device)
+    ds = _as_demo_set(demos_dir)
+    meta_ds = dict(getattr(ds, "meta", {}) or {})
+    demos_sha = str(getattr(ds, "sha256", "") or "")
+    nw = network_windows(ds, cfg)
+    s_dim = int(np.asarray(ds.episodes[0]["state"]).shape[1])
+    has_images = all(ep.get("image") is not None for ep in ds.episodes)
+    if pcfg.obs_mode == "image" and not has_images:
+        raise MpregError(
+            "this preset uses image observations but the demonstrations have none "
+            "(record them with image observations or use the 'cpu' preset)"
+        )
+    # the windows as the network sees them (task frame: converted once, not per batch)
+    fit_obs, fit_act = nw.obs.numpy(), nw.action.numpy()
+    state_norm = MinMax.fit(fit_obs.reshape(-1, fit_obs.shape[-1]), STATE_MIN_HALF_RANGE)
+    action_norm = MinMax.fit(fit_act.reshape(-1, fit_act.shape[-1]), ACTION_MIN_HALF_RANGE)
+    images = None
+    if pcfg.obs_mode == "image":
+        images = [torch.from_numpy(np.asarray(ep["image"], np.uint8)) for ep in ds.episodes]
+    return Prepared(ds, meta_ds, demos_sha, nw, s_dim, state_norm, action_norm, images)
+
+
+def run_key(prep: Prepared, cfg: TrainConfig, setting: str, seed: int, weights: LossWeights
+            ) -> dict[str, Any]:  # fmt: skip
+    """What identifies a training run in its ``last.pt`` (a resume must match it)."""
+    return {
+        "setting": setting,
+        "seed": int(seed),
+        "weights": weights.to_dict(),
+        "config": cfg.to_dict(),
+        "demos_sha256": prep.demos_sha,
+    }
+
+
+def run_meta(
+    prep: Prepared,
+    cfg: TrainConfig,
+    setting: str,
+    seed: int,
+    weights: LossWeights,
+    history: list[dict[str, float]],
+) -> dict[str, Any]:
+    """The meta a finished checkpoint carries (what trained it, and how to read its input)."""
+    return {
+        "setting": setting,
+        "weights": weights.to_dict(),
+        "training_seed": int(seed),
+        "demos_sha256": prep.demos_sha,
+        "iterations": int(cfg.iterations),
+        "config": cfg.to_dict(),
+        "preset": cfg.preset,
+        "normalization": {"state": prep.state_norm.to_dict(), "action": prep.action_norm.to_dict()},
+        "layout": prep.layout.to_dict(),
+        "state_indices": prep.nw.sel,
+        "state_dim": prep.s_dim,
+        "state_names": list(prep.nw.layout_full.names),
+        "obs_mode": cfg.policy.obs_mode,
+        "action_names": list(prep.meta_ds.get("action_names") or []),
+        "demos_policy_hz": prep.meta_ds.get("policy_hz"),
+        "software_version": software_version(),
+        "loss_history": history,
+    }
+
+
 def train(
     cfg: TrainConfig,
     demos_dir: str | Path | DemoSet,
@@ -182,46 +281,16 @@ def train(
         weights = setting_weights(setting)
     if not isinstance(weights, LossWeights):
         raise MpregError("weights must be a LossWeights")
-    if cfg.num_threads > 0:
-        torch.set_num_threads(cfg.num_threads)
-    pcfg = cfg.policy
-    if pcfg.pred_horizon % (2 ** (len(pcfg.down_dims) - 1)):
-        raise MpregError("pred_horizon must be divisible by 2**(len(down_dims)-1)")
-    device = cfg.device
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise MpregError(f"device {device!r} requested but CUDA is not available")
-
-    ds = _as_demo_set(demos_dir)
-    meta_ds = dict(getattr(ds, "meta", {}) or {})
-    demos_sha = str(getattr(ds, "sha256", "") or "")
-    nw = network_windows(ds, cfg)
-    s_dim = int(np.asarray(ds.episodes[0]["state"]).shape[1])
-    layout_full, sel, layout, win = nw.layout_full, nw.sel, nw.layout, nw.windows
-    has_images = all(ep.get("image") is not None for ep in ds.episodes)
-    if pcfg.obs_mode == "image" and not has_images:
-        raise MpregError(
-            "this preset uses image observations but the demonstrations have none "
-            "(record them with image observations or use the 'cpu' preset)"
-        )
-    # the windows as the network sees them (task frame: converted once, not per batch)
+    prep = prepare(cfg, demos_dir)
+    pcfg, device = cfg.policy, cfg.device
+    layout, win = prep.layout, prep.nw.windows
+    state_norm, action_norm, images = prep.state_norm, prep.action_norm, prep.images
     in_frame = bool(pcfg.task_frame)
-    obs_all, act_all, p0_all = nw.obs, nw.action, nw.p0
-    fit_obs, fit_act = obs_all.numpy(), act_all.numpy()
-    state_norm = MinMax.fit(fit_obs.reshape(-1, fit_obs.shape[-1]), STATE_MIN_HALF_RANGE)
-    action_norm = MinMax.fit(fit_act.reshape(-1, fit_act.shape[-1]), ACTION_MIN_HALF_RANGE)
-    images = None
-    if pcfg.obs_mode == "image":
-        images = [torch.from_numpy(np.asarray(ep["image"], np.uint8)) for ep in ds.episodes]
+    obs_all, act_all, p0_all = prep.nw.obs, prep.nw.action, prep.nw.p0
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    run_key = {
-        "setting": setting,
-        "seed": int(seed),
-        "weights": weights.to_dict(),
-        "config": cfg.to_dict(),
-        "demos_sha256": demos_sha,
-    }
+    key = run_key(prep, cfg, setting, int(seed), weights)
 
     torch.manual_seed(seed)
     model = DiffusionPolicy(pcfg, cfg.reg, layout, state_norm, action_norm).to(device)
@@ -237,7 +306,7 @@ def train(
     last = out / LAST
     if last.exists():
         st = _read_state(last)
-        if st["run_key"] != run_key:
+        if st["run_key"] != key:
             raise MpregError(
                 f"{out} holds a checkpoint of a different training run "
                 f"(setting/seed/weights/config/demos differ); use another --out"
@@ -254,7 +323,7 @@ def train(
     def save_state(iteration: int) -> None:
         atomic_save(
             {
-                "run_key": run_key,
+                "run_key": key,
                 "iteration": iteration,
                 "model": model.state_dict(),
                 "ema": ema.model.state_dict(),
@@ -335,25 +404,7 @@ def train(
             bar.stop()
     seconds = time.perf_counter() - t0
 
-    meta = {
-        "setting": setting,
-        "weights": weights.to_dict(),
-        "training_seed": int(seed),
-        "demos_sha256": demos_sha,
-        "iterations": int(cfg.iterations),
-        "config": cfg.to_dict(),
-        "preset": cfg.preset,
-        "normalization": {"state": state_norm.to_dict(), "action": action_norm.to_dict()},
-        "layout": layout.to_dict(),
-        "state_indices": sel,
-        "state_dim": s_dim,
-        "state_names": list(layout_full.names),
-        "obs_mode": pcfg.obs_mode,
-        "action_names": list(meta_ds.get("action_names") or []),
-        "demos_policy_hz": meta_ds.get("policy_hz"),
-        "software_version": software_version(),
-        "loss_history": history,
-    }
+    meta = run_meta(prep, cfg, setting, int(seed), weights, history)
     if end < cfg.iterations:
         return TrainResult(last, "", end, history, start, seconds, meta)
 

@@ -421,6 +421,9 @@ def register(result: TrainResult, ledger_url: str) -> int:
     from mpreg.ledger.store import Ledger
 
     m = result.meta
+    config = m["config"]
+    if m.get("training_mode"):  # an ensemble member: the ledger row says how it was trained
+        config = {**config, "training_mode": m["training_mode"]}
     with Ledger.open(ledger_url) as lg:
         return lg.register_checkpoint(
             sha256=result.sha256,
@@ -428,7 +431,7 @@ def register(result: TrainResult, ledger_url: str) -> int:
             training_seed=m["training_seed"],
             demos_sha256=m["demos_sha256"] or None,
             weights=m["weights"],
-            config=m["config"],
+            config=config,
             iterations=m["iterations"],
             path=str(Path(result.checkpoint).resolve()),
             software_version=m["software_version"],

@@ -46,3 +46,22 @@ def ledger_path(tmp_path):
     ledger = build_ledger(path)
     ledger.close()
     return path
+
+
+def v3_reconstruct(db_path):
+    """Run docs/results/reconstruct_ledger.py's ``reconstruct`` (loaded by path: docs/ is no
+    package) and return its URL: study v3's trials in a ledger with their locked protocol."""
+    import importlib.util
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[2] / "docs" / "results" / "reconstruct_ledger.py"
+    spec = importlib.util.spec_from_file_location("mpreg_v3_reconstruct", src)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.reconstruct(db_path)
+
+
+@pytest.fixture(scope="session")
+def v3_url(tmp_path_factory):
+    """A reconstructed study v3 ledger (960 trials, 15 runs, the locked v3 protocol)."""
+    return v3_reconstruct(tmp_path_factory.mktemp("v3") / "v3.db")

@@ -24,8 +24,11 @@ def record(
         bool, typer.Option("--progress/--no-progress", help="Progress bar on stderr.")
     ] = True,
 ) -> None:
-    """Record N successful demonstrations; prints the dataset hash on stdout."""
-    from mpreg.sim.demos import record_demos
+    """Record N successful demonstrations; prints the dataset hash on stdout.
+
+    When mpreg ships a dataset of the same recipe (data/demos/), says on stderr whether this
+    recording is bit-identical to it, within tolerance (max abs difference) or different."""
+    from mpreg.sim.demos import compare_demos, load_demos, record_demos, shipped_for_recipe
 
     ds = record_demos(
         out,
@@ -38,6 +41,11 @@ def record(
     )
     tries = len(ds.attempts)
     note(f"wrote {len(ds)} episodes ({tries} attempts) to {out}")
+    shipped = shipped_for_recipe(n, seed, condition, obs_mode, image_size)
+    if shipped is not None:
+        cmp = compare_demos(ds, load_demos(shipped.path))
+        note(f"compared with the shipped data/demos/{shipped.name} ({shipped.sha256[:12]}...): "
+             f"{cmp.line()}")  # fmt: skip
     typer.echo(ds.sha256)
 
 

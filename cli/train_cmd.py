@@ -13,7 +13,14 @@ from mpreg.ledger.defaults import LEDGER_ENV
 
 
 def train_command(
-    demos: Annotated[Path, typer.Option("--demos", help="Demonstration dataset directory.")],
+    demos: Annotated[
+        Path | None,
+        typer.Option(
+            "--demos",
+            help="Demonstration dataset directory (with --locked, default: the shipped copy of "
+            "the protocol's pinned dataset).",
+        ),
+    ] = None,
     setting: Annotated[
         str | None,
         typer.Option(
@@ -70,7 +77,7 @@ def train_command(
     from mpreg.policy.config import check_setting
     from mpreg.policy.config import preset as get_preset
 
-    if not demos.exists():
+    if demos is not None and not demos.exists():
         raise MpregError(f"demonstrations directory not found: {demos}")
     if locked:
         if ledger is None or setting is not None or seed is not None:
@@ -91,6 +98,8 @@ def train_command(
         return
     if setting is None or seed is None:
         raise MpregError("give --setting and --seed (or --locked to train a locked protocol)")
+    if demos is None:
+        raise MpregError("give --demos DIR (a dataset from mpreg demos record)")
     check_setting(setting)
     preset = preset or "cpu"
     overrides: dict[str, object] = {}

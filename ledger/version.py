@@ -14,3 +14,22 @@ def software_version() -> str:
         return version("mpreg")
     except PackageNotFoundError:  # pragma: no cover - only outside an installed checkout
         return "unknown"
+
+
+# the libraries whose versions decide a recording's or a training's bytes (docs/sim.md)
+LIBRARIES = ("mpreg", "numpy", "mujoco", "torch", "scipy")
+
+
+def library_versions() -> dict[str, str]:
+    """Python's and the deciding libraries' installed versions, read from package metadata
+    (nothing is imported), for checkpoints, datasets and results."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in LIBRARIES:
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out

@@ -6,7 +6,7 @@ A policy checkpoint is one ``torch.save`` file (a dict, loadable with ``weights_
      "meta": {setting, weights{bc,jerk,curvature,generic,eqv}, training_seed, demos_sha256,
               iterations, config (TrainConfig as a dict), normalization{state, action},
               layout{names, ee_pos, groups}, state_dim, obs_mode, software_version,
-              loss_history [...]},
+              libraries{python, mpreg, numpy, mujoco, torch, scipy}, loss_history [...]},
      "state_dict": EMA weights (normalisation buffers included)}
 
 It holds no timestamps, so the same training (same seed, data and config) yields the same
@@ -26,7 +26,10 @@ from typing import Any
 import numpy as np
 
 from mpreg.ledger.errors import MpregError
-from mpreg.ledger.version import software_version  # noqa: F401 - one place, re-exported
+from mpreg.ledger.version import (
+    library_versions,
+    software_version,  # noqa: F401 - one place, re-exported
+)
 
 FORMAT = "mpreg-policy/1"
 
@@ -55,9 +58,12 @@ def save_policy(path: Path, model: Any, meta: dict[str, Any]) -> str:
 
     The meta is canonicalised through JSON first: pickle memoises shared objects by
     identity, so equal-but-differently-shared metas (e.g. after a resume) would otherwise
-    give different bytes.
+    give different bytes. The library versions that made it are recorded in
+    ``meta["libraries"]`` (kept when the meta already carries them).
     """
-    meta = json.loads(json.dumps(meta))
+    meta = json.loads(
+        json.dumps({**meta, "libraries": meta.get("libraries") or library_versions()})
+    )
     sd = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     atomic_save({"format": FORMAT, "meta": meta, "state_dict": sd}, path)
     return checkpoint_sha256(path)

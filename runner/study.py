@@ -16,7 +16,7 @@ from mpreg.ledger.errors import MpregError
 
 def train_protocol(
     ledger_url: str,
-    demos_dir: str | Path,
+    demos_dir: str | Path | None,
     out_root: str | Path,
     preset_name: str | None = None,
     iterations: int | None = None,
@@ -28,6 +28,7 @@ def train_protocol(
 
     Checkpoints already registered for a (setting, seed) with the protocol's weights are kept:
     rerunning after an interruption trains only what is missing (and resumes a partial run).
+    ``demos_dir`` None: the shipped copy of the protocol's pinned demonstrations (data/demos/).
     """
     from mpreg.ledger.protocol import locked_protocol
     from mpreg.ledger.store import Ledger
@@ -38,6 +39,9 @@ def train_protocol(
         locked = locked_protocol(lg)
         have = [c for c in lg.checkpoints() if not c["external"]]
     protocol = locked.protocol
+    from mpreg.sim.demos import demos_for_protocol
+
+    demos_dir = demos_for_protocol(protocol.design.demos_sha256, demos_dir)
     name = preset_name or protocol.design.policy_preset
     cfg = preset(name, **({"iterations": iterations} if iterations else {}))
     if cfg.policy.obs_mode != protocol.design.observation:

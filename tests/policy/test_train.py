@@ -40,6 +40,10 @@ def test_checkpoint_records_the_run_and_acts(smoke_run, demos):
     assert meta["iterations"] == 60
     assert meta["config"] == cfg.to_dict()
     assert meta["software_version"]
+    from mpreg.ledger.version import library_versions
+
+    assert meta["libraries"] == library_versions()
+    assert {"python", "numpy", "mujoco", "torch"} <= set(meta["libraries"])
     assert set(meta["normalization"]) == {"state", "action"}
     runner = load_policy(res.checkpoint)
     assert runner.meta["sha256"] == res.sha256

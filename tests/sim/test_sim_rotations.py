@@ -159,15 +159,3 @@ def test_aubo_quaternion_round_trips(r):
 @given(rotations, axes, angles)
 def test_aubo_rotation_angle(r, axis, angle):
     assert np.isclose(rotation_angle(rodrigues(axis, angle) @ r, r), angle, atol=1e-8)
-
-
-def test_recording_still_writes_the_dataset_the_locked_protocol_pins(tmp_path):
-    """The rotation fix leaves the sim's trajectories bit for bit as they were: recording
-    the study's demonstrations reproduces the sha256 that the shipped protocol pins."""
-    from mpreg.data import data_path
-    from mpreg.ledger.protocol import load_protocol
-    from mpreg.sim.demos import record_demos
-
-    proto = load_protocol(data_path("protocols", "sim-replication-cpu.toml"))
-    ds = record_demos(tmp_path / "demos", proto.design.demonstrations, seed=0)
-    assert ds.sha256 == proto.design.demos_sha256

@@ -92,6 +92,7 @@ def protocol_dict(p: Protocol) -> dict[str, Any]:
             "secondary_adjustment": p.analysis.secondary_adjustment,
             "consistency_alpha": p.analysis.consistency_alpha,
             "original_counts": p.analysis.original_counts,
+            **p.analysis.declared(),  # optional keys, only when set: shipped hashes unchanged
         },
         "provenance": {"our_choices": list(p.our_choices)},
     }

@@ -175,11 +175,33 @@ class SampleSize:
     rationale: str = ""
 
 
+ANALYSIS_UNITS = ("trial", "run")
+RUN_TESTS = ("permutation", "glmm", "cr2")  # analysis.primary_test when unit = "run"
+
+
 @dataclass(frozen=True)
 class Analysis:
     secondary_adjustment: str = "holm"
     consistency_alpha: float = 0.05
     original_counts: str = "paper/fig2_counts.csv"  # under mpreg.data
+    # optional (absent: today's trial-level reading; canonical text lists them only if set)
+    unit: str = "trial"  # the unit of inference: "trial" or "run" (the training run)
+    primary_test: str = ""  # with unit "run": permutation | glmm | cr2 ("" = permutation)
+    equivalence_margin: float | None = None  # TOST margin for the primary, proportion points
+    original_effect: float | None = None  # the original's primary effect (proportion points)
+
+    def declared(self) -> dict[str, Any]:
+        """The optional keys that are set (what canonical text adds; empty by default)."""
+        out: dict[str, Any] = {}
+        if self.unit != "trial":
+            out["unit"] = self.unit
+        if self.primary_test:
+            out["primary_test"] = self.primary_test
+        if self.equivalence_margin is not None:
+            out["equivalence_margin"] = self.equivalence_margin
+        if self.original_effect is not None:
+            out["original_effect"] = self.original_effect
+        return out
 
 
 @dataclass(frozen=True)

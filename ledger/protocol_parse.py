@@ -19,12 +19,14 @@ from mpreg.ledger.protocol_model import (
     ACTS_ON,
     ADJUSTMENTS,
     ALTERNATIVES,
+    ANALYSIS_UNITS,
     ANY_DEMOS,
     DEFAULT_ACTS_ON,
     INTERRUPTION_RULES,
     INTERVALS,
     OBSERVATIONS,
     REGULARIZERS,
+    RUN_TESTS,
     STOPPING_RULES,
     TESTS,
     WEIGHT_KEYS,
@@ -477,7 +479,21 @@ def _analysis(root: _Table) -> Analysis:
             "consistency_alpha", da.consistency_alpha, positive=True, below=0.5
         ),
         original_counts=an_t.str("original_counts", da.original_counts),
+        unit=an_t.str("unit", da.unit, ANALYSIS_UNITS),
+        primary_test=an_t.str("primary_test", "", RUN_TESTS) if an_t.has("primary_test") else "",
+        equivalence_margin=(
+            an_t.num("equivalence_margin", positive=True, below=1.0)
+            if an_t.has("equivalence_margin")
+            else None
+        ),
+        original_effect=(
+            an_t.num("original_effect", minimum=-1.0, below=1.0)
+            if an_t.has("original_effect")
+            else None
+        ),
     )
+    if analysis.primary_test and analysis.unit != "run":
+        raise _err(an_t.key("primary_test"), 'is a run-level test: needs unit = "run"')
     an_t.done()
     return analysis
 

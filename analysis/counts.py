@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mpreg.ledger.errors import MpregError
+from mpreg.ledger.errors import MpregError, display_url
 from mpreg.ledger.vocabulary import order_settings, setting_label
 
 COUNT_COLUMNS = ("setting", "successes", "trials")
@@ -270,6 +270,7 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
     from mpreg.ledger.vocabulary import METRICS
 
     ledger = Ledger.open(url, read_only=True)
+    shown = display_url(ledger.url)  # the URL as messages and the report show it
     try:
         scope = trial_scope(ledger, all_trials=all_trials)
     except BaseException:
@@ -280,15 +281,15 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
     if recorded == 0:
         ledger.close()
         if scope.recorded == 0:
-            raise MpregError(f"ledger {ledger.url} has no trials")
+            raise MpregError(f"ledger {shown} has no trials")
         if scope.mode == "all":  # every trial is a rehearsal: never study evidence
             raise MpregError(
-                f"ledger {ledger.url}: all {scope.recorded} of its trials are rehearsals (the "
+                f"ledger {shown}: all {scope.recorded} of its trials are rehearsals (the "
                 "real-robot path on the AUBO simulator), never study evidence"
             )
         why = "; ".join(f"{n} {k}" for k, n in scope.left_out.items())
         raise MpregError(
-            f"ledger {ledger.url}: none of its {scope.recorded} trials belongs to locked "
+            f"ledger {shown}: none of its {scope.recorded} trials belongs to locked "
             f"protocol {scope.protocol['id']} ({why}); --all-trials analyses every trial but "
             "rehearsals"
         )
@@ -314,7 +315,7 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
         r["label"] = setting_label(r["setting"])
     if not conditions:
         ledger.close()
-        raise MpregError(f"ledger {ledger.url}: every trial is excluded by a correction")
+        raise MpregError(f"ledger {shown}: every trial is excluded by a correction")
     totals = _totals(conditions)
     extra = {}
     for r in by_cond.values():
@@ -325,7 +326,7 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
         t.update(extra[t["setting"]])
     return Dataset(
         "ledger",
-        f"ledger {ledger.url} (trial-level; corrections applied)",
+        f"ledger {shown} (trial-level; corrections applied)",
         totals,
         conditions=conditions,
         cells=[c for c in cells if c["trials"] > 0],

@@ -64,7 +64,9 @@ def init(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
         n, _ = lg.head()
         quoted = lg.quoted_head()
         meta = lg.meta()
-    note(f"ledger {ledger}: schema version {meta['schema_version']}, {n} trials")
+    from mpreg.ledger.errors import display_url
+
+    note(f"ledger {display_url(ledger)}: schema version {meta['schema_version']}, {n} trials")
     typer.echo(quoted)
 
 

@@ -427,9 +427,10 @@ def _ledger_icc(url: str) -> tuple[float, tuple[float, float], str]:
     from mpreg.analysis import counts as C
     from mpreg.analysis.icc import training_run_icc
     from mpreg.analysis.runs import training_runs
-    from mpreg.ledger.errors import MpregError
+    from mpreg.ledger.errors import MpregError, display_url
 
     ds = C.from_ledger(url)
+    url = display_url(url)  # only shown from here on
     try:
         ckpts = {int(c["id"]): c for c in ds.ledger.checkpoints()}
         tr = training_runs(ds.cells, ckpts, [r["setting"] for r in ds.settings])

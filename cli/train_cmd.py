@@ -73,7 +73,7 @@ def train_command(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train a diffusion policy; prints the checkpoint path and its sha256 on stdout."""
-    from mpreg.ledger.errors import MpregError
+    from mpreg.ledger.errors import MpregError, display_url
     from mpreg.policy.config import check_setting
     from mpreg.policy.config import preset as get_preset
 
@@ -93,7 +93,7 @@ def train_command(
             progress=not quiet,
             workers=workers,
         )
-        note(f"{len(ids)} checkpoints registered in {ledger}")
+        note(f"{len(ids)} checkpoints registered in {display_url(ledger)}")
         sys.stdout.write("".join(f"{i}\n" for i in ids))
         return
     if setting is None or seed is None:
@@ -116,7 +116,7 @@ def train_command(
     if result.resumed_from:
         note(f"resumed at iteration {result.resumed_from}")
     if ledger:
-        note(f"registered in {ledger}")
+        note(f"registered in {display_url(ledger)}")
     sys.stdout.write(f"{result.checkpoint}\t{result.sha256}\n")
 
 

@@ -16,7 +16,7 @@ from sqlalchemy import update
 from sqlalchemy.engine import Connection, Engine
 
 from mpreg.ledger import schema as S
-from mpreg.ledger.errors import LedgerError
+from mpreg.ledger.errors import LedgerError, display_url
 
 Migration = Callable[[Connection], None]
 
@@ -131,7 +131,8 @@ def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
     version, for reading it without writing the file (PostgreSQL: refused, clearly)."""
     if engine.dialect.name != "sqlite":
         raise LedgerError(
-            f"ledger {url} has schema version {found} (this mpreg: {S.SCHEMA_VERSION}) and was "
+            f"ledger {display_url(url)} has schema version {found} (this mpreg: "
+            f"{S.SCHEMA_VERSION}) and was "
             "opened read-only: run a write command once (e.g. `mpreg ledger init`) to migrate it"
         )
     import sqlite3

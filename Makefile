@@ -10,7 +10,7 @@ OUT    ?= out
 $(STAMP): pyproject.toml constraints.txt
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (apt-get install python3.11 python3.11-venv)"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip -c constraints.txt "setuptools>=69" wheel
+	$(BIN)/python -m pip install -q --upgrade pip -c constraints.txt "setuptools>=77.0.3" wheel
 	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0
 	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev,postgres,ray]"
 	touch $(STAMP)

@@ -89,6 +89,23 @@ def run(
     operator: Annotated[str | None, typer.Option(help="Who runs the trials (real robot).")] = (
         None
     ),
+    policy: Annotated[
+        str | None,
+        typer.Option(
+            "--policy",
+            help="A foreign policy factory, MODULE:FACTORY or FILE.py:FACTORY "
+            "(mpreg.runner.policy_api): run the locked schedule with the slots whose checkpoint "
+            "was registered for it under it; with --checkpoint FILE and --setting, register "
+            "that file first.",
+        ),
+    ] = None,
+    training_run: Annotated[
+        int, typer.Option(help="--policy --checkpoint: the training run the file is (0-based).")
+    ] = 0,
+    demos_sha256: Annotated[
+        str | None,
+        typer.Option(help="--policy --checkpoint: sha256 of the demonstrations it was trained on."),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
     fmt: FormatOpt = Format.json,
     ledger: LedgerOpt = DEFAULT_LEDGER,
@@ -101,7 +118,10 @@ def run(
 
     adhoc = [setting, condition, trials, checkpoint]
     with Ledger.open(ledger) as lg:
-        if any(v is not None for v in adhoc):
+        if policy is not None:
+            plan = _plan_foreign(lg, policy, checkpoint, setting, condition, trials, runner,
+                                 training_run, demos_sha256, limit, reclaim)  # fmt: skip
+        elif any(v is not None for v in adhoc):
             if any(v is None for v in adhoc):
                 raise fail(
                     "an ad-hoc sweep needs --setting, --condition, --trials and --checkpoint"
@@ -109,8 +129,15 @@ def run(
             plan = plan_adhoc(lg, setting, condition, trials, checkpoint, seed=seed)
         else:
             plan = plan_schedule(lg, limit=limit, reclaim=reclaim)
+        if plan.other_policy:
+            note(
+                f"left out {plan.other_policy} pending slot(s) whose checkpoint runs under "
+                + ("another foreign policy" if policy else "a foreign policy (--policy)")
+            )
         if not plan.specs and not plan.interrupted:
-            if plan.held:
+            if plan.other_policy and not plan.held:
+                note("nothing to run under this policy")
+            elif plan.held:
                 note(f"nothing to run: {plan.held} pending slot(s) are held by other runners")
             else:
                 note("nothing to run: every scheduled slot is logged")
@@ -170,6 +197,50 @@ def run(
     if stopped is not None:
         note(f"{stopped[1]}; rerun to continue")
         sys.exit(stopped[0])
+
+
+def _plan_foreign(
+    lg: Any,
+    policy: str,
+    checkpoint: str | None,
+    setting: str | None,
+    condition: str | None,
+    trials: int | None,
+    runner: RunnerKind,
+    training_run: int,
+    demos_sha256: str | None,
+    limit: int | None,
+    reclaim: bool,
+) -> Any:
+    """`mpreg run --policy`: register the foreign checkpoint (if given), plan its slots."""
+    from mpreg.ledger.protocol import locked_protocol
+    from mpreg.runner.plan import plan_schedule
+    from mpreg.runner.policy_api import (
+        load_factory,
+        normalise_factory,
+        register_foreign_checkpoint,
+    )
+
+    if condition is not None or trials is not None:
+        raise fail("--policy runs the locked schedule; it takes no --condition or --trials")
+    if runner is not RunnerKind.sim:
+        raise fail("--policy runs trials in simulation (--runner sim)")
+    ref = normalise_factory(policy)
+    load_factory(ref)  # an unimportable factory is refused before anything is written
+    if checkpoint is not None:
+        if setting is None:
+            names = locked_protocol(lg).protocol.setting_names
+            if len(names) != 1:
+                raise fail("--policy --checkpoint FILE needs --setting (the cell the file is)")
+            setting = names[0]
+        row = register_foreign_checkpoint(lg, ref, checkpoint, setting, training_run, demos_sha256)
+        note(
+            f"checkpoint {row['sha256'][:12]} registered: setting {setting}, training run "
+            f"{training_run}, policy {ref}"
+        )
+    elif setting is not None:
+        raise fail("--setting with --policy names the cell of a --checkpoint FILE")
+    return plan_schedule(lg, limit=limit, reclaim=reclaim, policy=ref)
 
 
 def _emit_summary(fmt: Format, doc: dict[str, Any]) -> None:

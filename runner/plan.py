@@ -32,6 +32,7 @@ class TrialSpec:
     protocol_id: int | None = None
     env: dict[str, Any] = field(default_factory=dict)  # EnvConfig keyword arguments
     run_params: dict[str, Any] = field(default_factory=dict)
+    policy: str | None = None  # a foreign policy's factory (`runner.policy_api`); None: mpreg's
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -50,6 +51,7 @@ class Plan:
     claimant: Claimant | None = None  # who claims the slots (None: this process, at run time)
     reclaim: bool = False  # take over claims of runners on other hosts (stated gone)
     held: int = 0  # pending slots left out because another live runner holds them
+    other_policy: int = 0  # pending slots left out: their checkpoint runs under another policy
 
 
 def _env_kwargs(
@@ -69,17 +71,41 @@ def _weights_match(declared: dict[str, float], stored: dict[str, float] | None) 
     )
 
 
-def resolve_checkpoints(ledger: Ledger, protocol) -> dict[tuple[str, int], dict[str, Any]]:
+def _policy_of(ck: dict[str, Any]) -> str | None:
+    """The foreign policy factory a checkpoint was registered to run under (None: mpreg's)."""
+    from mpreg.runner.policy_api import checkpoint_policy
+
+    return checkpoint_policy(ck)
+
+
+def _latest_policies(ledger: Ledger, protocol) -> dict[tuple[str, int], str | None]:
+    """(setting, training run) -> the policy factory of the checkpoint the cell would run."""
+    cks = [c for c in ledger.checkpoints() if not c["external"]]
+    out: dict[tuple[str, int], str | None] = {}
+    for s in protocol.settings:
+        for run in range(protocol.design.training_runs_per_setting):
+            seed = protocol.training_seed(run)
+            found = [c for c in cks if c["setting"] == s.name and c["training_seed"] == seed]
+            out[(s.name, run)] = _policy_of(found[-1]) if found else None
+    return out
+
+
+def resolve_checkpoints(
+    ledger: Ledger, protocol, cells: set[tuple[str, int]] | None = None
+) -> dict[tuple[str, int], dict[str, Any]]:
     """Map (setting, training run) to the registered checkpoint the protocol calls for.
 
     A slot's checkpoint is the one registered for its setting with the training seed of its
     training run; its weights (and demonstration hash, when the protocol pins one) must be the
-    protocol's. Anything else is refused before a single trial runs.
+    protocol's. Anything else is refused before a single trial runs. ``cells`` limits the
+    mapping to the cells a run needs (None: every cell).
     """
     by_key: dict[tuple[str, int], dict[str, Any]] = {}
     cks = [c for c in ledger.checkpoints() if not c["external"]]
     for s in protocol.settings:
         for run in range(protocol.design.training_runs_per_setting):
+            if cells is not None and (s.name, run) not in cells:
+                continue
             seed = protocol.training_seed(run)
             found = [c for c in cks if c["setting"] == s.name and c["training_seed"] == seed]
             if not found:
@@ -110,11 +136,16 @@ def plan_schedule(
     limit: int | None = None,
     claimant: Claimant | None = None,
     reclaim: bool = False,
+    policy: str | None = None,
 ) -> Plan:
     """Specs for the pending slots of the locked protocol's schedule, in run order.
 
     Slots another live runner holds are left out (``ledger.claims``); the session claims each
     planned slot before running it and skips any that another runner took in the meantime.
+    ``policy`` (a foreign policy factory, ``runner.policy_api``): the slots whose checkpoint
+    was registered to run under it are planned too (their specs carry the factory), in
+    schedule order with mpreg's own; without it, such slots are left out. Slots of a
+    checkpoint registered under another factory are left out (``Plan.other_policy``).
     """
     from mpreg.ledger.protocol import load_protocol
 
@@ -131,11 +162,17 @@ def plan_schedule(
     interrupted = set(ledger.interrupted_slots(pid, me, reclaim)) if rule == "record" else set()
     held = ledger.held_slots(pid, me, reclaim)
     pending = [s for s in ledger.pending_slots(pid) if s["id"] not in held]
+    policies = _latest_policies(ledger, protocol) if pending else {}
+    runs_under = {k: v for k, v in policies.items() if v in (None, policy)}
+    mine = [s for s in pending if (s["setting"], int(s["training_run"])) in runs_under]
+    other_policy = len(pending) - len(mine)
+    pending = mine
     if limit is not None:  # the limit counts slots to run; interrupted ones are only recorded
         runnable = [s for s in pending if s["id"] not in interrupted][:limit]
         pending = [s for s in pending if s["id"] in interrupted] + runnable
         pending.sort(key=lambda s: s["position"])
-    cks = resolve_checkpoints(ledger, protocol) if pending else {}
+    cells = {(s["setting"], int(s["training_run"])) for s in pending}
+    cks = resolve_checkpoints(ledger, protocol, cells) if pending else {}
     specs: list[TrialSpec] = []
     lost: list[TrialSpec] = []
     for slot in pending:
@@ -150,9 +187,10 @@ def plan_schedule(
             env=_env_kwargs(protocol.env_criteria(), cond.name, cond.magnitudes,
                             protocol.design.observation),
             run_params=protocol.run_params(cond.name, row["sha256"]),
+            policy=runs_under[(slot["setting"], int(slot["training_run"]))],
         ))  # fmt: skip
     return Plan(specs, pid, rule, lost, len(slots), protocol.blinding.enabled, me, reclaim,
-                held=len(held))  # fmt: skip
+                held=len(held), other_policy=other_policy)  # fmt: skip
 
 
 def plan_adhoc(

@@ -47,6 +47,38 @@ def load_verified_policy(path: str, sha256: str, setting: str) -> Any:
     return _POLICIES[path]
 
 
+def load_verified_foreign(factory: str, path: str, sha256: str) -> Any:
+    """Build a foreign policy (``runner.policy_api``) from its checkpoint file after checking
+    the file's hash against the ledger's (cached per factory and file, re-hashed on change)."""
+    from mpreg.policy.checkpoint import checkpoint_sha256
+    from mpreg.runner.policy_api import build_policy
+
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise MpregError(f"checkpoint file not found: {path}") from None
+    key = (path, sha256, st.st_mtime_ns, st.st_size)
+    cache = f"{factory}|{path}"
+    if key not in _VERIFIED:
+        actual = checkpoint_sha256(path)
+        if actual != sha256:
+            raise MpregError(
+                f"checkpoint {path} has sha256 {actual[:12]}, the ledger expects {sha256[:12]}"
+            )
+        _VERIFIED.add(key)
+        _POLICIES.pop(cache, None)
+    if cache not in _POLICIES:
+        _POLICIES[cache] = build_policy(factory, path)
+    return _POLICIES[cache]
+
+
+def policy_for(spec: TrialSpec) -> Any:
+    """The policy a spec runs: mpreg's checkpoint loader, or the spec's foreign factory."""
+    if spec.policy:
+        return load_verified_foreign(spec.policy, spec.checkpoint_path, spec.checkpoint_sha256)
+    return load_verified_policy(spec.checkpoint_path, spec.checkpoint_sha256, spec.setting)
+
+
 def _env_for(env_kwargs: dict[str, Any]):
     import json
 
@@ -93,12 +125,12 @@ def init_worker(threads: int = 1) -> None:
 def prepare_sim_trial(spec: TrialSpec) -> None:
     """Check and load a spec's checkpoint in this process before its slot is marked started,
     so a refused checkpoint never leaves a started slot behind (cached per checkpoint file)."""
-    load_verified_policy(spec.checkpoint_path, spec.checkpoint_sha256, spec.setting)
+    policy_for(spec)
 
 
 def run_sim_trial(spec: TrialSpec) -> dict[str, Any]:
     """Execute one trial in simulation and return the ledger record for it."""
-    policy = load_verified_policy(spec.checkpoint_path, spec.checkpoint_sha256, spec.setting)
+    policy = policy_for(spec)
     env = _env_for(spec.env)
     started = _now()
     outcome = rollout(policy, env, spec.seed)

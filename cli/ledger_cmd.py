@@ -82,6 +82,12 @@ def import_(
         added = import_csv(lg, file)
         quoted = lg.quoted_head()
     note(f"imported {len(added)} trials from {file}")
+    note(
+        "note: imported rows start a new hash chain here (new recorded times and hashes, and "
+        "no run parameters, protocol or slot unless the CSV carries them): heads quoted for "
+        "the ledger the CSV came from do not apply; audit that ledger from its archive "
+        "(`mpreg ledger verify --archive FILE --expect-file HEADS`)"
+    )
     typer.echo(quoted)
 
 
@@ -90,9 +96,30 @@ def export(
     fmt: Annotated[ExportFormat, typer.Option("--format", "-f")] = ExportFormat.csv,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="File (default stdout).")] = None,
     ledger: LedgerOpt = DEFAULT_LEDGER,
+    archive: Annotated[
+        Path | None,
+        typer.Option(
+            "--archive",
+            dir_okay=False,
+            help="Instead: write a full-fidelity, self-verifying archive of the whole ledger "
+            "(every table, hash, timestamp; `verify --archive` checks it); prints the head.",
+        ),
+    ] = None,
 ) -> None:
     """Export trials as recorded, in the columns `import` reads (so an export imports back)."""
     from mpreg.ledger.csvio import export_rows, write_export
+
+    if archive is not None:
+        from mpreg.ledger.archive import export_archive
+        from mpreg.ledger.errors import MpregError
+
+        if out is not None:
+            raise MpregError("give --archive or --out, not both")
+        manifest = export_archive(ledger, archive)
+        size = manifest["sqlite_bytes"]
+        note(f"archived {manifest['source']} to {archive} ({size} bytes of SQLite)")
+        typer.echo(manifest["heads"][0])
+        return
 
     with _open(ledger, read_only=True) as lg:
         rows = export_rows(lg)
@@ -172,6 +199,10 @@ def verify(
         typer.Option(help="Heads to expect, one a line, as `head --all` wrote them (- : stdin)."),
     ] = None,
     ledger: LedgerOpt = DEFAULT_LEDGER,
+    archive: Annotated[
+        Path | None,
+        typer.Option("--archive", dir_okay=False, help="Verify a ledger archive instead."),
+    ] = None,
 ) -> None:
     """Recompute the hash chains; exit 1 and name the first bad row if they do not hold."""
     from mpreg.ledger.errors import CorruptLedgerError
@@ -183,6 +214,19 @@ def verify(
         text = sys.stdin.read() if str(expect_file) == "-" else expect_file.read_text()
         expected += text.splitlines()
     parse_expected_heads(expected)  # a malformed head is a one-line error before opening
+    if archive is not None:
+        from mpreg.ledger.archive import ArchiveError, verify_archive
+
+        try:
+            v = verify_archive(archive, expected)
+        except ArchiveError as exc:
+            sys.stderr.write(f"mpreg: ledger verify FAILED: {exc}\n")
+            raise typer.Exit(1) from None
+        if not v.ok:
+            sys.stderr.write(f"mpreg: ledger verify FAILED: archive {archive}: {v.message}\n")
+            raise typer.Exit(1)
+        typer.echo(f"ok {v.quoted}")
+        return
     try:
         with Ledger.open_for_reading(ledger, verify=True) as lg:
             res = lg.verify(expect=expected)

@@ -28,10 +28,23 @@ from mpreg.cli.common import (
 app = App(help="Preregistered replication: lock a protocol, schedule, check, verdict, power.")
 
 
-def _open(url: str, create: bool = False, reading: bool = False):
+ArchiveOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--archive", dir_okay=False, help="Read a ledger archive (`ledger export --archive`)."
+    ),
+]
+
+
+def _open(url: str, create: bool = False, reading: bool = False, archive: Path | None = None):
     """Open the ledger; ``reading``: for a command that only reads and verifies it (works
-    on a read-only medium)."""
+    on a read-only medium); ``archive``: a private copy of an archive's ledger instead."""
     from mpreg.ledger.store import Ledger
+
+    if archive is not None:
+        from mpreg.ledger.archive import archive_ledger
+
+        return archive_ledger(archive)
 
     if reading:
         return Ledger.open_for_reading(url, verify=True)
@@ -142,6 +155,7 @@ def check(
     ] = None,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
+    archive: ArchiveOpt = None,
 ) -> None:
     """List every deviation from the locked protocol; exit 1 on any violation."""
     from mpreg.analysis.conformance import check as run_check
@@ -149,7 +163,7 @@ def check(
     from mpreg.ledger.errors import MpregError
     from mpreg.ledger.protocol import locked_protocol
 
-    with _open(ledger, reading=True) as lg:
+    with _open(ledger, reading=True, archive=archive) as lg:
         devs = run_check(lg, protocol_id)
         try:
             lp = locked_protocol(lg, protocol_id)
@@ -212,12 +226,13 @@ def verdict(
     protocol_id: Annotated[int | None, typer.Option("--protocol-id")] = None,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
+    archive: ArchiveOpt = None,
 ) -> None:
     """The preregistered primary and secondary analyses, compared with the original study."""
     from mpreg.analysis.verdict import VerdictRefused
     from mpreg.analysis.verdict import verdict as run_verdict
 
-    with _open(ledger, reading=True) as lg:
+    with _open(ledger, reading=True, archive=archive) as lg:
         try:
             result = run_verdict(lg, protocol_id, allow_deviations=allow_deviations)
         except VerdictRefused as exc:

@@ -4,6 +4,7 @@ differences, the trial-level model and Fig. 2. Heavy libraries are imported insi
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from enum import Enum
 from pathlib import Path
@@ -67,10 +68,19 @@ def register(app: App) -> None:
         confidence: Annotated[
             float, typer.Option("--confidence", help="Two-sided confidence level.")
         ] = 0.95,
+        archive: Annotated[
+            Path | None,
+            typer.Option(
+                "--archive",
+                help="Read a ledger archive (`ledger export --archive`), read-only; the report "
+                "names the ledger it was exported from.",
+                dir_okay=False,
+            ),
+        ] = None,
     ) -> None:
         """Analyse success counts: Wilson intervals, 2 x 2 decomposition, pairwise, Fig. 2."""
-        if sum((ledger is not None, counts is not None, paper)) > 1:
-            raise MpregError("give one input: --ledger, --counts or --paper")
+        if sum((ledger is not None, counts is not None, paper, archive is not None)) > 1:
+            raise MpregError("give one input: --ledger, --archive, --counts or --paper")
         if all_trials and (counts is not None or paper):
             raise MpregError("--all-trials applies to ledger input only")
         from mpreg.analysis import counts as C
@@ -78,10 +88,18 @@ def register(app: App) -> None:
         from mpreg.analysis.intervals import check_confidence
 
         confidence = check_confidence(confidence)
+        stack = contextlib.ExitStack()
         if paper:
             ds = C.from_paper()
         elif counts is not None:
             ds = C.from_counts_csv(counts)
+        elif archive is not None:  # a private copy; named as the ledger it was exported from
+            from mpreg.ledger.archive import opened_archive
+            from mpreg.ledger.errors import display_url
+
+            arc = stack.enter_context(opened_archive(archive))
+            ds = C.from_ledger(arc.url, all_trials=all_trials)
+            ds.source = ds.source.replace(display_url(arc.url), arc.source, 1)
         else:
             ds = C.from_ledger(ledger, all_trials=all_trials)
         try:
@@ -89,6 +107,7 @@ def register(app: App) -> None:
         finally:
             if ds.ledger is not None:
                 ds.ledger.close()
+            stack.close()
         if out is not None:
             written = R.write(doc, out)
             note(f"wrote {len(written)} files to {out}")

@@ -70,6 +70,22 @@ def init(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     typer.echo(quoted)
 
 
+@app.command("upgrade")
+def upgrade(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
+    """Migrate an older ledger to this mpreg's schema: it must verify first (and after),
+    in one transaction; a no-op on a current ledger. Nothing else ever migrates a file."""
+    from mpreg.ledger.store import Ledger
+
+    found, now = Ledger.upgrade(ledger)
+    with Ledger.open(ledger, read_only=True) as lg:
+        quoted = lg.quoted_head()
+    if found == now:
+        note(f"ledger {ledger}: already at schema version {now}; nothing to do")
+    else:
+        note(f"ledger {ledger}: upgraded from schema version {found} to {now}, verified")
+    typer.echo(quoted)
+
+
 @app.command("import")
 def import_(
     file: Annotated[Path, typer.Argument(help="Trial CSV (see README for columns).")],
@@ -205,7 +221,7 @@ def verify(
     ] = None,
 ) -> None:
     """Recompute the hash chains; exit 1 and name the first bad row if they do not hold."""
-    from mpreg.ledger.errors import CorruptLedgerError
+    from mpreg.ledger.errors import CorruptLedgerError, UnverifiedLedgerError
     from mpreg.ledger.store import Ledger
     from mpreg.ledger.verify import parse_expected_heads
 
@@ -231,7 +247,7 @@ def verify(
         with Ledger.open_for_reading(ledger, verify=True) as lg:
             res = lg.verify(expect=expected)
             quoted = lg.quoted_head() if res.ok else ""
-    except CorruptLedgerError as exc:
+    except (CorruptLedgerError, UnverifiedLedgerError) as exc:
         sys.stderr.write(f"mpreg: ledger verify FAILED: {exc}\n")
         raise typer.Exit(1) from None
     if not res.ok:

@@ -1,6 +1,7 @@
 """One engine factory from a URL, with the durability settings each backend needs.
 
-SQLite: WAL journal, ``synchronous=FULL``, a busy timeout, foreign keys on, and every write
+SQLite: WAL journal, ``synchronous=FULL``, a busy timeout, foreign keys and recursive triggers
+on, and every write
 transaction opened with ``BEGIN IMMEDIATE`` so concurrent writers queue instead of failing.
 PostgreSQL: plain engine; writers serialise on an advisory lock (see ``store``).
 A read-only engine (``read_only=True``) never writes: SQLite opens the file with
@@ -93,6 +94,9 @@ def _sqlite_pragmas(read_only: bool):
             cur.execute("PRAGMA journal_mode = WAL")
         cur.execute("PRAGMA synchronous = FULL")
         cur.execute("PRAGMA foreign_keys = ON")
+        # a REPLACE conflict resolution then fires the DELETE guard too (the INSERT guards of
+        # schema 6 refuse it whatever a connection sets)
+        cur.execute("PRAGMA recursive_triggers = ON")
         cur.close()
 
     return on_connect

@@ -39,6 +39,16 @@ class CorruptLedgerError(LedgerError):
     """The database file is damaged (fails SQLite's integrity check, or is not a database)."""
 
 
+class UnverifiedLedgerError(LedgerError):
+    """A ledger that does not verify where a step needs it to (before or after an upgrade,
+    or to read an older ledger through a migrated copy): nothing is migrated or written."""
+
+
+class OutdatedLedgerError(LedgerError):
+    """A ledger of an older schema version opened for writing: it must be upgraded first,
+    explicitly (``mpreg ledger upgrade``), never as a side effect of opening it."""
+
+
 class ConstraintError(LedgerError):
     """The database refused a write that breaks one of its constraints or triggers."""
 

@@ -1,4 +1,12 @@
-"""Schema migrations, applied in order at start-up when a ledger is older than this mpreg.
+"""Schema migrations: ``mpreg ledger upgrade`` (``Ledger.upgrade``) brings an older ledger to
+this mpreg's version, as a separate, explicit step. Opening never migrates a file: a read of
+an older SQLite ledger works on a migrated in-memory copy, and a write is refused until the
+ledger is upgraded. A migration first verifies its input at the version it declares (the
+structure matches the declared version, every chain that version has holds, its append-only
+guard is intact: ``verify.check_at_version``), so a forged version number cannot make a
+migration chain over records nobody has verified; then it verifies its output before the
+transaction commits. Upgrades serialise on the write lock and re-read the version inside it,
+so concurrent upgrades of one ledger apply it once.
 
 Each entry maps a version N to the function that takes a ledger from N to N + 1. Migrations
 may add tables, columns, views or triggers, or widen a column's type; they never rewrite
@@ -48,7 +56,7 @@ def _v1_to_v2(conn: Connection) -> None:
             conn.execute(update(c).where(c.c.id == m["id"]).values(prev_hash=prev, hash=h))
             prev = h
         if sqlite:
-            (stmt,) = [x for x in S.sqlite_trigger_sql() if "corrections_no_update" in x]
+            (stmt,) = [x for x in S.sqlite_trigger_sql(2) if "corrections_no_update" in x]
             conn.exec_driver_sql(stmt)
         else:
             conn.exec_driver_sql("ALTER TABLE corrections ENABLE TRIGGER corrections_append_only")
@@ -75,7 +83,7 @@ def _v3_to_v4(conn: Connection) -> None:
         ix.create(conn, checkfirst=True)
     if conn.dialect.name == "sqlite":
         sql = "SELECT name FROM sqlite_master WHERE type = 'trigger'"
-        stmts = S.sqlite_trigger_sql()
+        stmts = S.sqlite_trigger_sql(4)
     else:
         sql = "SELECT tgname FROM pg_trigger WHERE NOT tgisinternal"
         stmts = S.postgres_trigger_sql()[1:]  # the trigger function exists since version 1
@@ -120,10 +128,22 @@ def chain_records(conn: Connection, table) -> None:
         conn.execute(update(table).where(table.c.id == r.id).values(prev_hash=prev, hash=h))
         prev = h
     if sqlite:
-        (stmt,) = [x for x in S.sqlite_trigger_sql() if f" {name}_no_update " in x]
+        (stmt,) = [x for x in S.sqlite_trigger_sql(5) if f" {name}_no_update " in x]
         conn.exec_driver_sql(stmt)
     else:
         conn.exec_driver_sql(f"ALTER TABLE {name} ENABLE TRIGGER {name}_append_only")
+
+
+def _v5_to_v6(conn: Connection) -> None:
+    """SQLite: add the BEFORE INSERT guards that refuse an INSERT OR REPLACE over a stored
+    row (``schema.sqlite_trigger_sql``); PostgreSQL has no REPLACE (its UPSERT fires the
+    UPDATE guard), so nothing changes there."""
+    if conn.dialect.name != "sqlite":
+        return
+    have = {r[0] for r in conn.exec_driver_sql("SELECT name FROM sqlite_master")}
+    for stmt in S.sqlite_trigger_sql(6):
+        if "_no_replace " in stmt and stmt.split()[2] not in have:
+            conn.exec_driver_sql(stmt)
 
 
 def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
@@ -132,8 +152,8 @@ def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
     if engine.dialect.name != "sqlite":
         raise LedgerError(
             f"ledger {display_url(url)} has schema version {found} (this mpreg: "
-            f"{S.SCHEMA_VERSION}) and was "
-            "opened read-only: run a write command once (e.g. `mpreg ledger init`) to migrate it"
+            f"{S.SCHEMA_VERSION}): it cannot be read through a migrated copy on PostgreSQL: run "
+            "`mpreg ledger upgrade` (it verifies the ledger, then migrates it)"
         )
     import sqlite3
 
@@ -156,19 +176,62 @@ def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
     return copy
 
 
-MIGRATIONS: dict[int, Migration] = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5}
+MIGRATIONS: dict[int, Migration] = {
+    1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6,
+}  # fmt: skip
 
 
 def migrate(
     engine: Engine,
-    found: int,
+    found: int | None = None,
     migrations: dict[int, Migration] | None = None,
     target: int = S.SCHEMA_VERSION,
+    check: bool | None = None,
 ) -> int:
-    """Bring a ledger from version ``found`` to ``target`` in one transaction."""
+    """``upgrade``, returning only the version the ledger has now."""
+    return upgrade(engine, found, migrations, target, check)[1]
+
+
+def upgrade(
+    engine: Engine,
+    found: int | None = None,
+    migrations: dict[int, Migration] | None = None,
+    target: int = S.SCHEMA_VERSION,
+    check: bool | None = None,
+) -> tuple[int, int]:
+    """Bring a ledger to ``target`` in one serialised write transaction; returns the version
+    it has now. The version is re-read under the write lock (``found`` is what the caller
+    saw), so an upgrade another process finished meanwhile is not applied twice. ``check``
+    (default: with the real migrations) verifies the input at its declared version before
+    any step and the output at ``target`` before commit (``UnverifiedLedgerError``).
+    Returns the version found under the lock and the version now."""
+    from sqlalchemy import select, text
+
+    from mpreg.ledger.engine import WRITE_OPTION
+    from mpreg.ledger.verify import check_at_version
+
     steps = MIGRATIONS if migrations is None else migrations
-    with engine.begin() as conn:
-        version = found
+    check = migrations is None if check is None else check
+    with engine.connect() as c, c.execution_options(**{WRITE_OPTION: True}).begin():
+        conn = c
+        if conn.dialect.name == "postgresql":
+            from mpreg.ledger.store import _PG_LOCK_KEY
+
+            conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK_KEY})
+        row = conn.execute(
+            select(S.ledger_meta.c.value).where(S.ledger_meta.c.key == "schema_version")
+        ).first()
+        try:
+            version = int(row[0]) if row else found
+        except ValueError:
+            version = found
+        if version is None:
+            raise LedgerError("ledger has an unknown schema version: not upgraded")
+        seen = version
+        if version >= target:
+            return seen, version
+        if check:
+            check_at_version(conn, version, "before the upgrade")
         while version < target:
             step = steps.get(version)
             if step is None:
@@ -179,4 +242,6 @@ def migrate(
             update(S.ledger_meta).where(S.ledger_meta.c.key == "schema_version")
             .values(value=str(version))
         )  # fmt: skip
-    return version
+        if check:
+            check_at_version(conn, version, "after the upgrade")
+    return seen, version

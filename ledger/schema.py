@@ -24,8 +24,10 @@ from sqlalchemy import (
 from mpreg.ledger.vocabulary import METRICS
 
 # 2: corrections carry their own hash chain (prev_hash, hash); 3: 64-bit seeds on PostgreSQL;
-# 4: slot_claims (runners claim slots); 5: checkpoints and protocols are hash-chained
-SCHEMA_VERSION = 5
+# 4: slot_claims (runners claim slots); 5: checkpoints and protocols are hash-chained;
+# 6: SQLite refuses an INSERT over an existing row (INSERT OR REPLACE, REPLACE, UPSERT), whose
+# conflict resolution deletes the old row without firing the DELETE guard
+SCHEMA_VERSION = 6
 
 # ------------------------------------------------------------------------------- limits
 # What a stored value may be, declared once here and checked in Python (``ledger/records.py``)
@@ -227,15 +229,46 @@ FROM trials t
 """
 
 
-def sqlite_trigger_sql() -> list[str]:
-    """Triggers that make the immutable tables append-only on SQLite."""
+# The columns of each immutable table that a new row must not share with a stored one (its
+# primary key and unique constraints): what an INSERT OR REPLACE would delete the old row by.
+UNIQUE_KEYS = {
+    "protocols": (("id",), ("sha256",)),
+    "checkpoints": (("id",), ("sha256",)),
+    "slots": (("id",), ("protocol_id", "position")),
+    "trials": (("id",), ("slot_id",)),
+}
+
+
+def tables_at(version: int) -> tuple[str, ...]:
+    """The immutable tables a ledger of schema ``version`` has (slot_claims came in 4)."""
+    return tuple(t for t in IMMUTABLE_TABLES if t != "slot_claims" or version >= 4)
+
+
+def sqlite_trigger_sql(version: int = SCHEMA_VERSION) -> list[str]:
+    """Triggers that make the immutable tables append-only on SQLite (as of ``version``).
+
+    From version 6 a BEFORE INSERT guard refuses a row that shares a key with a stored one:
+    SQLite's REPLACE conflict resolution deletes the old row without firing the DELETE
+    trigger (unless ``recursive_triggers`` is on, which a hostile connection need not set).
+    """
     out = []
-    for table in IMMUTABLE_TABLES:
+    for table in tables_at(version):
         for op in ("UPDATE", "DELETE"):
             out.append(
                 f"CREATE TRIGGER {table}_no_{op.lower()} BEFORE {op} ON {table} "
                 f"BEGIN SELECT RAISE(ABORT, 'mpreg ledger is append-only: {op} on {table} "
                 f"refused'); END"
+            )
+        if version >= 6:
+            keys = UNIQUE_KEYS.get(table, (("id",),))
+            match = " OR ".join(
+                "(" + " AND ".join(f"o.{c} = NEW.{c}" for c in key) + ")" for key in keys
+            )
+            out.append(
+                f"CREATE TRIGGER {table}_no_replace BEFORE INSERT ON {table} "
+                f"WHEN EXISTS (SELECT 1 FROM {table} o WHERE {match}) "
+                f"BEGIN SELECT RAISE(ABORT, 'mpreg ledger is append-only: INSERT over a "
+                f"stored row of {table} refused'); END"
             )
     return out
 
@@ -261,4 +294,4 @@ def postgres_trigger_sql() -> list[str]:
 
 def expected_trigger_count(dialect: str) -> int:
     """How many append-only triggers a healthy ledger has (checked by verify)."""
-    return len(IMMUTABLE_TABLES) * 2
+    return len(IMMUTABLE_TABLES) * (3 if dialect == "sqlite" else 2)

@@ -26,6 +26,7 @@ from mpreg.ledger.errors import (
     CorruptLedgerError,
     LedgerError,
     NotFoundError,
+    OutdatedLedgerError,
     ReadOnlyLedgerError,
     database_error,
     display_url,
@@ -64,6 +65,7 @@ class Ledger:
         self.dialect = engine.dialect.name
         self.read_only = read_only
         self._checked_for_writes = False
+        self.upgraded_from: int | None = None
         # Checkpoints are immutable once registered, so (ref, setting) -> id is safe to cache.
         self._ckpt_ids: dict[tuple[str, str], int] = {}
 
@@ -82,16 +84,28 @@ class Ledger:
             return cls.open(url, read_only=True)
         try:
             return cls.open(url)
-        except ReadOnlyLedgerError:
+        except (ReadOnlyLedgerError, OutdatedLedgerError):
             return cls.open(url, read_only=True)
 
     @classmethod
-    def open(cls, url: str | None = None, create: bool = False, read_only: bool = False) -> Ledger:
-        """Open a ledger, checking its schema version and applying migrations if older.
+    def upgrade(cls, url: str | None = None) -> tuple[int, int]:
+        """Migrate an older ledger to this mpreg's schema version, explicitly: its input must
+        verify at the version it declares, its output at the new one, all in one serialised
+        transaction (``migrations.migrate``); returns (version found, version now)."""
+        with cls.open(url, _upgrade=True) as lg:
+            return lg.upgraded_from, int(lg.meta()["schema_version"])
+
+    @classmethod
+    def open(
+        cls, url: str | None = None, create: bool = False, read_only: bool = False,
+        _upgrade: bool = False,
+    ) -> Ledger:  # fmt: skip
+        """Open a ledger, checking its schema version; opening never migrates the file.
 
         ``read_only`` (for read commands) never writes, so a ledger on a read-only medium can
-        be read and verified; an older SQLite ledger opened so is migrated in a private
-        in-memory copy, leaving the file as it is.
+        be read and verified; an older SQLite ledger opened so is read through a migrated
+        in-memory copy (its input verified first), leaving the file as it is. An older ledger
+        opened for writing is refused (``OutdatedLedgerError``): ``Ledger.upgrade`` first.
         """
         url = resolve_url(url)
         path = sqlite_path(url)
@@ -100,11 +114,11 @@ class Ledger:
                 raise NotFoundError(f"no ledger at {path} (create one with `mpreg ledger init`)")
             if create and not path.parent.exists():
                 raise NotFoundError(f"cannot create ledger at {path}: directory does not exist")
-        read_only = read_only and not create
+        read_only = read_only and not create and not _upgrade
         engine = make_engine(url, read_only=read_only)
         ledger = cls(engine, url, read_only=read_only)
         try:
-            ledger._check_schema(create)
+            ledger._check_schema(create, _upgrade)
         except LedgerError:
             ledger.engine.dispose()
             raise
@@ -126,7 +140,7 @@ class Ledger:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _check_schema(self, create: bool) -> None:
+    def _check_schema(self, create: bool, upgrade: bool = False) -> None:
         names = set(inspect(self.engine).get_table_names())
         if "ledger_meta" not in names:
             if names:
@@ -152,15 +166,25 @@ class Ledger:
                 f"{display_url(self.url)}: ledger schema version {found} is newer than this "
                 f"mpreg supports ({S.SCHEMA_VERSION}); upgrade mpreg"
             )
+        self.upgraded_from = found
         if found < S.SCHEMA_VERSION:
-            from mpreg.ledger.migrations import migrate, migrated_copy
+            from mpreg.ledger.migrations import migrated_copy
+            from mpreg.ledger.migrations import upgrade as upgrade_engine
 
             if self.read_only:
                 self.engine = migrated_copy(self.engine, self.url, found)
+            elif upgrade:
+                self.upgraded_from = upgrade_engine(self.engine, found)[0]
             else:
-                migrate(self.engine, found)
+                raise OutdatedLedgerError(
+                    f"{display_url(self.url)}: ledger schema version {found} is older than this "
+                    f"mpreg writes ({S.SCHEMA_VERSION}): run `mpreg ledger upgrade --ledger "
+                    f"{display_url(self.url)}` first (it verifies the ledger, then migrates it; "
+                    "read commands work without it)"
+                )
 
     def _create(self) -> None:
+        self.upgraded_from = S.SCHEMA_VERSION
         with self.engine.begin() as conn:
             S.metadata.create_all(conn)
             conn.exec_driver_sql(S.EFFECTIVE_VIEW_SQL)
@@ -300,7 +324,9 @@ class Ledger:
             return int(ex["id"])
         new_id = self._next_id(conn, S.checkpoints)
         full = {**row, "id": new_id, "registered_at": utcnow()}
-        conn.execute(S.checkpoints.insert().values(**full, **_chained(conn, S.checkpoints, full)))
+        chained = _chained(conn, S.checkpoints, full)
+        conn.execute(S.checkpoints.insert().values(**full, **chained))
+        _confirm(conn, S.checkpoints, new_id, [chained["hash"]], self.url)
         return new_id
 
     def checkpoint(self, ref: int | str) -> dict[str, Any] | None:
@@ -404,6 +430,7 @@ class Ledger:
             ).first()
         next_id, prev = (int(head[0]) + 1, head[1]) if head else (1, GENESIS)
         rows = []
+        first: tuple[int, str] | None = None
         now = utcnow()
         hashed = itemgetter(*S.HASHED_COLUMNS)
         for rec in clean:
@@ -414,6 +441,8 @@ class Ledger:
                 cached = resolved[key] = self._resolve_checkpoint(conn, rec)
             rec["checkpoint_id"] = cached
             rec["id"] = next_id
+            if first is None:
+                first = (next_id, prev)
             rec["recorded_at"] = now
             values = hashed(rec)
             rec["prev_hash"] = prev
@@ -429,6 +458,7 @@ class Ledger:
             )
             # straight to the driver: this is the hot path of every logged trial
             conn.connection.driver_connection.cursor().executemany(sql, rows)
+            _confirm_trials(conn, first, [r[-1] for r in rows], self.url)
         added = [{"id": r["id"], "hash": r["hash"], "slot_id": r["slot_id"]} for r in clean]
         return added, resolved
 
@@ -553,6 +583,7 @@ class Ledger:
             }  # fmt: skip
             h = correction_hash(prev, row, trial[2])
             conn.execute(S.corrections.insert().values(**row, prev_hash=prev, hash=h))
+            _confirm(conn, S.corrections, new_id, [h], self.url)
         return new_id
 
     def corrections(self) -> list[dict[str, Any]]:
@@ -637,7 +668,9 @@ class Ledger:
                 "conditions_json": json.dumps(list(conditions)), "locked_at": utcnow(),
                 "amends_id": amends_id, "amendment_reason": amendment_reason,
             }  # fmt: skip
-            conn.execute(S.protocols.insert().values(**row, **_chained(conn, S.protocols, row)))
+            chained = _chained(conn, S.protocols, row)
+            conn.execute(S.protocols.insert().values(**row, **chained))
+            _confirm(conn, S.protocols, new_id, [chained["hash"]], self.url)
         return new_id
 
     def protocols(self) -> list[dict[str, Any]]:
@@ -667,6 +700,7 @@ class Ledger:
             ]
             if rows:
                 conn.execute(S.slots.insert(), rows)
+                _confirm(conn, S.slots, start, len(rows), self.url)
         return len(rows)
 
     def slots(self, protocol_id: int) -> list[dict[str, Any]]:
@@ -699,6 +733,7 @@ class Ledger:
                 [{"id": start + i, "slot_id": sid, "started_at": now, "host": host}
                  for i, sid in enumerate(slot_ids)],
             )  # fmt: skip
+            _confirm(conn, S.slot_starts, start, len(slot_ids), self.url)
 
     def claim_slot(
         self, slot_id: int, claimant: Claimant, start: bool = True, reclaim: bool = False
@@ -720,19 +755,22 @@ class Ledger:
             if last is not None and claim_is_live(last._mapping, claimant, reclaim):
                 return False
             now = utcnow()
+            claim_id = self._next_id(conn, S.slot_claims)
             conn.execute(
                 S.slot_claims.insert().values(
-                    id=self._next_id(conn, S.slot_claims), slot_id=slot_id, claimed_at=now,
+                    id=claim_id, slot_id=slot_id, claimed_at=now,
                     purpose="run" if start else "record", **claimant.row(),
                 )
             )  # fmt: skip
+            _confirm(conn, S.slot_claims, claim_id, 1, self.url)
             if start:
+                start_id = self._next_id(conn, S.slot_starts)
                 conn.execute(
                     S.slot_starts.insert().values(
-                        id=self._next_id(conn, S.slot_starts), slot_id=slot_id,
-                        started_at=now, host=claimant.host,
+                        id=start_id, slot_id=slot_id, started_at=now, host=claimant.host,
                     )
                 )  # fmt: skip
+                _confirm(conn, S.slot_starts, start_id, 1, self.url)
         return True
 
     def slot_trial(self, slot_id: int) -> int | None:
@@ -816,6 +854,53 @@ class Ledger:
         """The ledger's own metadata (schema version, creation time)."""
         with self.engine.connect() as conn:
             return {k: v for k, v in conn.execute(select(S.ledger_meta)).fetchall()}
+
+
+def _not_stored(table: str, why: str, url: str) -> LedgerError:
+    """The error for a write the database did not keep as written (a trigger's
+    ``RAISE(IGNORE)``, a ``DO INSTEAD NOTHING`` rule, a trigger that alters the row)."""
+    return LedgerError(
+        f"ledger {display_url(url)}: the database did not store the {table} written ({why}): "
+        f"a trigger or rule on {table} drops or alters writes; nothing was written (run "
+        "`mpreg ledger verify`)"
+    )
+
+
+def _confirm(conn: Connection, tbl: Any, first: int, want: Sequence[str] | int, url: str) -> None:
+    """Read back, inside the write's transaction, the rows just inserted from id ``first``:
+    they must all be there (``want``: their count, or the hashes they must carry)."""
+    n = want if isinstance(want, int) else len(want)
+    cols = [tbl.c.id] if isinstance(want, int) else [tbl.c.id, tbl.c.hash]
+    got = conn.execute(
+        select(*cols).where(tbl.c.id >= first).where(tbl.c.id < first + n).order_by(tbl.c.id)
+    ).fetchall()  # fmt: skip
+    if [int(r[0]) for r in got] != list(range(first, first + n)):
+        raise _not_stored(tbl.name, f"{len(got)} of {n} rows found after the insert", url)
+    if not isinstance(want, int) and [r[1] for r in got] != list(want):
+        raise _not_stored(tbl.name, "a row read back does not carry its hash", url)
+
+
+def _confirm_trials(
+    conn: Connection, first: tuple[int, str] | None, hashes: Sequence[str], url: str
+) -> None:
+    """Read back the trials just inserted (``first``: the first id and the hash before it)
+    and recompute their chain: each must be stored with exactly the content it was hashed
+    with."""
+    if first is None:
+        return
+    start, prev = first
+    got = conn.execute(
+        select(S.trials).where(S.trials.c.id >= start).where(S.trials.c.id < start + len(hashes))
+        .order_by(S.trials.c.id)
+    ).fetchall()  # fmt: skip
+    if len(got) != len(hashes):
+        raise _not_stored("trials", f"{len(got)} of {len(hashes)} rows found after the insert", url)
+    for r, want in zip(got, hashes, strict=True):
+        m = r._mapping
+        if m["prev_hash"] != prev or m["hash"] != want or trial_hash(prev, m) != want:
+            raise _not_stored("trials", f"trial {m['id']} read back differs from what was hashed",
+                              url)  # fmt: skip
+        prev = want
 
 
 def _quoted(trials: tuple[int, str], corrections: tuple[int, str]) -> str:

@@ -1,7 +1,10 @@
 """Verification of a ledger: the file, the hash chains, and the append-only guard.
 
-``verify`` checks, in order: the SQLite file's structure (``PRAGMA integrity_check``); the
-trials' chain from genesis; the append-only triggers (their definitions, and, when the ledger
+``verify`` checks, in order: the SQLite file's structure (``PRAGMA integrity_check``); that
+the tables are those of the schema version the ledger declares (``structure_problems``: a
+forged version number is caught, and a migration refuses to run over it); the trials' chain
+from genesis; on PostgreSQL, that no rule or row-level security sits on a record table; the
+append-only triggers (their definitions, and, when the ledger
 is writable, that an UPDATE and a DELETE on each immutable table that has rows is refused,
 inside a savepoint that is rolled back); the trials' quoted head (``--expect``); the
 corrections' chain; and the checkpoints' and protocols' chains (which bind a checkpoint's
@@ -38,6 +41,7 @@ from mpreg.ledger.errors import (
     LedgerError,
     LockedError,
     ReadOnlyLedgerError,
+    UnverifiedLedgerError,
     database_error,
 )
 
@@ -49,8 +53,8 @@ if TYPE_CHECKING:
 class VerifyResult:
     """Outcome of verifying: ok, trial count, head hash, and what failed first.
 
-    ``kind`` names the check that failed: ``file``, ``trials``, ``triggers``, ``expect``,
-    ``corrections``, ``checkpoints`` or ``protocols`` (None when ok).
+    ``kind`` names the check that failed: ``file``, ``schema``, ``trials``, ``triggers``,
+    ``expect``, ``corrections``, ``checkpoints`` or ``protocols`` (None when ok).
     """
 
     ok: bool
@@ -159,20 +163,10 @@ def verify(
     state: dict[str, Any] = {"count": 0, "head": GENESIS, "signed_zero": []}
     try:
         with ledger.engine.connect() as conn:
-            if ledger.dialect == "sqlite":
-                problems = sqlite_check(conn)
-                if problems:
-                    raise _Failed(
-                        "file",
-                        f"the database file is damaged: {problems[0]} (PRAGMA integrity_check)",
-                    )
-            seen_at_expected = _verify_trials(
-                conn, state, exp_trials[0] if exp_trials else None, batch
+            version = declared_version(conn)
+            seen_at_expected = _check_file_and_trials(
+                conn, ledger.dialect, version, state, exp_trials[0] if exp_trials else None, batch
             )
-            bad = trigger_problems(conn, ledger.dialect)
-            if bad:
-                raise _Failed("triggers", f"append-only triggers altered ({bad[0]}): records "
-                              "may have been edited")  # fmt: skip
         if not ledger.read_only:
             bad = refusal_problems(ledger)
             if bad:
@@ -181,9 +175,7 @@ def verify(
         if exp_trials is not None:
             _check_expected(state["count"], exp_trials[0], exp_trials[1], seen_at_expected)
         with ledger.engine.connect() as conn:
-            _verify_corrections(conn, exp.get("corrections"))
-            for table in (S.checkpoints, S.protocols):
-                _verify_records(conn, table, exp.get(table.name))
+            _check_other_chains(conn, version, exp)
     except _Failed as f:
         return VerifyResult(False, state["count"], state["head"], f.first_bad_id, f.message, f.kind)
     except LedgerError:
@@ -201,6 +193,109 @@ def verify(
     return VerifyResult(
         True, state["count"], state["head"], signed_zero_trials=tuple(state["signed_zero"])
     )
+
+
+def declared_version(conn: Connection) -> int:
+    """The schema version the ledger's metadata declares (``_Failed`` if it has none)."""
+    row = conn.execute(
+        select(S.ledger_meta.c.value).where(S.ledger_meta.c.key == "schema_version")
+    ).first()
+    try:
+        return int(str(row[0]).strip()) if row else -1
+    except ValueError:
+        raise _Failed("schema", f"unknown schema version {row[0]!r}") from None
+
+
+def _check_file_and_trials(
+    conn: Connection, dialect: str, version: int, state: dict, exp_count: int | None, batch: int
+) -> str | None:
+    """The file, the structure against the declared version, the trials' chain and the
+    guard's definitions (triggers; rules and row security on PostgreSQL)."""
+    if dialect == "sqlite":
+        problems = sqlite_check(conn)
+        if problems:
+            raise _Failed(
+                "file", f"the database file is damaged: {problems[0]} (PRAGMA integrity_check)"
+            )
+    bad = structure_problems(conn, dialect, version)
+    if bad:
+        raise _Failed("schema", bad[0])
+    seen = _verify_trials(conn, state, exp_count, batch)
+    bad = trigger_problems(conn, dialect, version)
+    if bad:
+        raise _Failed("triggers", f"append-only triggers altered ({bad[0]}): records "
+                      "may have been edited")  # fmt: skip
+    return seen
+
+
+def _check_other_chains(
+    conn: Connection, version: int, exp: dict[str, tuple[int, str]] | None = None
+) -> None:
+    """The chains a ledger of ``version`` has besides the trials' (corrections from 2,
+    checkpoints and protocols from 5), each against its quoted head when given."""
+    exp = exp or {}
+    if version >= 2:
+        _verify_corrections(conn, exp.get("corrections"))
+    if version >= 5:
+        for table in (S.checkpoints, S.protocols):
+            _verify_records(conn, table, exp.get(table.name))
+
+
+def check_at_version(conn: Connection, version: int, when: str) -> None:
+    """Verify, on ``conn``, a ledger as a ledger of schema ``version`` (what it declares):
+    what a migration needs of its input and its output; ``UnverifiedLedgerError`` if not."""
+    state: dict[str, Any] = {"count": 0, "head": GENESIS, "signed_zero": []}
+    try:
+        _check_file_and_trials(conn, conn.dialect.name, version, state, None, 20_000)
+        _check_other_chains(conn, version)
+    except _Failed as f:
+        raise UnverifiedLedgerError(
+            f"the ledger does not verify as schema version {version} {when}: {f.message}; "
+            "nothing was migrated (compare it with a backup, an export or a quoted head)"
+        ) from None
+
+
+# ------------------------------------------------------------------- structure vs version
+def structure_problems(conn: Connection, dialect: str, version: int) -> list[str]:
+    """Where the tables disagree with the declared schema ``version`` ([] when they match):
+    each version that added a table or column is told apart by it (2: the corrections'
+    chain columns; 3, PostgreSQL only: 64-bit seeds; 4: slot_claims; 5: the checkpoints'
+    and protocols' chain columns; 6, SQLite only: the INSERT guards)."""
+    from sqlalchemy import BigInteger, inspect
+
+    insp = inspect(conn)
+    tables = set(insp.get_table_names())
+    missing = [t for t in ("ledger_meta", *S.tables_at(version)) if t not in tables]
+    if missing:
+        return [f"table {missing[0]} is missing"]
+
+    def cols(name: str) -> dict[str, Any]:
+        return {c["name"]: c for c in insp.get_columns(name)} if name in tables else {}
+
+    features = {
+        2: "hash" in cols("corrections"),
+        4: "slot_claims" in tables,
+        5: "hash" in cols("checkpoints") or "hash" in cols("protocols"),
+    }
+    if dialect == "postgresql":
+        features[3] = isinstance(cols("trials")["seed"]["type"], BigInteger)
+    else:
+        features[6] = any(
+            str(r[0]).endswith("_no_replace")
+            for r in conn.exec_driver_sql(
+                "SELECT name FROM sqlite_master WHERE type = 'trigger'"
+            )
+        )  # fmt: skip
+    if version < 1 or version > S.SCHEMA_VERSION:
+        return [f"unknown schema version {version}"]
+    for v in sorted(features):
+        if features[v] != (version >= v):
+            built = f"version {v} or later" if features[v] else f"a version before {v}"
+            return [
+                f"the ledger declares schema version {version} but its tables are those of "
+                f"{built}: its version number was altered"
+            ]
+    return []
 
 
 def _cause(exc: BaseException) -> str:
@@ -337,15 +432,17 @@ def _trigger_name(sql: str) -> str:
     return sql.split()[2]
 
 
-def trigger_problems(conn: Connection, dialect: str) -> list[str]:
-    """What is wrong with the append-only triggers' definitions ([] when all are intact)."""
+def trigger_problems(conn: Connection, dialect: str, version: int = S.SCHEMA_VERSION) -> list[str]:
+    """What is wrong with the append-only guard's definitions ([] when all are intact): the
+    triggers a ledger of ``version`` has, and on PostgreSQL no rule (``DO INSTEAD NOTHING``
+    drops writes silently) and no row-level security (hides rows) on a record table."""
     if dialect == "sqlite":
-        return _sqlite_trigger_problems(conn)
-    return _postgres_trigger_problems(conn)
+        return _sqlite_trigger_problems(conn, version)
+    return _postgres_trigger_problems(conn, version) + _postgres_rule_problems(conn)
 
 
-def _sqlite_trigger_problems(conn: Connection) -> list[str]:
-    want = {_trigger_name(s): s for s in S.sqlite_trigger_sql()}
+def _sqlite_trigger_problems(conn: Connection, version: int) -> list[str]:
+    want = {_trigger_name(s): s for s in S.sqlite_trigger_sql(version)}
     found = {
         name: (tbl, sql)
         for name, tbl, sql in conn.exec_driver_sql(
@@ -373,7 +470,28 @@ def _pg_function_body() -> str:
     return _norm(fn.split("$$")[1])
 
 
-def _postgres_trigger_problems(conn: Connection) -> list[str]:
+def _postgres_rule_problems(conn: Connection) -> list[str]:
+    """Rules and row-level security on the record tables (a healthy ledger has neither)."""
+    tables = ", ".join(f"'{t}'" for t in S.IMMUTABLE_TABLES)
+    where = f"c.relname IN ({tables}) AND c.relnamespace = current_schema()::regnamespace"
+    out = [
+        f"unexpected rule {name} on {table}"
+        for table, name in conn.exec_driver_sql(
+            "SELECT c.relname, r.rulename FROM pg_rewrite r JOIN pg_class c ON c.oid = "
+            f"r.ev_class WHERE {where} ORDER BY 1, 2"
+        )
+    ]
+    out += [
+        f"row-level security on {table}"
+        for (table,) in conn.exec_driver_sql(
+            "SELECT c.relname FROM pg_class c WHERE (c.relrowsecurity OR "
+            f"c.relforcerowsecurity) AND {where} ORDER BY 1"
+        )
+    ]
+    return out
+
+
+def _postgres_trigger_problems(conn: Connection, version: int) -> list[str]:
     tables = ", ".join(f"'{t}'" for t in S.IMMUTABLE_TABLES)
     rows = conn.exec_driver_sql(
         "SELECT c.relname, t.tgname, t.tgenabled, t.tgtype, p.proname, p.prosrc "
@@ -385,7 +503,7 @@ def _postgres_trigger_problems(conn: Connection) -> list[str]:
     found = {(r[0], r[1]): r for r in rows}
     body = _pg_function_body()
     out = []
-    for table in S.IMMUTABLE_TABLES:
+    for table in S.tables_at(version):
         for suffix, tgtype in _PG_TYPES.items():
             name = f"{table}_{suffix}"
             r = found.pop((table, name), None)
@@ -452,15 +570,22 @@ def _refused_by_guard(exc: BaseException) -> bool:
 def _probe(conn: Connection, tables: Sequence[str], out: list[str]) -> None:
     """Try each refusal on one connection, in one transaction rolled back at the end."""
     c = conn.execution_options(**{WRITE_OPTION: True})
+    sqlite = conn.dialect.name == "sqlite"
     with c.begin() as tx:
         for table in tables:
             tbl = S.metadata.tables[table]
             rid = c.execute(select(func.min(tbl.c.id))).scalar()
             if rid is None:
                 continue
+            same = f"SELECT * FROM {table} WHERE id = {int(rid)}"
+            replace = (
+                f"INSERT OR REPLACE INTO {table} {same}" if sqlite
+                else f"INSERT INTO {table} {same} ON CONFLICT (id) DO UPDATE SET id = EXCLUDED.id"
+            )  # fmt: skip
             for op, sql in (
                 ("UPDATE", f"UPDATE {table} SET id = id WHERE id = {int(rid)}"),
                 ("DELETE", f"DELETE FROM {table} WHERE id = {int(rid)}"),
+                ("REPLACE", replace),
             ):
                 sp = c.begin_nested()
                 try:

@@ -73,7 +73,7 @@ def edit_behind_triggers(lg, sql: str, table: str = "trials") -> None:
             from mpreg.ledger.schema import sqlite_trigger_sql
 
             for stmt in sqlite_trigger_sql():
-                if f" ON {table} " in stmt:
+                if f" ON {table} " in stmt and "_no_replace " not in stmt:
                     conn.exec_driver_sql(stmt)
         else:
             conn.exec_driver_sql(f"ALTER TABLE {table} DISABLE TRIGGER USER")

@@ -404,19 +404,14 @@ def test_read_commands_work_on_a_read_only_medium(read_only_ledger):
     assert _digest(path.parent) == before  # not a byte written, no -wal or -shm left
 
 
-def test_older_ledger_read_only_is_migrated_in_memory(read_only_ledger):
+def test_older_ledger_read_only_is_migrated_in_memory(read_only_ledger, make_version):
     """A ledger from before the checkpoints' chain, on a read-only medium: read commands
     migrate a private copy; the file stays as it was, at its old version."""
     url, path, quoted = read_only_ledger
     path.parent.chmod(0o755)
     path.chmod(0o644)
-    con = sqlite3.connect(path)
-    for table in ("checkpoints", "protocols"):
-        for col in ("prev_hash", "hash"):
-            con.execute(f"ALTER TABLE {table} DROP COLUMN {col}")
-    con.execute("UPDATE ledger_meta SET value = '4' WHERE key = 'schema_version'")
-    con.commit()
-    con.close()
+    with Ledger.open(url) as lg:
+        make_version(lg, 4)
     path.chmod(0o444)
     path.parent.chmod(0o555)
     before = _digest(path.parent)

@@ -211,16 +211,16 @@ def test_correction_truncation_found_against_head(ledger_url, make_trial, behind
         assert not res.ok and "3 corrections" not in res.message and "truncated" in res.message
 
 
-def test_migration_1_to_2_chains_existing_corrections(ledger_url, make_trial):
-    """A version-1 ledger (corrections without hash columns) is brought to version 2 at open;
-    the chain it gets equals the one written by version 2 itself."""
+def test_migration_1_to_2_chains_existing_corrections(ledger_url, make_trial, make_version):
+    """A version-1 ledger (corrections without hash columns) is brought to version 2 by
+    ``upgrade``; the chain it gets equals the one written by version 2 itself."""
     with Ledger.init(ledger_url) as lg:
         _corrected_ledger(lg, make_trial)
         want = [(r["prev_hash"], r["hash"]) for r in lg.corrections()]
-        with lg.engine.begin() as conn:  # make it a version-1 ledger
-            for col in ("prev_hash", "hash"):
-                conn.exec_driver_sql(f"ALTER TABLE corrections DROP COLUMN {col}")
-            conn.exec_driver_sql("UPDATE ledger_meta SET value = '1' WHERE key = 'schema_version'")
+        make_version(lg, 1)
+    with pytest.raises(LedgerError, match="mpreg ledger upgrade"):
+        Ledger.open(ledger_url)  # opening for a write never migrates
+    assert Ledger.upgrade(ledger_url) == (1, SCHEMA_VERSION)
     with Ledger.open(ledger_url) as lg:
         assert lg.meta()["schema_version"] == str(SCHEMA_VERSION)
         assert [(r["prev_hash"], r["hash"]) for r in lg.corrections()] == want
@@ -291,6 +291,8 @@ def test_schema_versions(sqlite_url):
     migrate(lg.engine, 0, steps)
     assert applied == [f"{v}->{v + 1}" for v in versions]
     assert lg.meta()["schema_version"] == str(schema.SCHEMA_VERSION)
+    with lg.engine.begin() as conn:  # (an upgrade re-reads the version under the lock)
+        conn.exec_driver_sql("UPDATE ledger_meta SET value = '0' WHERE key = 'schema_version'")
     with pytest.raises(LedgerError, match="no migration"):
         migrate(lg.engine, 0, {})
     lg.close()

@@ -187,23 +187,14 @@ def test_sqlite_export_imports_into_any_backend(tmp_path, ledger_url, make_trial
         assert lg.verify().ok
 
 
-def test_seed_columns_widened_by_migration(ledger_url, make_trial):
-    """A version-2 ledger (32-bit seeds on PostgreSQL) is migrated at open: hashes unchanged,
-    and a 64-bit seed is then held."""
+def test_seed_columns_widened_by_migration(ledger_url, make_trial, make_version):
+    """A version-2 ledger (32-bit seeds on PostgreSQL) is upgraded: hashes unchanged, and a
+    64-bit seed is then held."""
     with Ledger.init(ledger_url) as lg:
         lg.append_trial(make_trial(seed=7))
         head = lg.head()
-        with lg.engine.begin() as conn:
-            if lg.dialect == "postgresql":
-                conn.exec_driver_sql("DROP VIEW trials_effective")
-                conn.exec_driver_sql("ALTER TABLE trials ALTER COLUMN seed TYPE INTEGER")
-                conn.exec_driver_sql(
-                    "ALTER TABLE checkpoints ALTER COLUMN training_seed TYPE INTEGER"
-                )
-                from mpreg.ledger.schema import EFFECTIVE_VIEW_SQL
-
-                conn.exec_driver_sql(EFFECTIVE_VIEW_SQL)
-            conn.exec_driver_sql("UPDATE ledger_meta SET value = '2' WHERE key = 'schema_version'")
+        make_version(lg, 2)
+    Ledger.upgrade(ledger_url)
     with Ledger.open(ledger_url) as lg:
         assert lg.meta()["schema_version"] == str(SCHEMA_VERSION)
         assert lg.head() == head and lg.verify().ok

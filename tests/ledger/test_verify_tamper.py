@@ -220,7 +220,8 @@ def test_new_records_are_chained(ledger_url, make_trial):
 
 # ------------------------------------------------------------------------------ migration
 def test_migration_chains_existing_checkpoints_and_protocols(ledger_url, make_trial,
-                                                             behind_the_triggers):  # fmt: skip
+                                                             behind_the_triggers,
+                                                             make_version):  # fmt: skip
     from mpreg.ledger.verify import refusal_problems
 
     with Ledger.init(ledger_url) as lg:
@@ -230,13 +231,10 @@ def test_migration_chains_existing_checkpoints_and_protocols(ledger_url, make_tr
         quoted = lg.quoted_head()
         native = [(c["prev_hash"], c["hash"]) for c in lg.checkpoints()]
         native_p = [(p["prev_hash"], p["hash"]) for p in lg.protocols()]
-        with lg.engine.begin() as conn:  # make it a version-4 ledger, as one exists today
-            for table in ("checkpoints", "protocols"):
-                for col in ("prev_hash", "hash"):
-                    conn.exec_driver_sql(f"ALTER TABLE {table} DROP COLUMN {col}")
-            conn.exec_driver_sql("UPDATE ledger_meta SET value = '4' WHERE key = 'schema_version'")
+        make_version(lg, 4)  # a version-4 ledger, as one exists today
+    Ledger.upgrade(ledger_url)
     with Ledger.open(ledger_url) as lg:
-        assert lg.meta()["schema_version"] == str(S.SCHEMA_VERSION) == "5"
+        assert lg.meta()["schema_version"] == str(S.SCHEMA_VERSION) == "6"
         assert [(t["id"], t["prev_hash"], t["hash"]) for t in lg.trials()] == trials
         assert lg.quoted_head() == quoted  # what was quoted still verifies, unchanged
         assert [(c["prev_hash"], c["hash"]) for c in lg.checkpoints()] == native

@@ -247,6 +247,7 @@ def test_migration_adds_slot_claims(ledger_url):
         for _ in range(2):
             with lg.engine.begin() as conn:
                 MIGRATIONS[3](conn)
+                MIGRATIONS[5](conn)  # the INSERT guard of schema 6 on the new table
         assert lg.verify().ok
         assert lg.claim_slot(lg.slots(pid)[0]["id"], Claimant.current())
         with pytest.raises(DBAPIError, match="append-only"), lg.engine.begin() as conn:

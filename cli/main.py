@@ -26,6 +26,7 @@ def _register() -> None:
         "run_cmd",
         "rehearse_cmd",
         "quickstart_cmd",
+        "serve_cmd",
     ):
         try:
             module = importlib.import_module(f"mpreg.cli.{name}")

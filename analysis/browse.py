@@ -1,0 +1,442 @@
+"""Browse a ledger in Datasette, read-only (`mpreg serve`): metadata describing every table and
+column, canned queries for the analysed trials and their rates, the study's report beside it.
+
+The SQLite ledger is opened by Datasette as an *immutable* file (``?immutable=1``: no locks,
+no writes, no journal). While a locked, blinded study is running (its schedule has slots with
+no trial), Datasette is given a blinded copy instead, written into a scratch directory, that
+holds no outcome and no assignment at all: the columns in `HIDDEN_WHILE_BLINDED` are left out,
+the ``trials_effective`` view and the rate queries are not there, and no report is served, so
+no query, download or page can unblind anyone (``unblind=True`` serves the ledger itself, as
+``replicate schedule --unblind`` shows setting names). PostgreSQL ledgers are refused: serve
+takes SQLite files only.
+
+Datasette and uvicorn are imported inside functions (heavy imports).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mpreg.ledger.errors import MpregError
+from mpreg.ledger.vocabulary import METRICS
+
+_HASH = "sha256 of this row's canonical content and the previous row's hash (the chain)"
+_PREV = "hash of the previous row in this table's chain (64 zeros for the first)"
+
+# Every table and column of the ledger schema (ledger/schema.py), for Datasette's metadata.
+TABLES: dict[str, tuple[str, dict[str, str]]] = {
+    "ledger_meta": (
+        "Key/value facts about the ledger file itself (schema version, creating software).",
+        {"key": "name of the fact (e.g. schema_version, created_by)", "value": "its value"},
+    ),
+    "protocols": (
+        "Locked protocols (append-only): the preregistration each trial is attached to; an "
+        "amendment is a new row pointing at the one it amends.",
+        {
+            "id": "protocol id",
+            "title": "the protocol's [identity] title",
+            "version": "the protocol's [identity] version",
+            "sha256": "sha256 of the protocol's canonical text (what a preregistration quotes)",
+            "text": "the protocol's TOML text as locked",
+            "settings_json": "JSON: the declared settings (regularizers, loss weights)",
+            "conditions_json": "JSON: the declared test conditions and their magnitudes",
+            "locked_at": "UTC time the protocol was locked",
+            "amends_id": "the protocol this one amends (null for the first)",
+            "amendment_reason": "why it was amended (null for the first)",
+            "prev_hash": _PREV,
+            "hash": _HASH,
+        },
+    ),
+    "checkpoints": (
+        "Registered policy checkpoints (append-only), by content hash: mpreg's own and foreign "
+        "policies' (config_json names the factory, runner.policy_api).",
+        {
+            "id": "checkpoint id (trials.checkpoint_id)",
+            "sha256": "sha256 of the checkpoint file's bytes",
+            "setting": "the setting (regularizer combination) it was trained for",
+            "training_seed": "the training run's seed (the protocol's training_seeds[run])",
+            "demos_sha256": "sha256 of the demonstration dataset it was trained on",
+            "weights_json": "JSON: the loss weights it was trained with",
+            "config_json": "JSON: training config (mpreg) or interface and factory (foreign)",
+            "iterations": "training iterations",
+            "path": "where the file was when registered",
+            "software_version": "software that registered it",
+            "external": "1: registered by a CSV import (not runnable), 0: runnable",
+            "registered_at": "UTC time of registration",
+            "prev_hash": _PREV,
+            "hash": _HASH,
+        },
+    ),
+    "slots": (
+        "The locked schedule (append-only): one row per trial to run, in randomised blocks.",
+        {
+            "id": "slot id (trials.slot_id)",
+            "protocol_id": "the protocol whose schedule this is",
+            "position": "run order within the schedule (0-based)",
+            "block": "randomisation block",
+            "setting": "the setting this slot runs",
+            "condition": "the test condition this slot runs",
+            "replicate": "replicate number within its cell",
+            "training_run": "which training run's checkpoint (0-based)",
+            "blind_code": "the code the evaluator sees instead of the setting",
+            "trial_seed": "environment seed of the trial",
+        },
+    ),
+    "slot_starts": (
+        "A slot's rollout started (append-only); a start with no trial is an interruption.",
+        {
+            "id": "start id",
+            "slot_id": "the slot started",
+            "started_at": "UTC time",
+            "host": "host that started it",
+        },
+    ),
+    "slot_claims": (
+        "Which runner held a slot (append-only); N runners on one schedule run each slot once.",
+        {
+            "id": "claim id",
+            "slot_id": "the slot claimed",
+            "claimed_at": "UTC time",
+            "host": "claiming host",
+            "pid": "claiming process id",
+            "pid_start": "that process's start time (tells a reused pid apart)",
+            "token": "the runner session's token",
+            "purpose": "run (to run it) or record (to log an interruption)",
+        },
+    ),
+    "trials": (
+        "Every trial as logged (append-only, hash-chained); corrections live in their own table "
+        "and are applied by the trials_effective view.",
+        {
+            "id": "trial id (position in the chain)",
+            "setting": "the setting whose checkpoint ran",
+            "condition": "test condition",
+            "seed": "environment seed",
+            "checkpoint_id": "checkpoints.id of the policy that ran",
+            "runner": "sim, real, or rehearsal (AUBO simulator; never analysed)",
+            "operator": "who ran it (real robot)",
+            "started_at": "UTC start",
+            "ended_at": "UTC end",
+            "success": "1 if the plug was seated and held (as logged)",
+            "aborted": "1 if a safety abort ended the trial",
+            "abort_reason": "why it aborted (force_limit, joint_limit, collision_*, workspace...)",
+            "note": "free-text note",
+            **{m: f"metric: {d}" for m, d in METRICS.items()},
+            "phase_reached": "furthest phase: start, grasp, unplug, transfer, insert, done",
+            "run_params": "JSON: criteria, condition magnitudes and drawn values it ran under",
+            "software_version": "software that logged it",
+            "protocol_id": "the locked protocol it belongs to (null: outside any protocol)",
+            "slot_id": "the schedule slot it ran (null: ad-hoc)",
+            "recorded_at": "UTC time it was appended",
+            "prev_hash": _PREV,
+            "hash": _HASH,
+        },
+    ),
+    "corrections": (
+        "Corrections to trials (append-only, hash-chained): exclude or relabel, with a reason; "
+        "the trial rows themselves never change.",
+        {
+            "id": "correction id",
+            "trial_id": "the corrected trial",
+            "action": "exclude or relabel",
+            "new_success": "relabel: the corrected outcome",
+            "operator": "who made the correction",
+            "reason": "why",
+            "created_at": "UTC time",
+            "prev_hash": _PREV,
+            "hash": _HASH,
+        },
+    ),
+}
+EFFECTIVE = (
+    "The trials with corrections applied (what readers aggregate): every trials column, plus "
+    "excluded and effective_success.",
+    {"excluded": "1 if a correction excluded it", "effective_success": "success after relabels"},
+)
+# What a blinded copy leaves out: outcomes, anything that tells which setting a slot ran, and
+# the trials' times (a trial's length, or the gap between two, tells a success from a timeout).
+HIDDEN_WHILE_BLINDED: dict[str, set[str]] = {
+    "trials": {"setting", "checkpoint_id", "success", "aborted", "abort_reason", "note",
+               "phase_reached", "run_params", "started_at", "ended_at", "recorded_at",
+               *METRICS},
+    "slots": {"setting"},
+    "slot_starts": {"started_at"},
+    "slot_claims": {"claimed_at"},
+    "checkpoints": {"setting", "training_seed", "weights_json", "config_json", "path"},
+    "corrections": {"new_success", "reason"},
+}  # fmt: skip
+
+
+@dataclass
+class Served:
+    """What `mpreg serve` hands to Datasette."""
+
+    db_path: Path
+    metadata: dict[str, Any]
+    blinded: bool
+    report_dir: Path | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def db_name(self) -> str:
+        """Datasette's name for the database (the file's stem)."""
+        return self.db_path.stem
+
+
+def sqlite_path(url: str) -> Path:
+    """The file of a SQLite ledger URL; PostgreSQL and others are refused in one line."""
+    from mpreg.ledger.errors import display_url
+
+    u = str(url).strip()
+    if u.startswith("postgresql"):
+        raise MpregError(
+            f"mpreg serve takes a SQLite ledger only, not {display_url(u)} (Datasette opens "
+            "SQLite files; no PostgreSQL archive export exists yet)"
+        )
+    if not u.startswith("sqlite:///") or u == "sqlite:///" or ":memory:" in u:
+        raise MpregError(f"mpreg serve needs a sqlite:///FILE ledger URL, not {display_url(u)}")
+    p = Path(u.removeprefix("sqlite:///").split("?", 1)[0]).expanduser()
+    if not p.is_file():
+        raise MpregError(f"ledger file not found: {p}")
+    return p
+
+
+def study_running(ledger: Any) -> bool:
+    """True while the latest locked protocol is blinded and its schedule has unlogged slots."""
+    from mpreg.ledger.protocol import load_protocol
+
+    row = ledger.latest_protocol()
+    if row is None:
+        return False
+    if not load_protocol(row["text"]).blinding.enabled:
+        return False
+    pid = int(row["id"])
+    return bool(ledger.slots(pid)) and bool(ledger.pending_slots(pid))
+
+
+def _ro(path: Path) -> sqlite3.Connection:
+    """The ledger file, read-only and immutable (no locks, no journal, nothing written)."""
+    return sqlite3.connect(f"file:{path.resolve()}?mode=ro&immutable=1", uri=True)
+
+
+def blinded_copy(src: Path, dest: Path) -> list[str]:
+    """Write ``dest``: every table of ``src`` without the `HIDDEN_WHILE_BLINDED` columns and
+    without views. Returns the ``table.column`` names left out."""
+    if dest.exists():
+        raise MpregError(f"{dest} exists")
+    left_out: list[str] = []
+    con = sqlite3.connect(dest)
+    try:
+        con.execute(f"ATTACH DATABASE 'file:{src.resolve()}?mode=ro&immutable=1' AS src")
+        tables = [r[0] for r in con.execute(
+            "SELECT name FROM src.sqlite_master WHERE type = 'table' AND name NOT LIKE "
+            "'sqlite_%' ORDER BY name")]  # fmt: skip
+        for t in tables:
+            cols = [r[1] for r in con.execute(f'PRAGMA src.table_info("{t}")')]
+            hide = HIDDEN_WHILE_BLINDED.get(t, set())
+            keep = [c for c in cols if c not in hide]
+            left_out += [f"{t}.{c}" for c in cols if c in hide]
+            sel = ", ".join(f'"{c}"' for c in keep)
+            con.execute(f'CREATE TABLE main."{t}" AS SELECT {sel} FROM src."{t}"')
+        con.commit()
+        con.execute("DETACH DATABASE src")
+    finally:
+        con.close()
+    return left_out
+
+
+def _scope_where(ledger: Any) -> str:
+    """The analysis scope's SQL condition (the report's trials), over an unqualified row."""
+    from mpreg.analysis.scope import trial_scope
+
+    return trial_scope(ledger).where_sql or "1 = 1"
+
+
+def canned_queries(where: str) -> dict[str, dict[str, str]]:
+    """Datasette canned queries: the analysed effective trials and their rates."""
+    base = f"SELECT * FROM trials_effective WHERE excluded = 0 AND ({where})"
+    rate = ("COUNT(*) AS trials, SUM(effective_success) AS successes, "
+            "ROUND(1.0 * SUM(effective_success) / COUNT(*), 4) AS success_rate")  # fmt: skip
+    return {
+        "effective_trials": {
+            "title": "Analysed trials, corrections applied",
+            "description": "The trials the report analyses (the locked protocol's scope, "
+            "rehearsals never), excluded ones left out, relabels applied.",
+            "sql": f"SELECT id, setting, condition, seed, checkpoint_id, runner, success, "
+            f"effective_success, aborted, abort_reason, phase_reached, protocol_id, slot_id, "
+            f"recorded_at FROM ({base}) ORDER BY id",
+        },
+        "per_setting_rates": {
+            "title": "Success rate per setting",
+            "description": "Successes / trials per setting over the analysed trials (the "
+            "report's per-setting counts; intervals are in the report).",
+            "sql": f"SELECT setting, {rate} FROM ({base}) GROUP BY setting ORDER BY setting",
+        },
+        "per_setting_condition_rates": {
+            "title": "Success rate per setting and condition",
+            "description": "Successes / trials per setting x condition cell.",
+            "sql": f"SELECT setting, condition, {rate} FROM ({base}) "
+            "GROUP BY setting, condition ORDER BY setting, condition",
+        },
+        "per_run_rates": {
+            "title": "Success rate per training run",
+            "description": "Successes / trials per checkpoint (setting x training seed): the "
+            "unit of the between-run question.",
+            "sql": f"SELECT t.setting, c.training_seed, c.id AS checkpoint_id, "
+            f"substr(c.sha256, 1, 12) AS checkpoint, COUNT(*) AS trials, "
+            f"SUM(t.effective_success) AS successes, "
+            f"ROUND(1.0 * SUM(t.effective_success) / COUNT(*), 4) AS success_rate "
+            f"FROM ({base}) AS t JOIN checkpoints AS c ON c.id = t.checkpoint_id "
+            f"GROUP BY t.setting, c.training_seed, c.id ORDER BY t.setting, c.training_seed",
+        },
+    }
+
+
+def build_metadata(
+    db_name: str,
+    tables: dict[str, list[str]],
+    blinded: bool,
+    where: str | None,
+    title: str,
+    report: bool,
+) -> dict[str, Any]:
+    """Datasette metadata: a description of every table and column present, canned queries
+    (not while blinded), and a link to the report pages when they are served."""
+    described: dict[str, Any] = {}
+    for t, cols in tables.items():
+        if t == "trials_effective":
+            doc, extra = EFFECTIVE[0], {**TABLES["trials"][1], **EFFECTIVE[1]}
+        elif t in TABLES:
+            doc, extra = TABLES[t]
+        else:
+            raise MpregError(f"table {t} has no description in mpreg.analysis.browse.TABLES")
+        missing = [c for c in cols if c not in extra]
+        if missing:
+            raise MpregError(f"columns without a description in {t}: {', '.join(missing)}")
+        hidden = HIDDEN_WHILE_BLINDED.get(t, set()) if blinded else set()
+        if hidden:
+            doc += f" Blinded while the study runs: {', '.join(sorted(hidden))} left out."
+        described[t] = {"description": doc, "columns": {c: extra[c] for c in cols}}
+    state = (
+        "Blinded: a locked, blinded study is running, so this is a copy without outcomes or "
+        "setting assignments (mpreg serve --unblind shows the ledger itself)."
+        if blinded
+        else "Read-only (immutable) view of the ledger file."
+    )
+    links = ' <a href="/report/report.html">The study report</a>.' if report else ""
+    db: dict[str, Any] = {"description": state, "tables": described}
+    if where is not None and not blinded:
+        db["queries"] = canned_queries(where)
+    return {
+        "title": title,
+        "description_html": f"{state}{links}",
+        "databases": {db_name: db},
+    }
+
+
+def _tables(path: Path) -> dict[str, list[str]]:
+    """Tables and views of a SQLite file with their columns."""
+    con = _ro(path)
+    try:
+        names = [r[0] for r in con.execute(
+            "SELECT name FROM sqlite_master WHERE type IN ('table', 'view') AND name NOT LIKE "
+            "'sqlite_%' ORDER BY name")]  # fmt: skip
+        return {n: [r[1] for r in con.execute(f'PRAGMA table_info("{n}")')] for n in names}
+    finally:
+        con.close()
+
+
+def _build_report(url: str, out: Path) -> Path | None:
+    """The study's report (report.html, figures) into ``out``; None if there is nothing to
+    analyse yet."""
+    from mpreg.analysis import counts as C
+    from mpreg.analysis import report as R
+
+    try:
+        ds = C.from_ledger(url)
+    except MpregError:
+        return None
+    try:
+        doc = R.build(ds)
+    finally:
+        if ds.ledger is not None:
+            ds.ledger.close()
+    R.write(doc, out)
+    return out
+
+
+def prepare(
+    url: str,
+    workdir: str | Path,
+    unblind: bool = False,
+    report_dir: str | Path | None = None,
+    build_report: bool = True,
+) -> Served:
+    """Check the ledger, decide blinding, write what Datasette needs into ``workdir``."""
+    from mpreg.ledger.store import Ledger
+
+    path = sqlite_path(url)
+    work = Path(workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    src_url = f"sqlite:///{path.resolve()}"
+    with Ledger.open_for_reading(src_url, verify=False) as lg:
+        running = study_running(lg)
+        row = lg.latest_protocol()
+        try:
+            where: str | None = _scope_where(lg)
+        except MpregError as exc:  # e.g. an unparsable protocol: browse, without the queries
+            where = None
+            notes.append(f"no canned queries: {exc}")
+    blinded = running and not unblind
+    title = f"mpreg ledger {path.name}"
+    if row is not None:
+        title += f": {row['title']} v{row['version']} ({row['sha256'][:12]})"
+    report: Path | None = None
+    if blinded:
+        db_path = work / path.name
+        left = blinded_copy(path, db_path)
+        notes.append(f"blinded: the study is running; serving a copy without {len(left)} "
+                     "outcome and assignment columns (--unblind to show them)")  # fmt: skip
+        if report_dir is not None:
+            raise MpregError("--report while the study runs blinded would unblind; add --unblind")
+    else:
+        db_path = path
+        if report_dir is not None:
+            report = Path(report_dir)
+            if not (report / "report.html").is_file():
+                raise MpregError(f"{report} has no report.html (mpreg report --out DIR)")
+        elif build_report:
+            report = _build_report(src_url, work / "report")
+            if report is None:
+                notes.append("no report pages: the ledger has no analysed trials yet")
+    meta = build_metadata(db_path.stem, _tables(db_path), blinded, where, title, report is not None)
+    return Served(db_path, meta, blinded, report, notes)
+
+
+def datasette_app(served: Served) -> Any:
+    """A `datasette.app.Datasette` over the served file: immutable, the metadata, the report
+    mounted at /report/."""
+    from datasette.app import Datasette
+
+    mounts = [("report", str(served.report_dir))] if served.report_dir else []
+    return Datasette(
+        immutables=[str(served.db_path)],
+        metadata=served.metadata,
+        static_mounts=mounts,
+        settings={"allow_download": True, "suggest_facets": False},
+    )
+
+
+def run_server(served: Served, host: str = "127.0.0.1", port: int = 8001) -> None:
+    """Serve until interrupted (uvicorn, as `datasette serve` does)."""
+    import asyncio
+
+    import uvicorn
+
+    ds = datasette_app(served)
+    asyncio.run(ds.invoke_startup())
+    uvicorn.run(ds.app(), host=host, port=port, log_level="warning", lifespan="on")

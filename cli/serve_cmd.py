@@ -1,0 +1,60 @@
+"""`mpreg serve`: browse a ledger in Datasette, read-only, with the study's report beside it."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mpreg.cli.common import DEFAULT_LEDGER, LedgerOpt, note
+
+
+def serve(
+    host: Annotated[str, typer.Option(help="Address to listen on (loopback by default).")] = (
+        "127.0.0.1"
+    ),
+    port: Annotated[int, typer.Option(help="Port to listen on.")] = 8001,
+    unblind: Annotated[
+        bool,
+        typer.Option(
+            "--unblind",
+            help="Serve outcomes and setting assignments while a blinded study is running "
+            "(not for the evaluator).",
+        ),
+    ] = False,
+    report: Annotated[
+        Path | None,
+        typer.Option(
+            help="Serve this `mpreg report --out` directory at /report/ (default: build it).",
+            file_okay=False,
+        ),
+    ] = None,
+    no_report: Annotated[
+        bool, typer.Option("--no-report", help="Serve the ledger without report pages.")
+    ] = False,
+    ledger: LedgerOpt = DEFAULT_LEDGER,
+) -> None:
+    """Browse a SQLite ledger in Datasette (immutable, read-only): every table and column
+    described, canned queries for the analysed trials and their per-setting and per-run
+    rates, the report at /report/. Blinded while a locked, blinded study is running."""
+    from mpreg.analysis.browse import prepare, run_server
+
+    with tempfile.TemporaryDirectory(prefix="mpreg-serve-") as work:
+        served = prepare(ledger, work, unblind, report, build_report=not no_report)
+        for line in served.notes:
+            note(line)
+        url = f"http://{host}:{port}/"
+        typer.echo(json.dumps({"url": url, "database": served.db_name,
+                               "blinded": served.blinded,
+                               "report": f"{url}report/report.html" if served.report_dir
+                               else None}), nl=True)  # fmt: skip
+        note(f"serving {served.db_name} at {url} (Ctrl-C stops)")
+        run_server(served, host, port)
+
+
+def register(app: typer.Typer) -> None:
+    """Attach `mpreg serve` to the root app."""
+    app.command("serve")(serve)

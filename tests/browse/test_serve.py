@@ -1,0 +1,119 @@
+"""`mpreg serve`: Datasette over the ledger, immutable, every table and column described, canned
+queries that agree with the report, blinded while a locked study runs."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import sqlite3
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mpreg.analysis.browse import HIDDEN_WHILE_BLINDED, datasette_app, prepare
+from mpreg.cli.main import app
+
+runner = CliRunner()
+
+
+def _file(url: str) -> Path:
+    return Path(url.removeprefix("sqlite:///"))
+
+
+def _get(served, *paths: str) -> list:
+    """GET each path from the served Datasette (its own ASGI client, no socket)."""
+    ds = datasette_app(served)
+
+    async def go():
+        await ds.invoke_startup()
+        return [await ds.client.get(p) for p in paths]
+
+    return asyncio.run(go())
+
+
+def test_every_table_and_column_is_described(finished_study, tmp_path):
+    served = prepare(finished_study, tmp_path / "w", build_report=False)
+    con = sqlite3.connect(_file(finished_study))
+    names = [r[0] for r in con.execute(
+        "SELECT name FROM sqlite_master WHERE type IN ('table','view') "
+        "AND name NOT LIKE 'sqlite_%'")]  # fmt: skip
+    tables = served.metadata["databases"]["finished"]["tables"]
+    assert set(tables) == set(names) and "trials_effective" in names
+    for n in names:
+        cols = [r[1] for r in con.execute(f'PRAGMA table_info("{n}")')]
+        assert tables[n]["description"].strip(), n
+        assert set(tables[n]["columns"]) == set(cols), n
+        assert all(d.strip() for d in tables[n]["columns"].values()), n
+    con.close()
+
+
+def test_served_read_only_with_queries_that_match_the_report(finished_study, tmp_path):
+    before = hashlib.sha256(_file(finished_study).read_bytes()).hexdigest()
+    served = prepare(finished_study, tmp_path / "w")
+    assert not served.blinded and served.db_path == _file(finished_study)
+    assert (served.report_dir / "report.html").is_file()
+    dbs, rates, runs, eff, page, pages, write = _get(
+        served,
+        "/-/databases.json",
+        "/finished/per_setting_rates.json?_shape=array",
+        "/finished/per_run_rates.json?_shape=array",
+        "/finished/effective_trials.json?_shape=array&_size=max",
+        "/finished/trials",
+        "/report/report.html",
+        "/finished.json?sql=" + "DELETE FROM trials",
+    )
+    assert [d["is_mutable"] for d in dbs.json()] == [False]  # immutable
+    assert write.status_code == 400  # Datasette runs read-only SQL only
+    report = runner.invoke(app, ["report", "--format", "json", "--ledger", finished_study])
+    want = {
+        s["setting"]: (s["successes"], s["trials"]) for s in json.loads(report.stdout)["settings"]
+    }
+    got = {r["setting"]: (r["successes"], r["trials"]) for r in rates.json()}
+    assert got == want and sum(n for _s, n in got.values()) == 40
+    assert sum(r["trials"] for r in runs.json()) == 40 and len(runs.json()) == 5
+    assert len(eff.json()) == 40
+    assert page.status_code == 200 and "Every trial as logged" in page.text
+    assert pages.status_code == 200 and "<svg" in pages.text
+    assert hashlib.sha256(_file(finished_study).read_bytes()).hexdigest() == before
+
+
+def test_running_blinded_study_serves_no_outcome(running_study, tmp_path):
+    served = prepare(running_study, tmp_path / "w")
+    assert served.blinded and served.report_dir is None
+    assert served.db_path != _file(running_study)
+    con = sqlite3.connect(served.db_path)
+    for table, hidden in HIDDEN_WHILE_BLINDED.items():
+        cols = {r[1] for r in con.execute(f'PRAGMA table_info("{table}")')}
+        assert cols and not cols & hidden, table
+    views = con.execute("SELECT name FROM sqlite_master WHERE type = 'view'").fetchall()
+    assert views == [] and con.execute("SELECT COUNT(*) FROM trials").fetchone() == (20,)
+    con.close()
+    q, rates, report = _get(
+        served,
+        "/running.json?sql=" + "SELECT success FROM trials",
+        "/running/per_setting_rates.json",
+        "/report/report.html",
+    )
+    assert q.status_code == 400 and "no such column" in q.text
+    assert rates.status_code == 404 and report.status_code == 404
+    with pytest.raises(Exception, match="would unblind"):
+        prepare(running_study, tmp_path / "w2", report_dir=tmp_path)
+    opened = prepare(running_study, tmp_path / "w3", unblind=True, build_report=False)
+    assert not opened.blinded and opened.db_path == _file(running_study)
+    assert "queries" in opened.metadata["databases"]["running"]
+
+
+def test_bad_ledgers_are_refused_in_one_line(tmp_path):
+    junk = tmp_path / "junk.db"
+    sqlite3.connect(junk).execute("CREATE TABLE x (a)").connection.commit()
+    for url, msg in (
+        ("postgresql+psycopg://u:secret@127.0.0.1:5/db", "SQLite ledger only"),
+        (f"sqlite:///{tmp_path / 'absent.db'}", "not found"),
+        (f"sqlite:///{junk}", ""),
+    ):
+        res = runner.invoke(app, ["serve", "--no-report", "--ledger", url])
+        assert res.exit_code == 2, res.output
+        assert msg in res.stderr and "secret" not in res.output and "Traceback" not in res.output
+        assert len(res.stderr.strip().splitlines()) == 1

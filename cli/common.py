@@ -10,20 +10,41 @@ from enum import Enum
 from typing import Annotated, Any
 
 import typer
+import typer.core
 
 from mpreg.ledger.defaults import DEFAULT_URL, LEDGER_ENV
 from mpreg.ledger.errors import MpregError
 
 DEFAULT_LEDGER = DEFAULT_URL  # the one default of every command's --ledger
 
+
+def ledger_url(value: str | None) -> str | None:
+    """``--ledger``: a plain file path (no ``:`` anywhere, so it cannot be a URL) is read as
+    the SQLite file ``sqlite:///PATH``, as Datasette and sqlite-utils take a path; anything
+    else is handed on as a URL for the ledger to check."""
+    if value is None:
+        return None
+    text = value.strip()
+    if text and ":" not in text:
+        return f"sqlite:///{text}"
+    return value
+
+
 LedgerOpt = Annotated[
     str,
     typer.Option(
         "--ledger",
         envvar=LEDGER_ENV,
-        help="Ledger URL (sqlite:///FILE or postgresql+psycopg://...).",
+        help="Ledger URL (sqlite:///FILE or postgresql+psycopg://...), or the path of a "
+        "SQLite file.",
         show_default=True,
+        callback=ledger_url,
     ),
+]
+
+# The one progress option of every command that shows progress on stderr.
+QuietOpt = Annotated[
+    bool, typer.Option("--quiet", "-q", help="No progress on stderr (errors still print).")
 ]
 
 
@@ -70,15 +91,51 @@ def emit_rows(
         for r in rows:
             writer.writerow({c: _cell(r.get(c)) for c in cols})
     else:
-        from rich.console import Console
-        from rich.table import Table
+        print_table(cols, [[_cell(r.get(c)) for c in cols] for r in rows], title)
 
-        table = Table(title=title)
-        for c in cols:
-            table.add_column(c)
-        for r in rows:
-            table.add_row(*(_cell(r.get(c)) for c in cols))
-        Console(soft_wrap=True).print(table)
+
+def print_table(
+    columns: Sequence[str], rows: Sequence[Sequence[str]], title: str | None = None
+) -> None:
+    """A rich table on stdout when it fits the terminal's width (cells wrap at words);
+    otherwise one block per row, a column a line, so that no name or value is cut."""
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.measure import Measurement
+    from rich.table import Table
+
+    console = Console(soft_wrap=True)
+    table = Table(title=escape(title) if title else None)
+    for c in columns:
+        table.add_column(escape(c))
+    for r in rows:
+        table.add_row(*(escape(v) for v in r))
+    if Measurement.get(console, console.options, table).minimum <= console.width:
+        console.print(table)
+        return
+    _print_records(columns, rows, title, console.width)
+
+
+def _print_records(
+    columns: Sequence[str], rows: Sequence[Sequence[str]], title: str | None, width: int
+) -> None:
+    """Rows as blocks of ``column  value`` lines (the narrow layout of ``print_table``)."""
+    import textwrap
+
+    key = max((len(c) for c in columns), default=0)
+    room = max(20, width - key - 2)
+    out = []
+    if title:
+        out.append(f"{title} ({len(columns)} columns: one block per row)")
+    for i, r in enumerate(rows, start=1):
+        out.append(f"-- row {i} --")
+        for c, v in zip(columns, r, strict=False):
+            lines = textwrap.wrap(v, room, break_long_words=True) or [""]
+            out.append(f"{c:<{key}}  {lines[0]}".rstrip())
+            out.extend(f"{'':<{key}}  {ln}" for ln in lines[1:])
+    if not rows:
+        out.append("(no rows)")
+    sys.stdout.write("\n".join(out) + "\n")
 
 
 def emit_json(obj: Any) -> None:
@@ -123,6 +180,23 @@ def note(message: str) -> None:
     sys.stderr.write(message + "\n")
 
 
+class Stages:
+    """Progress of a long command in stages: ``stages("what now")`` writes one stderr line
+    ``[NAME] what now (T s)``, T the seconds since the command began (silent when off)."""
+
+    def __init__(self, name: str, enabled: bool = True) -> None:
+        import time
+
+        self.name, self.enabled, self._t0 = name, enabled, time.monotonic()
+
+    def __call__(self, message: str) -> None:
+        import time
+
+        if self.enabled:
+            note(f"[{self.name}] {message} ({time.monotonic() - self._t0:.0f} s)")
+            sys.stderr.flush()
+
+
 def fail(message: str, code: int = 2) -> typer.Exit:
     """Print one error line on stderr and return the Exit to raise."""
     sys.stderr.write(f"mpreg: error: {message}\n")
@@ -140,6 +214,8 @@ def _guarded(func: Callable[..., Any]) -> Callable[..., Any]:
             return func(*args, **kwargs)
         except MpregError as exc:
             raise fail(_one_line(exc)) from None
+        except BrokenPipeError:
+            raise  # the reader of stdout went away (`| head`): click exits quietly
         except OSError as exc:
             where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
             raise fail(f"{exc.strerror or exc}{where}") from None
@@ -159,13 +235,40 @@ def _one_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
+class Group(typer.core.TyperGroup):
+    """A command group whose help is plain click text (never a name cut at 80 columns, no
+    type shown for a flag) and lists each command with its whole first sentence, wrapped;
+    ``ORDER`` (command names) lists those first, in that order, the rest as registered."""
+
+    ORDER: tuple[str, ...] = ()
+
+    def list_commands(self, ctx: Any) -> list[str]:
+        names = super().list_commands(ctx)
+        rank = {n: i for i, n in enumerate(self.ORDER)}
+        return sorted(names, key=lambda n: rank.get(n, len(rank)))
+
+    def format_commands(self, ctx: Any, formatter: Any) -> None:
+        rows = []
+        for name in self.list_commands(ctx):
+            cmd = self.get_command(ctx, name)
+            if cmd is None or cmd.hidden:
+                continue
+            text = (cmd.short_help or cmd.help or "").split("\n\n")[0]
+            rows.append((name, " ".join(text.split())))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
 class App(typer.Typer):
     """typer.Typer whose commands report MpregError as one line instead of a traceback."""
 
     def __init__(self, **kwargs: Any) -> None:
+        kwargs.setdefault("cls", Group)
         kwargs.setdefault("pretty_exceptions_enable", False)
         kwargs.setdefault("add_completion", False)
         kwargs.setdefault("no_args_is_help", True)
+        kwargs.setdefault("rich_markup_mode", None)
         super().__init__(**kwargs)
 
     def command(self, *args: Any, **kwargs: Any) -> Callable[[Callable[..., Any]], Any]:

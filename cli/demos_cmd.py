@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import App, Format, FormatOpt, emit_output, emit_rows, note
+from mpreg.cli.common import App, Format, FormatOpt, QuietOpt, emit_output, emit_rows, note
 
 demos_app = App(help="Scripted demonstrations in the MuJoCo stand-in cell.")
 
@@ -20,9 +20,10 @@ def record(
     condition: Annotated[str, typer.Option("--condition", help="Condition class.")] = "seen",
     obs_mode: Annotated[str, typer.Option("--obs-mode", help="state or image.")] = "state",
     image_size: Annotated[int, typer.Option("--image-size", help="Image side (px).")] = 96,
-    progress: Annotated[
-        bool, typer.Option("--progress/--no-progress", help="Progress bar on stderr.")
-    ] = True,
+    quiet: QuietOpt = False,
+    progress: Annotated[  # the old spelling, kept working but not shown
+        bool | None, typer.Option("--progress/--no-progress", hidden=True)
+    ] = None,
 ) -> None:
     """Record N successful demonstrations; prints the dataset hash on stdout.
 
@@ -37,7 +38,7 @@ def record(
         condition=condition,
         obs_mode=obs_mode,
         image_size=image_size,
-        progress=progress,
+        progress=(not quiet) if progress is None else progress,
     )
     tries = len(ds.attempts)
     note(f"wrote {len(ds)} episodes ({tries} attempts) to {out}")

@@ -109,7 +109,10 @@ def import_(
 
 @app.command("export")
 def export(
-    fmt: Annotated[ExportFormat, typer.Option("--format", "-f")] = ExportFormat.csv,
+    fmt: Annotated[
+        ExportFormat,
+        typer.Option("--format", "-f", help="File type: csv or json (stdout), parquet (--out)."),
+    ] = ExportFormat.csv,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="File (default stdout).")] = None,
     ledger: LedgerOpt = DEFAULT_LEDGER,
     archive: Annotated[

@@ -9,24 +9,35 @@ from __future__ import annotations
 
 import typer
 
-from mpreg.cli.common import App
+from mpreg.cli.common import App, Group
 
-app = App(help="mpreg: preregistered, trial-level replication of motion-prior regularization.")
+
+class _Root(Group):
+    """The root group: commands in the order a study uses them."""
+
+    ORDER = ("quickstart", "replicate", "demos", "train", "rehearse", "run", "serve", "ledger",
+             "report")  # fmt: skip
+
+
+app = App(
+    cls=_Root,
+    help="mpreg: preregistered, trial-level replication of motion-prior regularization.",
+)
 
 
 def _register() -> None:
     import importlib
 
     for name in (
-        "ledger_cmd",
-        "report_cmd",
+        "quickstart_cmd",
         "replicate_cmd",
         "demos_cmd",
         "train_cmd",
-        "run_cmd",
         "rehearse_cmd",
-        "quickstart_cmd",
+        "run_cmd",
         "serve_cmd",
+        "ledger_cmd",
+        "report_cmd",
     ):
         try:
             module = importlib.import_module(f"mpreg.cli.{name}")
@@ -64,5 +75,11 @@ def _root(
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point; stdout is line-buffered, so that in a log (`make demo >
+    log`) each table lands under the step that printed it, not at exit."""
+    import sys
+
+    reconfigure = getattr(sys.stdout, "reconfigure", None)
+    if reconfigure is not None:
+        reconfigure(line_buffering=True)
     app()

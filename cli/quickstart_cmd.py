@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import Format, FormatOpt, emit_output, emit_rows
+from mpreg.cli.common import Format, FormatOpt, QuietOpt, emit_output, emit_rows
 
 
 def quickstart(
@@ -37,7 +37,7 @@ def quickstart(
     competence_trials: Annotated[
         int, typer.Option(min=1, help="Step 10's rollouts on `seen`.")
     ] = 20,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    quiet: QuietOpt = False,
     fmt: FormatOpt = Format.table,
 ) -> None:
     """Reproduce Fig. 2, then run a small preregistered study end to end in a fresh ledger.

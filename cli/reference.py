@@ -23,7 +23,9 @@ def _commands() -> list[list[str]]:
     paths: list[list[str]] = [[]]
 
     def walk(cmd, prefix: list[str]) -> None:
-        for name in sorted(getattr(cmd, "commands", {}) or {}):
+        if not getattr(cmd, "commands", None):
+            return
+        for name in cmd.list_commands(None):  # as `--help` lists them: a study's order
             sub = cmd.commands[name]
             paths.append([*prefix, name])
             walk(sub, [*prefix, name])
@@ -33,7 +35,7 @@ def _commands() -> list[list[str]]:
 
 
 def render() -> str:
-    """Markdown: one fenced block of `--help` output per command, in tree order."""
+    """Markdown: one fenced block of `--help` output per command, in `--help` order."""
     from typer.testing import CliRunner
 
     from mpreg.cli.main import app

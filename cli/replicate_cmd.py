@@ -223,7 +223,9 @@ def verdict(
         bool,
         typer.Option("--allow-deviations", help="Run the analysis despite violations."),
     ] = False,
-    protocol_id: Annotated[int | None, typer.Option("--protocol-id")] = None,
+    protocol_id: Annotated[
+        int | None, typer.Option("--protocol-id", help="Default: the protocol in force.")
+    ] = None,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
     archive: ArchiveOpt = None,
@@ -314,7 +316,10 @@ def power(
     ] = None,
     p0: Annotated[float | None, typer.Option("--p0", help="Control success rate.")] = None,
     p1: Annotated[float | None, typer.Option("--p1", help="Treatment success rate.")] = None,
-    alpha: Annotated[float | None, typer.Option("--alpha")] = None,
+    alpha: Annotated[
+        float | None,
+        typer.Option("--alpha", help="Significance level (default: protocol's, else 0.05)."),
+    ] = None,
     n: Annotated[
         int | None, typer.Option("--n", help="Trials per arm (default: protocol's, else 80).")
     ] = None,

@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import DEFAULT_LEDGER, App, note
+from mpreg.cli.common import DEFAULT_LEDGER, App, QuietOpt, Stages, ledger_url, note
 from mpreg.ledger.defaults import LEDGER_ENV
 from mpreg.ledger.errors import MpregError
 
@@ -35,7 +35,9 @@ def register(app: App) -> None:
             str | None,
             typer.Option(
                 "--ledger",
-                help=f"Ledger URL (default: ${LEDGER_ENV}, else the embedded {DEFAULT_LEDGER}).",
+                help=f"Ledger URL or SQLite file (default: ${LEDGER_ENV}, else the embedded "
+                f"{DEFAULT_LEDGER}).",
+                callback=ledger_url,
             ),
         ] = None,
         all_trials: Annotated[
@@ -77,6 +79,7 @@ def register(app: App) -> None:
                 dir_okay=False,
             ),
         ] = None,
+        quiet: QuietOpt = False,
     ) -> None:
         """Analyse success counts: Wilson intervals, 2 x 2 decomposition, pairwise, Fig. 2."""
         if sum((ledger is not None, counts is not None, paper, archive is not None)) > 1:
@@ -89,6 +92,7 @@ def register(app: App) -> None:
 
         confidence = check_confidence(confidence)
         stack = contextlib.ExitStack()
+        stage = Stages("report", enabled=not quiet)
         if paper:
             ds = C.from_paper()
         elif counts is not None:
@@ -102,6 +106,8 @@ def register(app: App) -> None:
             ds.source = ds.source.replace(display_url(arc.url), arc.source, 1)
         else:
             ds = C.from_ledger(ledger, all_trials=all_trials)
+        n = sum(int(r["trials"]) for r in ds.settings)
+        stage(f"read {n} trials in {len(ds.settings)} settings; analysing")
         try:
             doc = R.build(ds, confidence)
         finally:
@@ -109,8 +115,10 @@ def register(app: App) -> None:
                 ds.ledger.close()
             stack.close()
         if out is not None:
+            stage(f"writing tables and figures to {out}")
             written = R.write(doc, out)
             note(f"wrote {len(written)} files to {out}")
+        stage("done")
         _emit(doc, fmt)
 
 

@@ -14,6 +14,7 @@ from mpreg.cli.common import (
     Format,
     FormatOpt,
     LedgerOpt,
+    QuietOpt,
     emit_output,
     emit_rows,
     fail,
@@ -106,7 +107,15 @@ def run(
         str | None,
         typer.Option(help="--policy --checkpoint: sha256 of the demonstrations it was trained on."),
     ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    unblind: Annotated[
+        bool,
+        typer.Option(
+            "--unblind",
+            help="A blinded study: show successes per blinding code (progress and summary). "
+            "An interim look per arm: each trial this run logs records it in its note.",
+        ),
+    ] = False,
+    quiet: QuietOpt = False,
     fmt: FormatOpt = Format.json,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
@@ -114,7 +123,7 @@ def run(
     from mpreg.ledger.store import Ledger
     from mpreg.runner.plan import plan_adhoc, plan_schedule
     from mpreg.runner.progress import RichProgress
-    from mpreg.runner.session import SessionInterrupted, run_plan, stop_notice
+    from mpreg.runner.session import SessionInterrupted, run_plan, stop_notice, unblinding_note
 
     adhoc = [setting, condition, trials, checkpoint]
     with Ledger.open(ledger) as lg:
@@ -175,8 +184,21 @@ def run(
             fn.preflight(plan.specs)
             quiet = True  # the operator's prompts share stderr with the progress bar
         note(f"running {len(plan.specs)} trials ({label}, {type(ex).__name__})")
+        # a blinded study shows no outcome per arm unless asked, and then says so in the ledger
+        show_outcomes = not plan.blinded or unblind
+        trial_note = None
+        if plan.blinded and unblind:
+            from mpreg.ledger.claims import Claimant
+            from mpreg.ledger.clock import utcnow
+
+            trial_note = unblinding_note(plan.claimant or Claimant.current(), utcnow())
+            note("unblinded: successes per blinding code are shown; each trial logged now "
+                 "records that in its note")  # fmt: skip
+        elif plan.blinded:
+            note("blinded study: no outcomes are shown while it runs (--unblind to look)")
+        progress = RichProgress(enabled=not quiet, show_outcomes=show_outcomes)
         try:
-            summary = run_plan(lg, plan, ex, fn, RichProgress(enabled=not quiet), runner=label)
+            summary = run_plan(lg, plan, ex, fn, progress, runner=label, trial_note=trial_note)
         except SessionInterrupted as stop:  # a second Ctrl-C: end as the other stops do
             summary = stop.summary
         finally:
@@ -189,7 +211,9 @@ def run(
         "interrupted_recorded": summary.interrupted_recorded,
         "stopped_early": summary.stopped_early,
         "skipped": summary.skipped,
-        "successes": dict(summary.successes),
+        "blinded": plan.blinded and not unblind,
+        # outcomes per arm only where the study is not blinded or the runner unblinded it
+        **({"successes": dict(summary.successes)} if show_outcomes else {}),
         "trials": dict(summary.trials),
         "head": head,
     })  # fmt: skip
@@ -248,10 +272,12 @@ def _emit_summary(fmt: Format, doc: dict[str, Any]) -> None:
     or a table of the trials and successes per setting, then the ledger head."""
 
     def table() -> None:
-        trials, wins = doc.get("trials") or {}, doc.get("successes") or {}
-        rows = [{"setting": s, "successes": wins.get(s, 0), "trials": n} for s, n in trials.items()]
+        trials, wins = doc.get("trials") or {}, doc.get("successes")
+        cols = ["setting", "trials"] if wins is None else ["setting", "successes", "trials"]
+        rows = [{"setting": s, "successes": (wins or {}).get(s, 0), "trials": n}
+                for s, n in trials.items()]  # fmt: skip
         if rows:
-            emit_rows(rows, "table", ["setting", "successes", "trials"], title="logged this run")
+            emit_rows(rows, "table", cols, title="logged this run")
         typer.echo(f"logged {doc['logged']} trials; head {doc['head']}")
 
     emit_output(fmt, doc, [doc], table=table)

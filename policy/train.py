@@ -345,13 +345,14 @@ def train(
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
-            Progress,
             TextColumn,
             TimeElapsedColumn,
             TimeRemainingColumn,
         )
 
-        bar = Progress(
+        from mpreg.runner.console_progress import progress_bar  # plain lines in a log
+
+        bar = progress_bar(
             TextColumn(f"train {setting} seed {seed}"),
             BarColumn(),
             MofNCompleteColumn(),

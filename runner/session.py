@@ -90,6 +90,20 @@ def _interruption_record(spec: TrialSpec, runner: str) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def with_note(note: str | None, extra: str) -> str:
+    """A trial's note with ``extra`` appended (its own line)."""
+    return f"{note}\n{extra}" if note else extra
+
+
+def unblinding_note(claimant: Claimant, at: str) -> str:
+    """What an unblinded run records in each trial it logs: who looked, from where, when."""
+    return (
+        "unblinded: this trial's outcome was shown per blinding code as it was logged "
+        f"(mpreg run --unblind; host {claimant.host}, pid {claimant.pid}, session "
+        f"{claimant.token[:12]}, started {at})"
+    )
+
+
 class ProgressLike:
     """What the session reports progress to (the CLI passes a rich progress bar)."""
 
@@ -109,11 +123,14 @@ def run_plan(
     runner: str = "sim",
     on_logged: Callable[[TrialSpec, dict[str, Any]], None] | None = None,
     prepare: Callable[[TrialSpec], None] | None = None,
+    trial_note: str | None = None,
 ) -> RunSummary:
     """Execute a plan's specs and append each trial to the ledger as it ends.
 
     ``prepare(spec)`` (default: ``fn.prepare`` if the trial function has one) runs before the
     slot is claimed and marked started; an error there leaves the slot untouched.
+    ``trial_note`` is added to the note of every trial this session logs (in the trial's hash:
+    e.g. that its outcome was shown per arm while the study was blinded, `mpreg run --unblind`).
     """
     summary = RunSummary()
     progress = progress or ProgressLike()
@@ -184,6 +201,8 @@ def run_plan(
                     summary.interrupted_recorded += 1
                 stop_if_terminated()
             for spec, record in executor.run(plan.specs, fn, submit_hook=hand_out):
+                if trial_note:
+                    record = {**record, "note": with_note(record.get("note"), trial_note)}
                 added = write(lambda record=record: _append_slot_trial(ledger, record))
                 if added is None:
                     summary.skipped += 1

@@ -109,7 +109,9 @@ def record_demos(
     if progress:
         from rich.progress import Progress
 
-        bar = Progress(transient=False)
+        from mpreg.runner.console_progress import progress_bar  # stderr; plain lines in a log
+
+        bar = progress_bar(*Progress.get_default_columns())
         bar.start()
         task = bar.add_task("recording demos", total=n)
     try:

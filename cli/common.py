@@ -101,19 +101,28 @@ def print_table(
     otherwise one block per row, a column a line, so that no name or value is cut."""
     from rich.console import Console
     from rich.markup import escape
-    from rich.measure import Measurement
     from rich.table import Table
 
     console = Console(soft_wrap=True)
+    if _min_width(columns, rows) > console.width:
+        _print_records(columns, rows, title, console.width)
+        return
     table = Table(title=escape(title) if title else None)
     for c in columns:
         table.add_column(escape(c))
     for r in rows:
         table.add_row(*(escape(v) for v in r))
-    if Measurement.get(console, console.options, table).minimum <= console.width:
-        console.print(table)
-        return
-    _print_records(columns, rows, title, console.width)
+    console.print(table)
+
+
+def _min_width(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> int:
+    """The width a table needs to show every header and cell with words whole (cells wrap
+    only at spaces): each column's longest word, plus rich's borders and padding."""
+    widths = [
+        max((len(w) for v in [c, *(r[i] for r in rows)] for w in v.split()), default=0)
+        for i, c in enumerate(columns)
+    ]
+    return sum(widths) + 3 * len(widths) + 1
 
 
 def _print_records(

@@ -89,13 +89,21 @@ def upgrade(ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
 @app.command("import")
 def import_(
     file: Annotated[Path, typer.Argument(help="Trial CSV (see README for columns).")],
+    allow_duplicates: Annotated[
+        bool,
+        typer.Option(
+            "--allow-duplicates",
+            help="Import rows equal to trials already in the ledger (refused by default: "
+            "importing a file twice would double its counts).",
+        ),
+    ] = False,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Import trials from CSV, validated as a whole: all rows or none."""
     from mpreg.ledger.csvio import import_csv
 
     with _open(ledger) as lg:
-        added = import_csv(lg, file)
+        added = import_csv(lg, file, allow_duplicates=allow_duplicates)
         quoted = lg.quoted_head()
     note(f"imported {len(added)} trials from {file}")
     note(
@@ -157,6 +165,8 @@ def trials(
     """List trials with corrections applied."""
     with _open(ledger, read_only=True) as lg:
         rows = lg.trials(setting=setting, condition=condition, runner=runner, limit=limit)
+        if not rows:
+            _check_filters(lg, setting=setting, condition=condition, runner=runner)
     for r in rows:
         r["checkpoint"] = (
             r["checkpoint_sha256"][:12] if fmt is Format.table else r["checkpoint_sha256"]
@@ -164,6 +174,23 @@ def trials(
         if fmt is Format.table:
             r["hash"] = r["hash"][:12]
     emit_rows(rows, fmt, TRIAL_COLUMNS if fmt is Format.table else None, title="trials")
+
+
+def _check_filters(lg, **given: str | None) -> None:
+    """An empty listing because a filter names nothing known is a mistake: say so (names in
+    force, or held by some trial, are known)."""
+    from mpreg.ledger.errors import LedgerError
+    from mpreg.ledger.vocabulary import RUNNERS
+
+    vocab = lg.vocabulary()
+    known = {"setting": set(vocab.settings), "condition": set(vocab.conditions),
+             "runner": set(RUNNERS)}  # fmt: skip
+    for field, value in given.items():
+        if value is None:
+            continue
+        names = known[field] | {t[field] for t in lg.trials()}
+        if value not in names:
+            raise LedgerError(f"unknown {field} {value!r} (known: {', '.join(sorted(names))})")
 
 
 CORRECTION_COLUMNS = ["id", "trial_id", "action", "new_success", "operator", "created_at",

@@ -166,13 +166,18 @@ def read_trial_csv(path: str | Path) -> list[dict[str, Any]]:
     return _trial_rows(read_csv_table(path, REQUIRED_COLUMNS, EXPORT_COLUMNS))
 
 
-def import_csv(ledger: Ledger, path: str | Path) -> list[dict[str, Any]]:
-    """Import a trial CSV as a whole: every row is appended, or none is."""
+def import_csv(
+    ledger: Ledger, path: str | Path, allow_duplicates: bool = False
+) -> list[dict[str, Any]]:
+    """Import a trial CSV as a whole: every row is appended, or none is. A row the ledger
+    already holds (``duplicate_rows``) refuses the import unless ``allow_duplicates``."""
     table = read_csv_table(path, REQUIRED_COLUMNS, EXPORT_COLUMNS)
     rows = _trial_rows(table)
     for r in rows:
         if r.get("runner") is None:
             r["runner"] = "import"
+    if not allow_duplicates:
+        refuse_duplicates(ledger, path, table, rows)
     try:
         return ledger.append_trials(rows)
     except InvalidRecordError as exc:
@@ -183,6 +188,51 @@ def import_csv(ledger: Ledger, path: str | Path) -> list[dict[str, Any]]:
         raise LedgerError(f"{Path(path).name}: line {line}: {msg}; nothing imported") from None
     except LedgerError as exc:
         raise LedgerError(f"{Path(path).name}: {exc}; nothing imported") from None
+
+
+# what makes two trial rows the same trial (the import columns, as the ledger stores them)
+_SAME_TRIAL = tuple(c for c in EXPORT_COLUMNS if c not in ("checkpoint", "abort")) + ("aborted",)
+
+
+def duplicate_rows(ledger: Ledger, rows: Sequence[dict[str, Any]]) -> list[tuple[int, int]]:
+    """(row index, trial id) for each row equal to a trial the ledger holds: every import
+    column the same, as the ledger normalises them (a row it would refuse is left to the
+    import to report); ``[]`` when none is."""
+    trials = ledger.trials()
+    if not trials:
+        return []
+    seen: dict[tuple, int] = {}
+    for t in trials:
+        seen.setdefault((t["checkpoint_sha256"], *(t.get(c) for c in _SAME_TRIAL)), int(t["id"]))
+    vocab = ledger.vocabulary()
+    sha = {int(c["id"]): c["sha256"] for c in ledger.checkpoints()}
+    out = []
+    for i, row in enumerate(rows):
+        try:
+            clean = ledger.validate_trial(row, vocab)
+        except LedgerError:
+            continue
+        ref = str(clean.pop("_checkpoint_ref")).strip().lower()
+        ckpt = sha.get(int(ref)) if ref.isdigit() else ref
+        key = (ckpt, *(clean.get(c) for c in _SAME_TRIAL))
+        if key in seen:
+            out.append((i, seen[key]))
+    return out
+
+
+def refuse_duplicates(
+    ledger: Ledger, path: str | Path, table: list[tuple[int, dict[str, str]]], rows: list
+) -> None:
+    """Raise LedgerError when any row is already in the ledger (an import run twice would
+    double every count, and an append-only ledger undoes that one correction per trial)."""
+    dups = duplicate_rows(ledger, rows)
+    if dups:
+        (i, tid), n = dups[0], len(dups)
+        raise LedgerError(
+            f"{Path(path).name}: {n} of {len(rows)} rows are already in the ledger (first: line "
+            f"{table[i][0]} = trial {tid}); nothing imported (--allow-duplicates imports them "
+            "again)"
+        )
 
 
 def export_rows(ledger: Ledger) -> list[dict[str, Any]]:

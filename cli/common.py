@@ -19,15 +19,12 @@ DEFAULT_LEDGER = DEFAULT_URL  # the one default of every command's --ledger
 
 
 def ledger_url(value: str | None) -> str | None:
-    """``--ledger``: a plain file path (no ``:`` anywhere, so it cannot be a URL) is read as
-    the SQLite file ``sqlite:///PATH``, as Datasette and sqlite-utils take a path; anything
-    else is handed on as a URL for the ledger to check."""
-    if value is None:
-        return None
-    text = value.strip()
-    if text and ":" not in text:
-        return f"sqlite:///{text}"
-    return value
+    """``--ledger``: a plain file path (no ``:`` and no space anywhere, so it cannot be meant
+    as a URL) is read as the SQLite file ``sqlite:///PATH``, as Datasette and sqlite-utils
+    take a path; anything else is handed on as a URL for the ledger to check."""
+    if value is None or not value or ":" in value or any(c.isspace() for c in value):
+        return value
+    return f"sqlite:///{value}"
 
 
 LedgerOpt = Annotated[

@@ -98,8 +98,8 @@ def init(
     }  # fmt: skip
 
     def table() -> None:
-        what = f"amendment of protocol {amends}" if amends is not None else "protocol"
-        note(f"locked {what} {lp.id}: {proto.title} v{proto.version} at {lp.locked_at}")
+        what = f", amending protocol {amends}" if amends is not None else ""
+        note(f"locked protocol {lp.id}{what}: {proto.title} v{proto.version} at {lp.locked_at}")
         typer.echo(lp.sha256)
 
     emit_output(fmt, info, [info], table=table)
@@ -110,6 +110,14 @@ def init(
 def schedule(
     unblind: Annotated[
         bool, typer.Option("--unblind", help="Show setting names (not for the evaluator).")
+    ] = False,
+    all_slots: Annotated[
+        bool,
+        typer.Option(
+            "--all",
+            help="Table: every slot (default: slots per condition and code); csv and "
+            "json always carry every slot.",
+        ),
     ] = False,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
@@ -133,7 +141,27 @@ def schedule(
     rows = [{c: s[c] for c in cols} for s in slots]
     doc = {"protocol_id": lp.id, "sha256": lp.sha256, "blinded": not unblind, "slots": rows}
     title = f"schedule of protocol {lp.id} ({len(rows)} slots)"
+    if fmt is Format.table and not all_slots:
+        arm = "setting" if unblind else "blind_code"
+        blocks = len({r["block"] for r in rows})
+        emit_rows(_slot_summary(rows, arm), "table", title=f"{title[:-1]} in {blocks} blocks; "
+                  "--all lists them)")  # fmt: skip
+        return
     emit_output(fmt, doc, rows, cols, title=title)
+
+
+def _slot_summary(rows: list[dict[str, Any]], arm: str) -> list[dict[str, Any]]:
+    """Slots per condition and arm (code or setting): how many, over how many training runs,
+    first and last position, in schedule order."""
+    groups: dict[tuple[Any, Any], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["condition"], r[arm]), []).append(r)
+    return [
+        {"condition": c, arm: a, "slots": len(g),
+         "runs": len({x["training_run"] for x in g}),
+         "first": min(x["position"] for x in g), "last": max(x["position"] for x in g)}
+        for (c, a), g in groups.items()
+    ]  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- check
@@ -250,6 +278,11 @@ def verdict(
 
 def _print_verdict(r: dict[str, Any]) -> None:
     pr = r["protocol"]
+    if r["deviations"]:  # first, so that no reader misses it (the list is at the end)
+        line = f"deviations: {r['violations']} violation(s), {r['warnings']} warning(s)"
+        if r["allowed_deviations"]:
+            line += " -- analysis run with --allow-deviations"
+        typer.echo(f"{line} (listed at the end)")
     est, orig = [], []
     for h in r["hypotheses"]:
         o, c = h["original"], h["consistency"]
@@ -354,6 +387,14 @@ def power(
         str | None,
         typer.Option("--grid-trials", help="Trials per run for the grid, e.g. 10,20,40,80,160."),
     ] = None,
+    independent: Annotated[
+        bool,
+        typer.Option(
+            "--independent",
+            help="Every trial independent, although the protocol declares training runs "
+            "(optimistic; by default such a protocol's power is shown by between-run ICC).",
+        ),
+    ] = False,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
@@ -398,6 +439,18 @@ def power(
                 "--runs and the grids need a between-run term: --icc, --between-run-variance "
                 "or --icc-from-ledger"
             )
+        k = proto.design.training_runs_per_setting if proto else 1
+        if k > 1 and not independent and k <= res["trials_per_arm"]:
+            # the protocol's trials come from k runs: no figure without a between-run term
+            res["clustering_by_icc"] = [
+                P.clustered(res["p0"], res["p1"], res["alpha"], k, res["trials_per_arm"] / k,
+                            x, res["target_power"], res["primary_sidedness"],
+                            "a planning value (no ICC given)")
+                for x in PLANNING_ICCS
+            ]  # fmt: skip
+            rows = _by_icc_rows(res["clustering_by_icc"])
+            emit_output(fmt, res, rows, table=lambda: _print_by_icc(res, rows))
+            return
         emit_output(fmt, res, res["effects"], table=lambda: _print_power(res))
         return
     k = runs if runs is not None else (proto.design.training_runs_per_setting if proto else 1)
@@ -425,6 +478,44 @@ def power(
         res["target_power"], res["primary_sidedness"], source, interval, **grids,
     )  # fmt: skip
     emit_output(fmt, res, res["clustering"]["grid"], table=lambda: _print_power(res))
+
+
+# between-run ICCs at which a protocol with training runs is shown when none is given (0: as if
+# runs did not differ; pilots of this project measured 0.06 and 0.12, docs/policy.md)
+PLANNING_ICCS = (0.0, 0.02, 0.05, 0.1, 0.2)
+
+
+def _by_icc_rows(cs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per planning ICC: design effect, effective trials, power both sidednesses."""
+    rows = []
+    for c in cs:
+        power = {f["sidedness"]: f["value"] for f in c["figures"]}
+        rows.append(
+            {"icc": c["icc"], "runs_per_setting": c["runs_per_setting"],
+             "trials_per_run": c["trials_per_run"], "design_effect": c["design_effect"],
+             "effective_trials_per_arm": c["effective_trials_per_arm"],
+             "power_one_sided": power["one-sided"], "power_two_sided": power["two-sided"]}
+        )  # fmt: skip
+    return rows
+
+
+def _print_by_icc(res: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+    c = res["clustering_by_icc"][0]
+    typer.echo(
+        f"power: p0 {res['p0']:.4g} -> p1 {res['p1']:.4g}, alpha {res['alpha']:g}; the "
+        f"protocol's {c['runs_per_setting']} training runs x {c['trials_per_run']:g} trials per "
+        f"arm, by between-run ICC (none given: --icc V, --icc-from-ledger, or --independent "
+        f"for the unclustered figures); source: {res['source']}"
+    )
+    table = [
+        {"icc": f"{r['icc']:g}", "design_effect": f"{r['design_effect']:.3f}",
+         "effective_trials": f"{r['effective_trials_per_arm']:.1f}",
+         "one-sided": f"{r['power_one_sided']:.3f}",
+         "two-sided": f"{r['power_two_sided']:.3f}"}
+        for r in rows
+    ]  # fmt: skip
+    emit_rows(table, "table", list(table[0]), title="power per arm by between-run ICC")
+    typer.echo(f"method: {c['method']}")
 
 
 def _ints(text: str | None, name: str) -> tuple[int, ...] | None:

@@ -119,7 +119,8 @@ def test_schedule_init_power_csv_match_json(study, tmp_path):
     (row,) = _csv(res.stdout)
     assert row["sha256"] == study.locked.sha256 and row["id"] == "1"
 
-    args = ("replicate", "power", "--p0", "0.5", "--p1", "0.6", "--n", "100", "--ledger", url)
+    args = ("replicate", "power", "--p0", "0.5", "--p1", "0.6", "--n", "100", "--independent",
+            "--ledger", url)  # fmt: skip
     effects = json.loads(_invoke(*args, "--format", "json").stdout)["effects"]
     rows = _csv(_invoke(*args, "--format", "csv").stdout)
     assert len(rows) == len(effects) > 0

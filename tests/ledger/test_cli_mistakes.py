@@ -119,8 +119,7 @@ def test_report_prints_its_stages_on_stderr(tmp_path):
     assert res.exit_code == 0, res.output
     stages = [ln for ln in res.stderr.splitlines() if ln.startswith("[report] ")]
     assert [s.split(" (")[0] for s in stages] == [
-        "[report] reading the counts",
-        "[report] 400 trials in 5 settings; analysing",
+        "[report] read 400 trials in 5 settings; analysing",
         f"[report] writing tables and figures to {tmp_path / 'r'}",
         "[report] done",
     ]

@@ -139,7 +139,7 @@ def test_writes_into_a_damaged_ledger_are_refused(tmp_path, make_trial):
             lg.append_trial(make_trial())
     one_line(cli("ledger", "correct", "1", "--exclude", "--reason", "r", "--operator", "o",
                  "--ledger", url), 2, "damaged")  # fmt: skip
-    one_line(cli("ledger", "import", SAMPLE, "--ledger", url), 2, "damaged")
+    one_line(cli("ledger", "import", SAMPLE, "--allow-duplicates", "--ledger", url), 2, "damaged")
     assert raw_head(path) == before
 
 
@@ -173,7 +173,7 @@ def hold_write_lock(path: Path) -> sqlite3.Connection:
 @pytest.mark.parametrize(
     "command",
     [
-        ("ledger", "import", SAMPLE),
+        ("ledger", "import", SAMPLE, "--allow-duplicates"),  # the sample is in it already
         ("ledger", "correct", "1", "--exclude", "--reason", "r", "--operator", "o"),
         ("replicate", "init", PROTOCOL),
     ],

@@ -257,39 +257,39 @@ def _scope_where(ledger: Any) -> str:
 
 def canned_queries(where: str) -> dict[str, dict[str, str]]:
     """Datasette canned queries: the analysed effective trials and their rates."""
-    base = f"SELECT * FROM trials_effective WHERE excluded = 0 AND ({where})"
-    rate = ("COUNT(*) AS trials, SUM(effective_success) AS successes, "
-            "ROUND(1.0 * SUM(effective_success) / COUNT(*), 4) AS success_rate")  # fmt: skip
+    base = f"SELECT * FROM trials_effective\n  WHERE excluded = 0\n  AND ({where})"
+    rate = ("COUNT(*) AS trials, SUM(effective_success) AS successes,\n"
+            "  ROUND(1.0 * SUM(effective_success) / COUNT(*), 4) AS success_rate")  # fmt: skip
     return {
         "effective_trials": {
             "title": "Analysed trials, corrections applied",
             "description": "The trials the report analyses (the locked protocol's scope, "
             "rehearsals never), excluded ones left out, relabels applied.",
-            "sql": f"SELECT id, setting, condition, seed, checkpoint_id, runner, success, "
-            f"effective_success, aborted, abort_reason, phase_reached, protocol_id, slot_id, "
-            f"recorded_at FROM ({base}) ORDER BY id",
+            "sql": f"SELECT id, setting, condition, seed, checkpoint_id, runner, success,\n"
+            f"  effective_success, aborted, abort_reason, phase_reached, protocol_id, slot_id,\n"
+            f"  recorded_at\nFROM ({base})\nORDER BY id",
         },
         "per_setting_rates": {
             "title": "Success rate per setting",
             "description": "Successes / trials per setting over the analysed trials (the "
             "report's per-setting counts; intervals are in the report).",
-            "sql": f"SELECT setting, {rate} FROM ({base}) GROUP BY setting ORDER BY setting",
+            "sql": f"SELECT setting, {rate}\nFROM ({base})\nGROUP BY setting ORDER BY setting",
         },
         "per_setting_condition_rates": {
             "title": "Success rate per setting and condition",
             "description": "Successes / trials per setting x condition cell.",
-            "sql": f"SELECT setting, condition, {rate} FROM ({base}) "
+            "sql": f"SELECT setting, condition, {rate}\nFROM ({base})\n"
             "GROUP BY setting, condition ORDER BY setting, condition",
         },
         "per_run_rates": {
             "title": "Success rate per training run",
             "description": "Successes / trials per checkpoint (setting x training seed): the "
             "unit of the between-run question.",
-            "sql": f"SELECT t.setting, c.training_seed, c.id AS checkpoint_id, "
-            f"substr(c.sha256, 1, 12) AS checkpoint, COUNT(*) AS trials, "
-            f"SUM(t.effective_success) AS successes, "
-            f"ROUND(1.0 * SUM(t.effective_success) / COUNT(*), 4) AS success_rate "
-            f"FROM ({base}) AS t JOIN checkpoints AS c ON c.id = t.checkpoint_id "
+            "sql": f"SELECT t.setting, c.training_seed, c.id AS checkpoint_id,\n"
+            f"  substr(c.sha256, 1, 12) AS checkpoint, COUNT(*) AS trials,\n"
+            f"  SUM(t.effective_success) AS successes,\n"
+            f"  ROUND(1.0 * SUM(t.effective_success) / COUNT(*), 4) AS success_rate\n"
+            f"FROM ({base}) AS t\nJOIN checkpoints AS c ON c.id = t.checkpoint_id\n"
             f"GROUP BY t.setting, c.training_seed, c.id ORDER BY t.setting, c.training_seed",
         },
     }

@@ -74,3 +74,9 @@ def finished_study(tmp_path) -> str:
 def running_study(tmp_path) -> str:
     """Half the slots logged: a blinded study under way."""
     return make_study(tmp_path / "running.db", logged=20)
+
+
+@pytest.fixture(scope="session")
+def study_factory():
+    """`make_study`, for module-scoped fixtures and tests that need their own ledger."""
+    return make_study

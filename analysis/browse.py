@@ -7,8 +7,9 @@ no trial), Datasette is given a blinded copy instead, written into a scratch dir
 holds no outcome and no assignment at all: the columns in `HIDDEN_WHILE_BLINDED` are left out,
 the ``trials_effective`` view and the rate queries are not there, and no report is served, so
 no query, download or page can unblind anyone (``unblind=True`` serves the ledger itself, as
-``replicate schedule --unblind`` shows setting names). PostgreSQL ledgers are refused: serve
-takes SQLite files only.
+``replicate schedule --unblind`` shows setting names). A published ledger archive
+(``ledger export --archive``) is served from its checked private copy (``--archive``).
+PostgreSQL ledgers are refused: serve takes SQLite files, and archives are made from SQLite.
 
 Datasette and uvicorn are imported inside functions (heavy imports).
 """
@@ -193,8 +194,9 @@ def sqlite_path(url: str) -> Path:
     u = str(url).strip()
     if u.startswith("postgresql"):
         raise MpregError(
-            f"mpreg serve takes a SQLite ledger only, not {display_url(u)} (Datasette opens "
-            "SQLite files; no PostgreSQL archive export exists yet)"
+            f"mpreg serve takes a SQLite ledger or a ledger archive, not {display_url(u)} "
+            "(Datasette opens SQLite files, and `ledger export --archive` archives SQLite "
+            "ledgers only)"
         )
     if not u.startswith("sqlite:///") or u == "sqlite:///" or ":memory:" in u:
         raise MpregError(f"mpreg serve needs a sqlite:///FILE ledger URL, not {display_url(u)}")
@@ -374,8 +376,10 @@ def prepare(
     unblind: bool = False,
     report_dir: str | Path | None = None,
     build_report: bool = True,
+    label: str | None = None,
 ) -> Served:
-    """Check the ledger, decide blinding, write what Datasette needs into ``workdir``."""
+    """Check the ledger, decide blinding, write what Datasette needs into ``workdir``.
+    ``label`` names the ledger in the title (default: its file name)."""
     from mpreg.ledger.store import Ledger
 
     path = sqlite_path(url)
@@ -392,7 +396,7 @@ def prepare(
             where = None
             notes.append(f"no canned queries: {exc}")
     blinded = running and not unblind
-    title = f"mpreg ledger {path.name}"
+    title = f"mpreg ledger {label or path.name}"
     if row is not None:
         title += f": {row['title']} v{row['version']} ({row['sha256'][:12]})"
     report: Path | None = None

@@ -35,15 +35,32 @@ def serve(
     no_report: Annotated[
         bool, typer.Option("--no-report", help="Serve the ledger without report pages.")
     ] = False,
+    archive: Annotated[
+        Path | None,
+        typer.Option(
+            help="Serve a ledger archive (`mpreg ledger export --archive`) instead of --ledger: "
+            "its container is checked and a private copy served.",
+            dir_okay=False,
+        ),
+    ] = None,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Browse a SQLite ledger in Datasette (immutable, read-only): every table and column
     described, canned queries for the analysed trials and their per-setting and per-run
     rates, the report at /report/. Blinded while a locked, blinded study is running."""
+    from contextlib import ExitStack
+
     from mpreg.analysis.browse import prepare, run_server
 
-    with tempfile.TemporaryDirectory(prefix="mpreg-serve-") as work:
-        served = prepare(ledger, work, unblind, report, build_report=not no_report)
+    with ExitStack() as stack:
+        work = stack.enter_context(tempfile.TemporaryDirectory(prefix="mpreg-serve-"))
+        label = None
+        if archive is not None:
+            from mpreg.ledger.archive import opened_archive
+
+            arc = stack.enter_context(opened_archive(archive))
+            ledger, label = arc.url, f"archive {archive.name} (of {arc.source})"
+        served = prepare(ledger, work, unblind, report, build_report=not no_report, label=label)
         for line in served.notes:
             note(line)
         url = f"http://{host}:{port}/"

@@ -109,7 +109,7 @@ def test_bad_ledgers_are_refused_in_one_line(tmp_path):
     junk = tmp_path / "junk.db"
     sqlite3.connect(junk).execute("CREATE TABLE x (a)").connection.commit()
     for url, msg in (
-        ("postgresql+psycopg://u:secret@127.0.0.1:5/db", "SQLite ledger only"),
+        ("postgresql+psycopg://u:secret@127.0.0.1:5/db", "takes a SQLite ledger or a ledger"),
         (f"sqlite:///{tmp_path / 'absent.db'}", "not found"),
         (f"sqlite:///{junk}", ""),
     ):
@@ -117,3 +117,23 @@ def test_bad_ledgers_are_refused_in_one_line(tmp_path):
         assert res.exit_code == 2, res.output
         assert msg in res.stderr and "secret" not in res.output and "Traceback" not in res.output
         assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_a_ledger_archive_is_served_from_its_checked_copy(finished_study, tmp_path):
+    from mpreg.ledger.archive import export_archive, opened_archive
+
+    arc = tmp_path / "study.mpreg-archive"
+    export_archive(finished_study, arc)
+    before = arc.read_bytes()
+    with opened_archive(arc) as opened:
+        served = prepare(opened.url, tmp_path / "w", build_report=False, label="archive x")
+        assert served.metadata["title"].startswith("mpreg ledger archive x")
+        (rates,) = _get(served, f"/{served.db_name}/per_setting_rates.json?_shape=array")
+        assert sum(r["trials"] for r in rates.json()) == 40
+    assert arc.read_bytes() == before
+    bad = bytearray(before)
+    bad[-100] ^= 0xFF
+    arc.write_bytes(bytes(bad))
+    res = runner.invoke(app, ["serve", "--no-report", "--archive", str(arc)])
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1, res.output
+    assert "Traceback" not in res.output

@@ -5,7 +5,7 @@ An archive (``mpreg ledger export --archive FILE``) is one file:
     mpreg-ledger-archive/1\\n
     {manifest: canonical JSON on one line}\\n
     sha256:<hex of the two lines above and the database bytes>\\n
-    <the ledger's SQLite database, a consistent copy made by SQLite's backup API>
+    <the ledger's SQLite database: SQLite's backup API, or a PostgreSQL ledger's rows copied>
 
 The database carries every table, stored hash and timestamp, the protocol texts, the slots
 and the checkpoint records; the manifest names its source (password masked), when it was
@@ -71,13 +71,12 @@ def export_archive(url: str, path: str | Path, created_at: str | None = None) ->
     from mpreg.ledger.store import Ledger
     from mpreg.ledger.version import library_versions
 
-    with Ledger.open_for_reading(url, verify=False) as lg:
-        src = sqlite_path(lg.url)
-        if src is None:
-            raise ArchiveError(
-                f"ledger {display_url(lg.url)}: archives are made from SQLite ledgers; copy a "
-                "PostgreSQL ledger into SQLite first"
-            )
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with (
+        Ledger.open_for_reading(url, verify=False) as lg,
+        tempfile.TemporaryDirectory(dir=out.parent, prefix=".archive-") as tmp,
+    ):
         res = lg.verify()
         if not res.ok:
             raise ArchiveError(
@@ -86,18 +85,24 @@ def export_archive(url: str, path: str | Path, created_at: str | None = None) ->
         heads = lg.head_lines()
         schema = lg.meta().get("schema_version")
         source = display_url(lg.url)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".archive-") as tmp:
         db = Path(tmp) / "ledger.db"
-        conn_src = sqlite3.connect(f"file:{src}?mode=ro", uri=True)
-        conn_dst = sqlite3.connect(db)
-        try:
-            conn_src.backup(conn_dst)
-            conn_dst.execute("PRAGMA journal_mode=DELETE")  # one self-contained file
-        finally:
-            conn_dst.close()
-            conn_src.close()
+        src = sqlite_path(lg.url)
+        if src is None:  # PostgreSQL: every row of every table into a fresh SQLite ledger
+            _copy_into_sqlite(lg, db)
+            conn_dst = sqlite3.connect(db)
+            try:
+                conn_dst.execute("PRAGMA journal_mode=DELETE")
+            finally:
+                conn_dst.close()
+        else:
+            conn_src = sqlite3.connect(f"file:{src}?mode=ro", uri=True)
+            conn_dst = sqlite3.connect(db)
+            try:
+                conn_src.backup(conn_dst)
+                conn_dst.execute("PRAGMA journal_mode=DELETE")  # one self-contained file
+            finally:
+                conn_dst.close()
+                conn_src.close()
         data = db.read_bytes()
         manifest = {
             "format": FORMAT,
@@ -118,6 +123,30 @@ def export_archive(url: str, path: str | Path, created_at: str | None = None) ->
             os.fsync(f.fileno())
         os.replace(part, out)
     return manifest
+
+
+def _copy_into_sqlite(lg: Any, db: Path) -> None:
+    """Copy every row of every table of a (PostgreSQL) ledger, as stored, into a new SQLite
+    ledger of the same schema version; the copy must verify to the same heads."""
+    from sqlalchemy import delete, select
+
+    from mpreg.ledger import schema as S
+    from mpreg.ledger.store import Ledger
+
+    with Ledger.init(f"sqlite:///{db}") as dst, lg.engine.connect() as src:
+        with dst.engine.begin() as conn:
+            conn.execute(delete(S.ledger_meta))  # the source's own metadata, not the new file's
+            for table in S.metadata.sorted_tables:
+                order = list(table.primary_key.columns)
+                rows = [dict(r) for r in src.execute(select(table).order_by(*order)).mappings()]
+                if rows:
+                    conn.execute(table.insert(), rows)
+        copied = dst.head_lines()
+    if copied != lg.head_lines():
+        raise ArchiveError(
+            f"ledger {display_url(lg.url)}: its SQLite copy does not reproduce its heads; "
+            "not archived"
+        )
 
 
 def read_archive(path: str | Path) -> tuple[dict[str, Any], bytes]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from mpreg.cli.main import app
@@ -106,3 +107,41 @@ def test_csv_import_says_it_starts_a_new_chain(tmp_path):
     assert res.exit_code == 0
     assert "start a new hash chain" in res.stderr and "--archive" in res.stderr
     assert "do not apply" in res.stderr
+
+
+@pytest.mark.postgres
+def test_a_postgresql_ledger_archives_to_the_same_heads_and_report(tmp_path):
+    """Every row of a PostgreSQL ledger is copied into the archive's SQLite database: same
+    heads, same report; the archive names the ledger with its password masked."""
+    import os
+
+    from mpreg.data import data_path
+
+    pg = os.environ.get("MPREG_TEST_POSTGRES_URL")
+    if not pg:
+        pytest.skip("no PostgreSQL server: set MPREG_TEST_POSTGRES_URL (.ci/run does)")
+    from tests.conftest import _reset_postgres
+
+    _reset_postgres(pg)
+    scheme, rest = pg.split("://", 1)
+    user, host = rest.split("@", 1)
+    url = f"{scheme}://{user.split(':')[0]}:pw-not-shown-9@{host}"
+    smoke, sample = data_path("protocols", "smoke.toml"), data_path("sample", "sample_trials.csv")
+    for args in (["ledger", "init"], ["replicate", "init", str(smoke)],
+                 ["ledger", "import", str(sample)]):  # fmt: skip
+        res = runner.invoke(app, [*args, "--ledger", url])
+        assert res.exit_code == 0, res.output
+    heads = tmp_path / "heads.txt"
+    heads.write_text(runner.invoke(app, ["ledger", "head", "--all", "--ledger", url]).stdout)
+    arc = tmp_path / "pg.mpreg-archive"
+    res = runner.invoke(app, ["ledger", "export", "--archive", str(arc), "--ledger", url])
+    assert res.exit_code == 0, res.output
+    assert b"pw-not-shown-9" not in arc.read_bytes()
+    res = runner.invoke(app, ["ledger", "verify", "--archive", str(arc), "--expect-file",
+                              str(heads)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    args = ["report", "--all-trials", "--format", "json"]
+    on_pg = runner.invoke(app, [*args, "--ledger", url])
+    on_arc = runner.invoke(app, [*args, "--archive", str(arc)])
+    assert on_pg.exit_code == on_arc.exit_code == 0
+    assert on_pg.stdout == on_arc.stdout and "pw-not-shown-9" not in on_arc.stdout

@@ -21,12 +21,14 @@ LIBRARIES = ("mpreg", "numpy", "mujoco", "torch", "scipy")
 
 
 def library_versions() -> dict[str, str]:
-    """Python's and the deciding libraries' installed versions, read from package metadata
-    (nothing is imported), for checkpoints, datasets and results."""
+    """Python's, the C library's (its CPU-dispatched libm changes sim trajectories) and the
+    deciding libraries' installed versions, read from package metadata (nothing is imported),
+    for checkpoints, datasets and results."""
     import platform
     from importlib.metadata import PackageNotFoundError, version
 
-    out = {"python": platform.python_version()}
+    libc = " ".join(platform.libc_ver()).strip() or "unknown"
+    out = {"python": platform.python_version(), "libc": libc}
     for pkg in LIBRARIES:
         try:
             out[pkg] = version(pkg)

@@ -6,7 +6,7 @@ A policy checkpoint is one ``torch.save`` file (a dict, loadable with ``weights_
      "meta": {setting, weights{bc,jerk,curvature,generic,eqv}, training_seed, demos_sha256,
               iterations, config (TrainConfig as a dict), normalization{state, action},
               layout{names, ee_pos, groups}, state_dim, obs_mode, software_version,
-              libraries{python, mpreg, numpy, mujoco, torch, scipy}, loss_history [...]},
+              libraries{python, libc, mpreg, numpy, mujoco, torch, scipy}, loss_history [...]},
      "state_dict": EMA weights (normalisation buffers included)}
 
 It holds no timestamps, so the same training (same seed, data and config) yields the same

@@ -79,7 +79,8 @@ def test_recording_reproduces_the_shipped_dataset(shipped, recorded):
     same_family = {k: machine_family().get(k) for k in ("vendor", "family", "numpy_simd")} == {
         k: man["cpu"].get(k) for k in ("vendor", "family", "numpy_simd")
     }
-    same_versions = all(library_versions()[k] == man["libraries"][k] for k in ("numpy", "mujoco"))
+    libs = ("numpy", "mujoco", "libc")
+    same_versions = all(library_versions()[k] == man["libraries"].get(k) for k in libs)
     if same_family and same_versions:
         assert cmp.status == BIT_IDENTICAL and ds.sha256 == shipped.sha256
     else:

@@ -102,7 +102,11 @@ def register(app: App) -> None:
             from mpreg.ledger.errors import display_url
 
             arc = stack.enter_context(opened_archive(archive))
-            ds = C.from_ledger(arc.url, all_trials=all_trials)
+            try:
+                ds = C.from_ledger(arc.url, all_trials=all_trials)
+            except BaseException:
+                stack.close()
+                raise
             ds.source = ds.source.replace(display_url(arc.url), arc.source, 1)
         else:
             ds = C.from_ledger(ledger, all_trials=all_trials)

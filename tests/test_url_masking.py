@@ -64,6 +64,9 @@ def test_no_output_file_or_error_holds_the_password(tmp_path):
         ("ledger", "trials", *L, "--format", "csv"),
         ("ledger", "corrections", *L),
         ("ledger", "export", "--out", str(out / "export.csv"), *L),
+        ("ledger", "export", "--archive", str(out / "l.mpreg-archive"), *L),
+        ("ledger", "verify", "--archive", str(out / "l.mpreg-archive")),
+        ("report", "--archive", str(out / "l.mpreg-archive"), "--format", "json"),
         ("ledger", "verify", "--expect", "3:" + "0" * 64, *L),  # error: wrong head
         ("report", *L, "--out", str(out / "report"), "--format", "json"),
         ("report", *L, "--format", "table"),

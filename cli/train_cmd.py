@@ -39,6 +39,50 @@ def train_command(
     workers: Annotated[
         int, typer.Option("--workers", min=1, help="With --locked: trainings in parallel.")
     ] = 1,
+    ensemble: Annotated[
+        int,
+        typer.Option(
+            "--ensemble",
+            min=1,
+            help="With --locked: train up to K runs with the same loss terms as one batched "
+            "computation (each still its own run; recorded as ensemble K in each checkpoint).",
+        ),
+    ] = 1,
+    executor: Annotated[
+        str,
+        typer.Option(
+            "--executor",
+            help="With --locked: where trainings run: process (a pool of --workers), serial, "
+            "or ray (Ray tasks; local Ray unless --ray-address).",
+        ),
+    ] = "process",
+    ray_address: Annotated[
+        str | None,
+        typer.Option("--ray-address", help="With --executor ray: the cluster to join."),
+    ] = None,
+    num_cpus: Annotated[
+        float,
+        typer.Option("--num-cpus", min=0.01, help="With --executor ray: CPUs per training task."),
+    ] = 1.0,
+    num_gpus: Annotated[
+        float,
+        typer.Option("--num-gpus", min=0, help="With --executor ray: GPUs per training task."),
+    ] = 0.0,
+    reclaim: Annotated[
+        bool,
+        typer.Option(
+            "--reclaim",
+            help="With --locked: claim trainings held by trainers on other hosts (they are gone).",
+        ),
+    ] = False,
+    deviation: Annotated[
+        str | None,
+        typer.Option(
+            "--deviation",
+            help="With --locked: the reason for training otherwise than the protocol says "
+            "(--iterations or --preset); recorded in each checkpoint.",
+        ),
+    ] = None,
     preset: Annotated[
         str | None,
         typer.Option(
@@ -68,7 +112,12 @@ def train_command(
         typer.Option("--iterations", min=1, help="Override the preset's iteration count."),
     ] = None,
     device: Annotated[
-        str | None, typer.Option("--device", help="Override the preset's device (cpu, cuda).")
+        str | None,
+        typer.Option(
+            "--device",
+            help="Override the preset's device (cpu, cuda); with --locked, recorded in each "
+            "checkpoint as a deviation.",
+        ),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -82,7 +131,9 @@ def train_command(
     if locked:
         if ledger is None or setting is not None or seed is not None:
             raise MpregError("--locked needs --ledger and takes no --setting/--seed")
-        from mpreg.runner.study import train_protocol
+        if executor not in ("process", "serial", "ray"):
+            raise MpregError(f"unknown --executor {executor!r} (process, serial, ray)")
+        from mpreg.runner.study import train_protocol, training_progress
 
         ids = train_protocol(
             ledger,
@@ -92,10 +143,24 @@ def train_command(
             iterations=iterations,
             progress=not quiet,
             workers=workers,
+            ensemble=ensemble,
+            executor=executor,
+            ray_address=ray_address,
+            num_cpus=num_cpus,
+            num_gpus=num_gpus,
+            device=device,
+            deviation=deviation,
+            reclaim=reclaim,
         )
-        note(f"{len(ids)} checkpoints registered in {display_url(ledger)}")
+        note(training_progress(ledger, len(ids)))
         sys.stdout.write("".join(f"{i}\n" for i in ids))
         return
+    locked_only = {"--ensemble": ensemble != 1, "--executor": executor != "process",
+                   "--ray-address": ray_address is not None, "--reclaim": reclaim,
+                   "--deviation": deviation is not None, "--workers": workers != 1}  # fmt: skip
+    given = [name for name, on in locked_only.items() if on]
+    if given:
+        raise MpregError(f"{', '.join(given)} only apply with --locked")
     if setting is None or seed is None:
         raise MpregError("give --setting and --seed (or --locked to train a locked protocol)")
     if demos is None:

@@ -146,6 +146,25 @@ def _v5_to_v6(conn: Connection) -> None:
             conn.exec_driver_sql(stmt)
 
 
+def _v6_to_v7(conn: Connection) -> None:
+    """Trainers claim trainings: add the append-only ``training_claims`` table with its guards
+    (``ledger.training_claims``; no existing row changes, and trainings registered before
+    version 7 simply have no claim)."""
+    S.training_claims.create(conn, checkfirst=True)
+    for ix in S.training_claims.indexes:
+        ix.create(conn, checkfirst=True)
+    if conn.dialect.name == "sqlite":
+        sql = "SELECT name FROM sqlite_master WHERE type = 'trigger'"
+        stmts = S.sqlite_trigger_sql(7)
+    else:
+        sql = "SELECT tgname FROM pg_trigger WHERE NOT tgisinternal"
+        stmts = S.postgres_trigger_sql()[1:]  # the trigger function exists since version 1
+    have = {r[0] for r in conn.exec_driver_sql(sql)}
+    for stmt in stmts:
+        if " ON training_claims " in stmt and stmt.split()[2] not in have:
+            conn.exec_driver_sql(stmt)
+
+
 def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
     """An in-memory copy of a read-only SQLite ledger, migrated from ``found`` to the current
     version, for reading it without writing the file (PostgreSQL: refused, clearly)."""
@@ -177,7 +196,7 @@ def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
 
 
 MIGRATIONS: dict[int, Migration] = {
-    1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6,
+    1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6, 6: _v6_to_v7,
 }  # fmt: skip
 
 

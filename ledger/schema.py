@@ -27,7 +27,8 @@ from mpreg.ledger.vocabulary import METRICS
 # 4: slot_claims (runners claim slots); 5: checkpoints and protocols are hash-chained;
 # 6: SQLite refuses an INSERT over an existing row (INSERT OR REPLACE, REPLACE, UPSERT), whose
 # conflict resolution deletes the old row without firing the DELETE guard
-SCHEMA_VERSION = 6
+# 7: training_claims (trainers claim a protocol's trainings, `ledger.training_claims`)
+SCHEMA_VERSION = 7
 
 # ------------------------------------------------------------------------------- limits
 # What a stored value may be, declared once here and checked in Python (``ledger/records.py``)
@@ -142,6 +143,29 @@ slot_claims = Table(
 
 Index("ix_slot_claims_slot", slot_claims.c.slot_id)
 
+# Who trains a locked protocol's (setting, training seed): a trainer claims it (one serialised
+# write transaction that checks it has no registered checkpoint and no live claim) before
+# training it, so N trainers on one ledger train and register each exactly once. Liveness is
+# the slots' rule (``ledger.claims``); `ledger.training_claims` holds the SQL.
+training_claims = Table(
+    "training_claims",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("protocol_id", Integer, ForeignKey("protocols.id"), nullable=False),
+    Column("setting", String(64), nullable=False),
+    Column("training_seed", BigInteger, nullable=False),
+    Column("claimed_at", String(32), nullable=False),
+    Column("host", String(128), nullable=False),
+    Column("pid", Integer, nullable=False),
+    Column("pid_start", String(32), nullable=True),
+    Column("token", String(64), nullable=False),
+)
+
+Index(
+    "ix_training_claims_run",
+    training_claims.c.protocol_id, training_claims.c.setting, training_claims.c.training_seed,
+)  # fmt: skip
+
 _metric_columns = [Column(name, Float, nullable=True) for name in METRICS]
 
 trials = Table(
@@ -194,6 +218,7 @@ Index("ix_corrections_trial", corrections.c.trial_id)
 # Tables whose rows are final once written: the database refuses UPDATE and DELETE on them.
 IMMUTABLE_TABLES = (
     "protocols", "checkpoints", "slots", "slot_starts", "slot_claims", "trials", "corrections",
+    "training_claims",
 )  # fmt: skip
 
 # Columns of a trial that its hash covers, in canonical order.
@@ -240,8 +265,10 @@ UNIQUE_KEYS = {
 
 
 def tables_at(version: int) -> tuple[str, ...]:
-    """The immutable tables a ledger of schema ``version`` has (slot_claims came in 4)."""
-    return tuple(t for t in IMMUTABLE_TABLES if t != "slot_claims" or version >= 4)
+    """The immutable tables a ledger of schema ``version`` has (slot_claims came in 4,
+    training_claims in 7)."""
+    since = {"slot_claims": 4, "training_claims": 7}
+    return tuple(t for t in IMMUTABLE_TABLES if version >= since.get(t, 1))
 
 
 def sqlite_trigger_sql(version: int = SCHEMA_VERSION) -> list[str]:

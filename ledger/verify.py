@@ -260,7 +260,7 @@ def structure_problems(conn: Connection, dialect: str, version: int) -> list[str
     """Where the tables disagree with the declared schema ``version`` ([] when they match):
     each version that added a table or column is told apart by it (2: the corrections'
     chain columns; 3, PostgreSQL only: 64-bit seeds; 4: slot_claims; 5: the checkpoints'
-    and protocols' chain columns; 6, SQLite only: the INSERT guards)."""
+    and protocols' chain columns; 6, SQLite only: the INSERT guards; 7: training_claims)."""
     from sqlalchemy import BigInteger, inspect
 
     insp = inspect(conn)
@@ -276,6 +276,7 @@ def structure_problems(conn: Connection, dialect: str, version: int) -> list[str
         2: "hash" in cols("corrections"),
         4: "slot_claims" in tables,
         5: "hash" in cols("checkpoints") or "hash" in cols("protocols"),
+        7: "training_claims" in tables,
     }
     if dialect == "postgresql":
         features[3] = isinstance(cols("trials")["seed"]["type"], BigInteger)

@@ -139,6 +139,7 @@ def train_ensemble(
     progress: bool = True,
     ledger_url: str | None = None,
     stop_after: int | None = None,
+    deviations: list[str] | None = None,
 ) -> list[TrainResult]:
     """Train ``members`` together (one vmapped step for all), each as its own run.
 
@@ -190,6 +191,8 @@ def train_ensemble(
     for i, (m, w, st) in enumerate(zip(members, weights, states, strict=True)):
         meta = run_meta(prep, cfg, m.setting, m.seed, w, st.history)
         meta["training_mode"] = training_mode(k, i)
+        if deviations:
+            meta["deviations"] = list(deviations)
         out = Path(m.out_dir)
         if end < cfg.iterations:
             results.append(TrainResult(out / LAST, "", end, st.history, starts[i], seconds, meta))

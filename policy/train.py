@@ -265,12 +265,15 @@ def train(
     progress: bool = True,
     ledger_url: str | None = None,
     stop_after: int | None = None,
+    deviations: list[str] | None = None,
 ) -> TrainResult:
     """Train one policy. ``demos_dir`` may also be an in-memory demonstration set.
 
     ``weights`` defaults to `setting_weights(setting)`; a protocol passes its own.
     ``stop_after`` ends the call after that many total iterations, leaving ``last.pt`` as an
     interruption would (for tests of resuming); no final checkpoint is written then.
+    ``deviations`` (a locked protocol trained otherwise than it says) go into the meta and
+    the registered config; without them the meta has no such key.
     """
     import torch
 
@@ -406,6 +409,8 @@ def train(
     seconds = time.perf_counter() - t0
 
     meta = run_meta(prep, cfg, setting, int(seed), weights, history)
+    if deviations:
+        meta["deviations"] = list(deviations)
     if end < cfg.iterations:
         return TrainResult(last, "", end, history, start, seconds, meta)
 
@@ -423,8 +428,9 @@ def register(result: TrainResult, ledger_url: str) -> int:
 
     m = result.meta
     config = m["config"]
-    if m.get("training_mode"):  # an ensemble member: the ledger row says how it was trained
-        config = {**config, "training_mode": m["training_mode"]}
+    for key in ("training_mode", "deviations"):  # the ledger row says how it was trained
+        if m.get(key):
+            config = {**config, key: m[key]}
     with Ledger.open(ledger_url) as lg:
         return lg.register_checkpoint(
             sha256=result.sha256,

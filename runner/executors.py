@@ -157,9 +157,19 @@ class ProcessExecutor(_WindowedExecutor):
 
 
 class RayExecutor(_WindowedExecutor):
-    """Trials as Ray tasks: ``address`` joins an existing cluster, None starts a local one."""
+    """Trials as Ray tasks: ``address`` joins an existing cluster, None starts a local one.
 
-    def __init__(self, address: str | None = None, workers: int | None = None) -> None:
+    Each task asks Ray for ``num_cpus`` CPUs (and runs that many torch threads) and
+    ``num_gpus`` GPUs (trainings on ``cuda``).
+    """
+
+    def __init__(
+        self,
+        address: str | None = None,
+        workers: int | None = None,
+        num_cpus: float = 1,
+        num_gpus: float = 0,
+    ) -> None:
         super().__init__()
         try:
             import ray
@@ -179,12 +189,14 @@ class RayExecutor(_WindowedExecutor):
                 ray.init(**kwargs)
             except (ConnectionError, RuntimeError) as exc:
                 raise MpregError(f"cannot reach the Ray cluster at {address}: {exc}") from None
-        cpus = int(ray.cluster_resources().get("CPU", 1))
+        cpus = int(ray.cluster_resources().get("CPU", 1) // max(num_cpus, 1e-9))
         self.window = max(1, workers or cpus)
-        self._remote = ray.remote(num_cpus=1)(_ray_trial)
+        threads = max(1, int(num_cpus))
+        self._remote = ray.remote(num_cpus=num_cpus, num_gpus=num_gpus)(_ray_trial)
+        self._threads = threads
 
     def _submit(self, fn, spec):
-        return self._remote.remote(fn, spec)
+        return self._remote.remote(fn, spec, self._threads)
 
     def _result(self, handle) -> dict[str, Any]:
         return self._ray.get(handle)
@@ -209,10 +221,10 @@ class RayExecutor(_WindowedExecutor):
         self.close()
 
 
-def _ray_trial(fn: TrialFn, spec: TrialSpec) -> dict[str, Any]:
+def _ray_trial(fn: TrialFn, spec: TrialSpec, threads: int = 1) -> dict[str, Any]:
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     return fn(spec)
 
 

@@ -168,6 +168,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         study / "checkpoints",
         iterations=cfg.iterations,
         progress=cfg.progress,
+        deviation=None if cfg.iterations is None else "quickstart: a shortened training",
     )
 
     _say(f"6/{N} build the randomised, blinded schedule")

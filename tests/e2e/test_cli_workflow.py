@@ -35,6 +35,8 @@ def test_step_by_step(tmp_path):
         url,
         "--iterations",
         "3",
+        "--deviation",
+        "e2e: 3 iterations",
         "--workers",
         "2",
         "--out",

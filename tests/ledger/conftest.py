@@ -15,6 +15,8 @@ def make_version(lg, version: int) -> None:
     """Strip ``lg`` (a current, closed-for-writes ledger) to schema ``version``'s structure."""
     sqlite = lg.dialect == "sqlite"
     with lg.engine.begin() as conn:
+        if version < 7:
+            conn.exec_driver_sql("DROP TABLE training_claims")
         if version < 6 and sqlite:
             for table in S.IMMUTABLE_TABLES:
                 conn.exec_driver_sql(f"DROP TRIGGER IF EXISTS {table}_no_replace")

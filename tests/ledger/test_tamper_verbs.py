@@ -22,6 +22,7 @@ from mpreg.ledger import schema as S
 from mpreg.ledger.claims import Claimant
 from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.store import Ledger
+from mpreg.ledger.training_claims import claim_training
 
 SAMPLE = str(data_path("sample", "sample_trials.csv"))
 
@@ -36,6 +37,7 @@ def _full_ledger(url: str, make_trial) -> None:
         ])  # fmt: skip
         slots = lg.slots(pid)
         assert lg.claim_slot(slots[0]["id"], Claimant.current())
+        assert claim_training(lg, pid, "full", 1, {"bc": 0.0}, Claimant.current())
         lg.register_checkpoint("b" * 64, "full", training_seed=0)
         lg.append_trial(make_trial(seed=1, slot_id=slots[0]["id"], protocol_id=pid,
                                    checkpoint="b" * 64))  # fmt: skip

@@ -234,7 +234,7 @@ def test_migration_chains_existing_checkpoints_and_protocols(ledger_url, make_tr
         make_version(lg, 4)  # a version-4 ledger, as one exists today
     Ledger.upgrade(ledger_url)
     with Ledger.open(ledger_url) as lg:
-        assert lg.meta()["schema_version"] == str(S.SCHEMA_VERSION) == "6"
+        assert lg.meta()["schema_version"] == str(S.SCHEMA_VERSION) == "7"
         assert [(t["id"], t["prev_hash"], t["hash"]) for t in lg.trials()] == trials
         assert lg.quoted_head() == quoted  # what was quoted still verifies, unchanged
         assert [(c["prev_hash"], c["hash"]) for c in lg.checkpoints()] == native

@@ -1,9 +1,9 @@
 """A solo training stays byte-for-byte what it was before ensembles existed.
 
 Pinned on this project's torch build (CPU, one thread): the sha256 of the smoke run's final
-EMA tensors and of its meta (without the software version fields, which change with every
-release). Pinned before `policy/ensemble.py` was written; if a torch upgrade moves these, the
-upgrade re-pins them in its own commit, never a change to training.
+EMA tensors and of its meta (without the software and library version fields, which change
+with every release). Pinned before `policy/ensemble.py` was written; if a torch upgrade moves
+these, the upgrade re-pins them in its own commit, never a change to training.
 """
 
 from __future__ import annotations
@@ -26,7 +26,11 @@ def test_solo_smoke_checkpoint_is_pinned(demos, tmp_path):
     for k in sorted(ck["state_dict"]):
         h.update(k.encode())
         h.update(ck["state_dict"][k].numpy().tobytes())
-    meta = {k: v for k, v in ck["meta"].items() if k not in ("software_version", "versions")}
+    meta = {
+        k: v
+        for k, v in ck["meta"].items()
+        if k not in ("software_version", "versions", "libraries")
+    }
     assert h.hexdigest() == SOLO_TENSORS_SHA256
     assert hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest() == (
         SOLO_META_SHA256

@@ -90,7 +90,8 @@ def trained_study(tmp_path_factory):
     url = f"sqlite:///{root / 'template.db'}"
     with Ledger.init(url) as lg:
         lock(lg, load_protocol(fast_protocol_text()))
-    train_protocol(url, demos, root / "ckpt", iterations=10, progress=False)
+    train_protocol(url, demos, root / "ckpt", iterations=10, progress=False,
+                   deviation="tests: 10 iterations")  # fmt: skip
     return {"root": root, "demos": demos, "template": Path(root / "template.db")}
 
 

@@ -40,7 +40,7 @@ def test_status_follows_a_study_trained_in_parts(trained_study, fast_protocol, t
             raise _Stop
 
     with pytest.raises(_Stop):  # an interrupted study: three trainings registered
-        train_protocol(url, trained_study["demos"], tmp_path / "ck", iterations=3,
+        train_protocol(url, trained_study["demos"], tmp_path / "ck", iterations=3, deviation="test",
                        progress=False, on_done=stop_after_three)  # fmt: skip
     # run-major: every setting's first run comes before any second run
     assert done == [("full", 7), ("jerk_only", 7), ("curvature_only", 7)]
@@ -52,7 +52,7 @@ def test_status_follows_a_study_trained_in_parts(trained_study, fast_protocol, t
     assert [r["training_seed"] for r in st["trainings"]["runs"]] == [7] * 5 + [8] * 5
 
     ids = train_protocol(url, trained_study["demos"], tmp_path / "ck", iterations=3,
-                         progress=False)  # fmt: skip
+                         deviation="test", progress=False)  # fmt: skip
     with Ledger.open(url) as lg:
         st = study_status(lg)
         assert st["trainings"]["registered"] == 10 and st["next"].startswith("store the schedule")

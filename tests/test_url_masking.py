@@ -5,8 +5,6 @@ file written is searched for it."""
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -29,11 +27,20 @@ def test_display_url_masks_every_form_of_password():
     assert display_url("sqlite:///x/ledger.db") == "sqlite:///x/ledger.db"
 
 
-def _mpreg(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    """The installed command, as a user runs it (its own error handler, real streams)."""
-    env = {**os.environ, "MPREG_LEDGER": "", "COLUMNS": "200"}
-    return subprocess.run([sys.executable, "-m", "mpreg.cli", *args], capture_output=True,
-                          text=True, cwd=cwd, env=env, timeout=300)  # fmt: skip
+def _mpreg(*args: str, cwd: Path):
+    """The command in-process, through the same one-line error handler a user gets."""
+    from typer.testing import CliRunner
+
+    from mpreg.cli.main import app
+
+    old = Path.cwd()
+    os.chdir(cwd)
+    try:
+        res = CliRunner().invoke(app, list(args), env={"MPREG_LEDGER": "", "COLUMNS": "200"})
+    finally:
+        os.chdir(old)
+    assert res.exception is None or isinstance(res.exception, SystemExit), (args, res.exception)
+    return res
 
 
 @pytest.mark.postgres
@@ -85,7 +92,7 @@ def test_no_output_file_or_error_holds_the_password(tmp_path):
         for name, stream in (("stdout", res.stdout), ("stderr", res.stderr)):
             leaks += [(args[:2], name, ln) for ln in stream.splitlines() if SECRET in ln]
         assert "Traceback" not in res.stderr, (args, res.stderr)
-        seen_errors += res.returncode != 0
+        seen_errors += res.exit_code != 0
     written = [p for p in tmp_path.rglob("*") if p.is_file()]
     leaks += [(str(p), "file") for p in written if SECRET.encode() in p.read_bytes()]
     assert not leaks

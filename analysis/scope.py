@@ -125,6 +125,8 @@ def describe(scope: dict[str, Any], hint: str | None = None) -> list[str]:
         if not scope["left_out"]:
             head += "; none left out"
         lines = [head + (f" ({hint})." if hint else ".")]
+        if p.get("registration"):
+            lines.append(f"Preregistered at {p['registration']}.")
     elif scope["left_out"]:
         lines = [
             f"Analysed: every trial in the ledger except rehearsals ({scope['analysed']} of "
@@ -168,6 +170,8 @@ def trial_scope(ledger: Any, protocol_id: int | None = None, all_trials: bool = 
         }
     analysed = counts.pop(ANALYSED, 0)
     info = {"id": lp.id, "title": p.title, "version": p.version, "sha256": lp.sha256}
+    if p.identity.registration:  # only when stated: reports of other protocols unchanged
+        info["registration"] = p.identity.registration
     return Scope("protocol", recorded, analysed, counts, info, case)
 
 

@@ -643,4 +643,7 @@ def _print_clustering(res: dict[str, Any]) -> None:
 
 def register(root: typer.Typer) -> None:
     """Attach `mpreg replicate` to the root app."""
+    from mpreg.cli.replicate_export_cmd import export  # the OSF document (its own module)
+
+    app.command("export")(export)
     root.add_typer(app, name="replicate")

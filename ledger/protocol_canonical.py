@@ -32,6 +32,8 @@ def protocol_dict(p: Protocol) -> dict[str, Any]:
             "authors": list(p.identity.authors),
             "replicates": p.identity.replicates,
             "description": p.identity.description,
+            # optional, only when set: the text and hash of a protocol without it unchanged
+            **({"registration": p.identity.registration} if p.identity.registration else {}),
         },
         "hypotheses": {
             "primary": _hyp_dict(p.primary),

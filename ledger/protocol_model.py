@@ -40,6 +40,9 @@ class Identity:
     authors: tuple[str, ...]
     replicates: str
     description: str = ""
+    # optional: the public registration (OSF URL or DOI); absent from the canonical text when
+    # unset, so every protocol without it keeps its text and hash
+    registration: str | None = None
 
 
 @dataclass(frozen=True)

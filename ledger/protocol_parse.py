@@ -210,9 +210,28 @@ def _identity(root: _Table) -> Identity:
         authors=ident_t.strs("authors", []),
         replicates=ident_t.str("replicates", ""),
         description=ident_t.str("description", ""),
+        registration=_registration(ident_t),
     )
     ident_t.done()
     return identity
+
+
+def _registration(ident_t: _Table) -> str | None:
+    """``identity.registration``: where the protocol is publicly registered, an https URL
+    (e.g. https://osf.io/abcde) or a DOI (10.NNNN/...; doi: and https://doi.org/ forms too)."""
+    import re
+
+    if not ident_t.has("registration"):
+        return None
+    v = ident_t.str("registration").strip()
+    url = re.fullmatch(r"https://[^\s/]+\.[^\s/]+(/\S*)?", v)
+    doi = re.fullmatch(r"(doi:|https://doi\.org/)?10\.\d{4,9}/\S+", v, re.IGNORECASE)
+    if not (url or doi):
+        raise _err(
+            ident_t.key("registration"),
+            f"must be an https URL or a DOI (10.NNNN/...), got {v!r}",
+        )
+    return v
 
 
 def _settings(root: _Table) -> tuple[Setting, ...]:

@@ -256,17 +256,30 @@ def original_figure(comp: Mapping[str, Any]):
 
 def save(fig, out_dir: str | Path, stem: str) -> list[Path]:
     """Write ``stem``.png/.pdf/.svg into out_dir; returns the paths."""
+    return save_with_svg(fig, out_dir, stem)[0]
+
+
+def save_with_svg(fig, out_dir: str | Path, stem: str) -> tuple[list[Path], str]:
+    """Write ``stem``.png/.pdf/.svg and return the paths and the inline SVG (`svg_text`),
+    rendering the SVG once for both (each render of a figure costs as much as a file)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     import matplotlib
 
     with matplotlib.rc_context(_REPRODUCIBLE):
-        for ext in ("png", "pdf", "svg"):
+        for ext in ("png", "pdf"):
             p = out_dir / f"{stem}.{ext}"
             fig.savefig(p, dpi=150 if ext == "png" else None, metadata=_metadata(ext))
             paths.append(p)
-    return paths
+        buf = io.StringIO()
+        fig.savefig(buf, format="svg", metadata=_metadata("svg"))
+    text = buf.getvalue()
+    p = out_dir / f"{stem}.svg"
+    p.write_bytes(text.encode("utf-8"))
+    paths.append(p)
+    start = text.find("<svg")
+    return paths, text[start:] if start >= 0 else text
 
 
 # A fixed salt for the SVG element ids (random per process otherwise), so the same figure

@@ -315,6 +315,14 @@ def _fit_mediation(
         return med.fit(method="parametric", n_rep=n_rep, rng=np.random.default_rng(seed))
 
 
+MEDIATION_OFF = (
+    "not estimated by default (`mpreg report --mediation` runs it): executed jerk depends on "
+    "the trial's duration, which depends on the outcome (failures run to the time limit), so "
+    "sequential ignorability fails by construction, and its intervals rest on the comparison's "
+    "few training runs; no mediation claim is made"
+)
+
+
 def compare(
     metric: Any,
     success: Any,
@@ -322,8 +330,10 @@ def compare(
     groups: Any,
     conditions: Any,
     confidence: float = 0.95,
+    mediate: bool = True,
 ) -> dict[str, Any]:
-    """One comparison x metric: per-arm summary, Mann-Whitney, clustered difference, mediation."""
+    """One comparison x metric: per-arm summary, Mann-Whitney, clustered difference, mediation
+    (``mediate=False``: not fitted, the reason stated instead)."""
     import numpy as np
 
     metric, treated = np.asarray(metric, dtype=float), np.asarray(treated)
@@ -334,7 +344,11 @@ def compare(
         "control_arm": _arm(metric[c], groups[c]),
         "mann_whitney": mann_whitney(metric[t], metric[c]),
         "difference": metric_difference(metric, treated, groups, conditions, confidence),
-        "mediation": mediation(success, treated, metric, groups, conditions, confidence),
+        "mediation": (
+            mediation(success, treated, metric, groups, conditions, confidence)
+            if mediate
+            else {"estimated": False, "reason": MEDIATION_OFF, "dropped_conditions": []}
+        ),
     }
 
 
@@ -349,8 +363,10 @@ def mechanism(
     metrics: Sequence[str],
     where: str | None = None,
     confidence: float = 0.95,
+    mediate: bool = False,
 ) -> dict[str, Any] | None:
-    """The report's ``mechanism`` block over the trials ``where`` selects (None: no metric)."""
+    """The report's ``mechanism`` block over the trials ``where`` selects (None: no metric);
+    mediation only with ``mediate`` (see ``MEDIATION_OFF``)."""
     import numpy as np
 
     from mpreg.analysis.motion import load_metrics
@@ -386,7 +402,7 @@ def mechanism(
             sel = np.isin(codes, [it, ic]) & ~np.isnan(values[:, j])
             row.update(
                 compare(values[sel, j], success[sel], (codes[sel] == it).astype(int),
-                        ckpt[sel], cond[sel].astype(np.int64), confidence)
+                        ckpt[sel], cond[sel].astype(np.int64), confidence, mediate)
             )  # fmt: skip
             for d in row["mediation"]["dropped_conditions"]:
                 d["condition"] = conds[d["condition"]] if d["condition"] < len(conds) else "?"
@@ -399,6 +415,7 @@ def mechanism(
         "conditions": conds,
         "min_trials": MIN_TRIALS,
         "min_checkpoints": MIN_CHECKPOINTS,
+        "mediation_fitted": mediate,
         "seed": SEED,
         "n_rep": N_REP,
         "methods": {

@@ -5,10 +5,10 @@ original's counts (``analysis.original_counts``, under ``mpreg.data``), the repo
 preregistered hypothesis (treatment minus control), the original's estimate from its counts
 beside the replication's, each with the hypothesis's declared interval (Newcombe's hybrid
 score interval in the shipped protocols) at its declared confidence, and tests the difference
-between the two studies' estimates with the verdict's z-test (``verdict.between_studies``:
-``(d_rep - d_orig) / sqrt(sum of the four arms' p(1-p)/n)``, Wald variances, two-sided, with
-its interval at ``1 - analysis.consistency_alpha``). Per setting it gives both studies' rates
-with Wilson intervals at the report's confidence. The numbers are the verdict's, computed from
+between the two studies' estimates as the verdict does (``verdict.between_studies``: a
+MOVER-Wilson interval of d_rep - d_orig at ``1 - analysis.consistency_alpha``, p by inverting
+it; the reading by ``replication.classify``, the one rule). Per setting it gives both studies'
+rates with Wilson intervals at the report's confidence. The numbers are the verdict's, computed from
 the report's analysed trials (the same scope), so the two agree.
 """
 
@@ -94,7 +94,11 @@ def comparison(
             row["original_in_interval"] = bool(
                 rr["low"] <= row["original"]["estimate"] <= rr["high"]
             )
-            row["consistent"] = bool(b["p_value"] >= alpha)
+            from mpreg.analysis.replication import classify
+
+            rejects = bool(not (b["low"] <= 0 <= b["high"]))
+            row["reading"] = classify(row["original_in_interval"], rejects)
+            row["consistent"] = row["reading"] == "consistent"
         hyps.append(row)
     names = list(protocol.setting_names)
     names += [s for s in list(orig) + list(rep) if s not in names]

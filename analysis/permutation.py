@@ -55,8 +55,8 @@ def permutation_test(
         "relabellings": None,
         "alternative": alternative,
     }
-    if not t or not c:
-        out["reason"] = "needs >= 1 training run per arm"
+    if len(t) < 2 or len(c) < 2:
+        out["reason"] = "needs >= 2 training runs per arm"
         return out
     total = math.comb(len(t) + len(c), len(t))
     out["relabellings"] = total

@@ -83,8 +83,11 @@ def _corrections(ds: Dataset) -> dict[str, Any]:
     }
 
 
-def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
-    """The report document for a dataset (plain JSON types, unrounded proportions)."""
+def build(ds: Dataset, confidence: float = 0.95, mediation: bool = False) -> dict[str, Any]:
+    """The report document for a dataset (plain JSON types, unrounded proportions).
+
+    ``mediation`` also fits the executed-motion mediation models (slow, and their
+    ignorability assumption fails by construction: see ``mechanism.MEDIATION_OFF``)."""
     confidence = check_confidence(confidence)
     settings = [_with_interval(r, confidence) for r in ds.settings]
     conditions = [_with_interval(r, confidence) for r in ds.conditions]
@@ -105,6 +108,7 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
         "scope": ds.scope.to_dict() if ds.scope is not None else None,
         "system_comparison": None,
         "original_comparison": None,
+        "replication": None,
         "caveats": list(CAVEATS),
         "notes": list(ds.notes),
         "methods": {
@@ -140,9 +144,14 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
             doc["training_runs"]["icc"] = training_run_icc(doc["training_runs"]["runs"], confidence)
             from mpreg.analysis.run_level import run_level
 
+            unit = protocol.analysis.unit if protocol is not None else "trial"
+            test = protocol.analysis.primary_test if protocol is not None else ""
             doc["run_level"] = run_level(
-                doc["training_runs"]["runs"], pairs, pairs_from, confidence
-            )
+                doc["training_runs"]["runs"], pairs, pairs_from, confidence, cells=ds.cells,
+                settings=[r["setting"] for r in settings],
+                conditions=list(dict.fromkeys(str(c["condition"]) for c in ds.cells)),
+                unit=unit, primary_test=test,
+            )  # fmt: skip
         if ds.ledger is not None and ds.metric_counts:
             present = [m for m, n in ds.metric_counts.items() if n]
             doc["motion"] = motion_summary(
@@ -152,8 +161,11 @@ def build(ds: Dataset, confidence: float = 0.95) -> dict[str, Any]:
                 present,
                 ds.scope.where_sql if ds.scope is not None else None,
             )
-            doc["mechanism"] = _mechanism(ds, doc, present, pairs, pairs_from, confidence)
+            doc["mechanism"] = _mechanism(
+                ds, doc, present, pairs, pairs_from, confidence, mediation
+            )
         doc["original_comparison"] = _original_comparison(protocol, doc, confidence)
+        doc["replication"] = _replication(protocol, doc)
     else:
         doc["model"] = {
             "fitted": False,
@@ -210,6 +222,7 @@ def _mechanism(
     pairs: Sequence[Mapping[str, Any]],
     pairs_from: str,
     confidence: float,
+    mediation: bool = False,
 ) -> dict[str, Any] | None:
     """The executed-motion mechanism block (analysis/mechanism.py) on the analysed trials,
     for the preregistered comparisons (`_preregistered_pairs`)."""
@@ -226,6 +239,7 @@ def _mechanism(
         metrics,
         ds.scope.where_sql if ds.scope is not None else None,
         confidence,
+        mediation,
     )
 
 
@@ -243,6 +257,26 @@ def _original_comparison(
     except MpregError as exc:  # e.g. the named original counts are not shipped
         doc["notes"].append(f"Original beside replication not shown: {exc}.")
         return None
+
+
+def _replication(protocol: Any, doc: dict[str, Any]) -> dict[str, Any] | None:
+    """Both readings against the original (analysis/replication.py), when the report's
+    protocol names the study it replicates; the design effect from the pooled ANOVA ICC."""
+    if doc.get("original_comparison") is None or protocol is None:
+        return None
+    from mpreg.analysis.replication import reading
+    from mpreg.analysis.verdict import original_counts
+
+    tr = doc.get("training_runs") or {}
+    pooled = (tr.get("icc") or {}).get("pooled") or {}
+    deff = None
+    if pooled.get("icc") is not None and pooled.get("runs"):
+        m = pooled["trials"] / pooled["runs"]
+        deff = 1 + (m - 1) * max(0.0, pooled["icc"])
+    block = reading(protocol, doc["settings"], original_counts(protocol), doc.get("run_level"),
+                    deff)  # fmt: skip
+    block["unit"] = protocol.analysis.unit
+    return block
 
 
 # ------------------------------------------------------------------- tables
@@ -509,7 +543,8 @@ def original_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] 
     if not oc or not oc["hypotheses"]:
         return None
     cols = ["hypothesis", "treatment - control", "original pp (CI)", "replication pp (CI)",
-            "replication - original pp (CI)", "p (between studies)", "consistent"]  # fmt: skip
+            "replication - original pp (MOVER CI)", "p (between studies)",
+            "reading, trial level (one rule)"]  # fmt: skip
     rows = []
     for h in oc["hypotheses"]:
         b = h["between_studies"]
@@ -519,7 +554,7 @@ def original_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]] 
             "" if b is None else _pp_ci({"estimate": b["difference"], "low": b["low"],
                                          "high": b["high"]}),
             "" if b is None else pval(b["p_value"]),
-            "" if h["consistent"] is None else ("yes" if h["consistent"] else "no"),
+            h.get("reading") or "",
         ])  # fmt: skip
     return cols, rows
 
@@ -547,8 +582,22 @@ def _c(doc: Mapping[str, Any]) -> str:
 
 def sections(doc: Mapping[str, Any]) -> list[tuple[str, tuple[list[str], list[list[str]]] | None]]:
     """(title, table) pairs in report order; a None table is skipped."""
+    from mpreg.analysis import report_readings as RR
+
+    run_unit = (doc.get("run_level") or {}).get("unit") == "run"
     return [
         ("Success by setting", setting_table(doc)),
+        (
+            "Run-level inference per hypothesis (unit: training run"
+            + ("; the protocol's declared unit)" if run_unit else "; not this protocol's unit)"),
+            RR.run_inference_table(doc),
+        ),
+        ("Both readings against the original (unit named per row)", RR.readings_table(doc)),
+        (
+            "Primary hypothesis against the original's effect: TOST and replication Bayes factor",
+            RR.primary_table(doc),
+        ),
+        ("Heterogeneity between the two studies (log odds ratio)", RR.heterogeneity_table(doc)),
         ("Original beside replication: preregistered differences", original_table(doc)),
         ("Original beside replication: success per setting", original_rates_table(doc)),
         ("2 x 2 component decomposition (percentage points)", factorial_table(doc)),
@@ -608,9 +657,14 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
         ] + _icc_lines(tr)))  # fmt: skip
     rl = doc.get("run_level")
     if rl:
-        out.append(("Run-level sensitivity analysis (not preregistered)", [
-            f"Comparisons: {rl['pairs_from']}.", f"Method: {rl['method']}.", rl["note"],
+        title = ("Run-level analysis (the protocol's unit)" if rl.get("unit") == "run"
+                 else "Run-level sensitivity analysis (not preregistered)")  # fmt: skip
+        out.append((title, [
+            f"Comparisons: {rl['pairs_from']}.", f"Welch: {rl['method']}.", rl["note"],
         ]))  # fmt: skip
+    from mpreg.analysis.report_readings import text_lines
+
+    out += text_lines(doc)
     model = doc["model"]
     if model:
         if model.get("fitted"):
@@ -654,8 +708,9 @@ def _text_blocks(doc: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
     if oc:
         out.append(("Original beside replication", [
             f"Replicates: {oc['replicates']} (counts: {oc['original_counts']}).",
-            f"{oc['note']} Between-studies test: {oc['between_studies_method']}; "
-            f"'consistent' when it does not reject at {oc['consistency_alpha']:g}.",
+            f"{oc['note']} Between-studies interval: {oc['between_studies_method']}, at "
+            f"{100 * (1 - oc['consistency_alpha']):g}%; the reading follows the one rule "
+            "(see 'Reading against the original').",
         ]))  # fmt: skip
     if doc["system_comparison"]:
         out.append(("System comparison", [doc["system_comparison"]["note"] + "."]))
@@ -760,7 +815,7 @@ ORIGINAL_COLUMNS = [
     "name", "role", "treatment", "control", "original_estimate", "original_low",
     "original_high", "replication_estimate", "replication_low", "replication_high",
     "between_studies_difference", "between_studies_low", "between_studies_high",
-    "between_studies_p", "consistent",
+    "between_studies_p", "consistent", "reading",
 ]  # fmt: skip
 
 
@@ -768,7 +823,8 @@ def _original_rows(oc: Mapping[str, Any]) -> list[dict[str, Any]]:
     """One flat row per hypothesis for original_comparison.csv."""
     out = []
     for h in oc["hypotheses"]:
-        row = {k: h[k] for k in ("name", "role", "treatment", "control", "consistent")}
+        row = {k: h.get(k) for k in ("name", "role", "treatment", "control", "consistent",
+                                     "reading")}  # fmt: skip
         for study in ("original", "replication"):
             e = h[study] or {}
             for k in ("estimate", "low", "high"):
@@ -821,8 +877,9 @@ def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
     figs = build_figures(doc)
     svgs = []
     for stem, caption, fig in figs:
-        written += F.save(fig, out, stem)
-        svgs.append((caption, F.svg_text(fig)))
+        paths, svg = F.save_with_svg(fig, out, stem)
+        written += paths
+        svgs.append((caption, svg))
         F.close(fig)
     (out / "report.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.md").write_text(markdown(doc, [f"{s}.png" for s, _, _ in figs]))

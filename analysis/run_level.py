@@ -59,6 +59,12 @@ NOTE = (
     "The mean of run rates weighs runs equally; the verdict's pooled rate weighs trials."
 )
 
+NOTE_RUN = (
+    "The protocol declares the training run as the unit: these are its preregistered "
+    "analyses. With few runs per arm the tests have little power and the exact permutation "
+    "test cannot go below its floor: a non-significant result is no evidence of no effect."
+)
+
 
 def welch(
     treatment: Sequence[float],
@@ -137,18 +143,46 @@ def _run(r: Mapping[str, Any]) -> dict[str, Any]:
     return {k: r.get(k) for k in keys}
 
 
+UNIT_NOTE = {
+    "trial": (
+        "The protocol declares the trial as the unit (or declares no unit): its preregistered "
+        "reading pools trials; the run-level reading below answers whether training with the "
+        "setting changes a run's success, with the run as the unit."
+    ),
+    "run": (
+        "The protocol declares the training run as the unit of inference: the run-level "
+        "reading is the primary one; the trial-level reading is shown beside it, labelled."
+    ),
+}
+
+
 def run_level(
     runs: Sequence[Mapping[str, Any]],
     pairs: Sequence[Mapping[str, Any]],
     pairs_from: str,
     confidence: float = 0.95,
+    cells: Sequence[Mapping[str, Any]] | None = None,
+    settings: Sequence[str] = (),
+    conditions: Sequence[str] = (),
+    unit: str = "trial",
+    primary_test: str = "",
 ) -> dict[str, Any] | None:
-    """The report's ``run_level`` block: one Welch comparison per pair (None: no pair).
+    """The report's ``run_level`` block (None: no pair): per pair Welch's t on run rates, the
+    exact permutation test (``analysis/permutation.py``) and, with ``cells`` (run x condition
+    counts), the CR2 logistic fit (``analysis/cluster_robust.py``); per block the GLMM
+    (``analysis/glmm.py``) and the ML ICC (``analysis/icc_ml.py``).
 
     ``runs`` are ``training_runs.runs`` (one row per checkpoint: setting, checkpoint_id,
     checkpoint, training_seed, successes, trials, rate); ``pairs`` carry name, role,
-    treatment, control, alternative and alpha (the protocol's hypotheses).
+    treatment, control, alternative and alpha (the protocol's hypotheses). ``unit`` and
+    ``primary_test`` are the protocol's ``analysis.unit`` / ``analysis.primary_test``.
     """
+    from mpreg.analysis.cluster_robust import METHOD as CR2_METHOD
+    from mpreg.analysis.cluster_robust import compare as cr2_compare
+    from mpreg.analysis.icc_ml import icc_ml
+    from mpreg.analysis.permutation import METHOD as PERM_METHOD
+    from mpreg.analysis.permutation import permutation_test
+
     if not pairs:
         return None
     rows = []
@@ -160,19 +194,39 @@ def run_level(
         c_runs = [_run(r) for r in runs if r["setting"] == cname]
         res = welch([r["rate"] for r in t_runs], [r["rate"] for r in c_runs], alternative,
                     confidence, alpha)  # fmt: skip
+        perm = permutation_test([r["rate"] for r in t_runs], [r["rate"] for r in c_runs],
+                                alternative)  # fmt: skip
+        cr2 = cr2_compare(cells, pair, confidence) if cells is not None else None
         rows.append({
             "name": pair["name"], "role": pair.get("role"), "treatment": tname,
             "control": cname, "alternative": alternative, "alpha": alpha,
             **res, "treatment_runs": t_runs, "control_runs": c_runs,
+            "permutation": perm, "cr2": cr2,
         })  # fmt: skip
+    glmm_block = None
+    if cells is not None:
+        from mpreg.analysis.glmm import glmm
+
+        glmm_block = glmm(cells, settings, conditions, pairs, confidence)
     return {
         "pairs_from": pairs_from,
         "confidence": confidence,
         "min_runs": MIN_RUNS,
         "comparisons": rows,
-        "preregistered": False,
+        "unit": unit,
+        "primary_test": primary_test or ("permutation" if unit == "run" else ""),
+        "unit_note": UNIT_NOTE.get(unit, ""),
+        "preregistered": unit == "run",
+        "glmm": glmm_block,
+        "icc_ml": icc_ml(runs, confidence),
         "method": METHOD,
-        "note": NOTE,
+        "methods": {
+            "welch": METHOD,
+            "permutation": PERM_METHOD,
+            "cr2": CR2_METHOD,
+            "glmm": glmm_block["method"] if glmm_block else None,
+        },  # fmt: skip
+        "note": NOTE if unit != "run" else NOTE_RUN,
     }
 
 
@@ -180,6 +234,8 @@ CSV_COLUMNS = [
     "name", "role", "treatment", "control", "alternative", "alpha", "runs_treatment",
     "runs_control", "treatment_rates", "control_rates", "mean_treatment", "mean_control",
     "difference", "low", "high", "bound", "bound_side", "t", "df", "p_value", "reason",
+    "permutation_p", "permutation_p_floor", "cr2_log_odds_ratio", "cr2_low", "cr2_high",
+    "cr2_df", "cr2_p", "glmm_log_odds_ratio", "glmm_low", "glmm_high", "glmm_df", "glmm_p",
 ]  # fmt: skip
 
 
@@ -190,5 +246,15 @@ def csv_rows(block: Mapping[str, Any]) -> list[dict[str, Any]]:
         row = {k: r.get(k) for k in CSV_COLUMNS}
         row["treatment_rates"] = ";".join(repr(x["rate"]) for x in r["treatment_runs"])
         row["control_rates"] = ";".join(repr(x["rate"]) for x in r["control_runs"])
+        perm, cr2 = r.get("permutation") or {}, r.get("cr2") or {}
+        row["permutation_p"], row["permutation_p_floor"] = perm.get("p_value"), perm.get("p_floor")
+        for k in ("log_odds_ratio", "low", "high", "df"):
+            row[f"cr2_{k}"] = cr2.get(k)
+        row["cr2_p"] = cr2.get("p_value")
+        g = next((x for x in ((block.get("glmm") or {}).get("comparisons") or [])
+                  if x["name"] == r["name"]), {})  # fmt: skip
+        for k in ("log_odds_ratio", "low", "high", "df"):
+            row[f"glmm_{k}"] = g.get(k)
+        row["glmm_p"] = g.get("p_value")
         out.append(row)
     return out

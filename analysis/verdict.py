@@ -29,6 +29,7 @@ from collections import defaultdict
 from collections.abc import Mapping
 from typing import Any
 
+from mpreg.analysis.replication import RULE
 from mpreg.ledger.errors import MpregError
 
 TEST_LABELS = {
@@ -44,7 +45,8 @@ INTERVAL_LABELS = {
     "agresti-caffo": "Agresti-Caffo interval (statsmodels, method='agresti-caffo')",
 }
 BETWEEN_STUDIES = (
-    "two-sided z-test of d_replication - d_original with Wald variances of the four arms"
+    "MOVER interval for d_replication - d_original from the four arms' Wilson intervals "
+    "(Zou & Donner 2008), two-sided, p by inverting it"
 )
 
 
@@ -138,24 +140,13 @@ def estimate(k1: int, n1: int, k2: int, n2: int, hyp: Any) -> dict[str, Any]:
 def between_studies(
     rep: tuple[int, int, int, int], orig: tuple[int, int, int, int], alpha: float
 ) -> dict[str, Any]:
-    """z-test of the difference between two studies' rate differences (Wald variances)."""
-    from scipy.stats import norm
+    """d_rep - d_orig with its MOVER-Wilson interval at 1 - alpha and p (``BETWEEN_STUDIES``;
+    was a Wald z-test, whose variances vanish at 0/n and n/n)."""
+    from mpreg.analysis.replication import between_trials
 
-    def d_var(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float]:
-        p1, p2 = k1 / n1, k2 / n2
-        return p1 - p2, p1 * (1 - p1) / n1 + p2 * (1 - p2) / n2
-
-    d1, v1 = d_var(*rep)
-    d0, v0 = d_var(*orig)
-    delta, se = d1 - d0, math.sqrt(v1 + v0)
-    if se == 0:
-        p = 1.0 if delta == 0 else 0.0
-        lo = hi = delta
-    else:
-        p = float(2 * norm.sf(abs(delta) / se))
-        z = float(norm.ppf(1 - alpha / 2))
-        lo, hi = delta - z * se, delta + z * se
-    return {"difference": delta, "low": lo, "high": hi, "p_value": p, "method": BETWEEN_STUDIES}
+    out = between_trials(rep, orig, 1 - alpha)
+    out["method"] = BETWEEN_STUDIES
+    return out
 
 
 def analysed_trials(ledger: Any, protocol_id: int | None = None) -> tuple[list[dict], Any]:
@@ -266,15 +257,22 @@ def verdict(
         row["original"] = o
         row["consistency"] = None
         if o is not None and row["estimate"] is not None:
+            from mpreg.analysis.replication import classify
+
             b = between_studies(
                 (kt, nt, kc, nc),
                 (o["treatment_successes"], ont, o["control_successes"], onc),
                 p.analysis.consistency_alpha,
             )
+            inside = bool(row["low"] <= o["estimate"] <= row["high"])
+            rejects = bool(not (b["low"] <= 0 <= b["high"]))
+            label = classify(inside, rejects)
             row["consistency"] = {
-                "original_in_interval": bool(row["low"] <= o["estimate"] <= row["high"]),
+                "original_in_interval": inside,
                 "between_studies": b,
-                "consistent": bool(b["p_value"] >= p.analysis.consistency_alpha),
+                "rejects": rejects,
+                "reading": label,
+                "consistent": label == "consistent",
             }
         hyps.append(row)
 
@@ -283,8 +281,13 @@ def verdict(
         for r, adj in zip(sec, holm([r["p_value"] for r in sec]), strict=True):
             r["p_adjusted"] = adj
             r["adjustment"] = "Holm over the secondary family"
+    runs_block, replication = _run_level(trials, p, settings_rows, original)
+    by_name = {h["name"]: h for h in (replication or {}).get("hypotheses", [])}
     for r in hyps:
         r["significant"] = None if r["p_adjusted"] is None else bool(r["p_adjusted"] < r["alpha"])
+        rd = by_name.get(r["name"]) or {}
+        r["readings"] = {u: (rd.get(u) or {}).get("reading") for u in ("trial", "run")}
+        r["unit"] = p.analysis.unit
         r["conclusion"] = _conclusion(r)
 
     return {
@@ -303,16 +306,97 @@ def verdict(
         "settings": settings_rows,
         "conditions": condition_rows,
         "hypotheses": hyps,
+        "unit": p.analysis.unit,
+        "run_level": runs_block,
+        "replication": replication,
         "notes": [
             *scope.describe(),
             "Differences are treatment minus control success rates (proportions).",
             "Intervals are two-sided at each hypothesis's confidence; `bound` is the one-sided "
             "1 - alpha bound of a one-sided hypothesis.",
-            "Consistency: the original estimate inside the replication interval, and a "
-            "between-studies z-test not rejecting at analysis.consistency_alpha.",
+            f"Reading against the original, one rule: {RULE}. The between-studies interval is "
+            "MOVER (Zou & Donner 2008) from each study's own intervals, so it does not "
+            "collapse at 0/n or n/n; both readings (trial, training run) are given, the "
+            "protocol's declared unit (analysis.unit, default trial) first.",
             "A non-significant difference is not evidence of no effect; a tie is not equivalence.",
         ],
     }
+
+
+def _run_level(
+    trials: list[Mapping[str, Any]],
+    p: Any,
+    settings_rows: list[dict[str, Any]],
+    original: Mapping[str, tuple[int, int]],
+) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """The run-level block (per-run rates, exact permutation, CR2, GLMM) and both readings
+    against the original, from the analysed trials (the report's, so the two agree)."""
+    from mpreg.analysis.replication import reading
+    from mpreg.analysis.run_level import run_level
+
+    cells: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for t in trials:
+        if t["excluded"] or t.get("checkpoint_id") is None:
+            continue
+        key = (t["setting"], t["condition"], int(t["checkpoint_id"]))
+        c = cells.setdefault(
+            key,
+            {
+                "setting": key[0],
+                "condition": key[1],
+                "checkpoint_id": key[2],
+                "successes": 0,
+                "trials": 0,
+            },
+        )
+        c["trials"] += 1
+        c["successes"] += int(bool(t["effective_success"]))
+    runs: dict[int, dict[str, Any]] = {}
+    for c in cells.values():
+        r = runs.setdefault(
+            c["checkpoint_id"],
+            {
+                "setting": c["setting"],
+                "successes": 0,
+                "trials": 0,
+                "checkpoint_id": c["checkpoint_id"],
+            },
+        )
+        r["successes"] += c["successes"]
+        r["trials"] += c["trials"]
+    run_rows = [dict(r, rate=r["successes"] / r["trials"]) for _, r in sorted(runs.items())]
+    pairs = [
+        {
+            "name": h.name,
+            "role": role,
+            "treatment": h.treatment,
+            "control": h.control,
+            "alternative": h.alternative,
+            "alpha": h.alpha,
+        }
+        for role, h in [("primary", p.primary)] + [("secondary", x) for x in p.secondary]
+    ]
+    block = run_level(
+        run_rows,
+        pairs,
+        "the locked protocol's hypotheses",
+        0.95,
+        cells=list(cells.values()),
+        settings=list(p.setting_names),
+        conditions=list(p.condition_names),
+        unit=p.analysis.unit,
+        primary_test=p.analysis.primary_test,
+    )
+    if block is None:
+        return None, None
+    from mpreg.analysis.icc import training_run_icc
+
+    pooled = (training_run_icc(run_rows, 0.95) or {}).get("pooled") or {}
+    deff = None
+    if pooled.get("icc") is not None and pooled.get("runs"):
+        deff = 1 + (pooled["trials"] / pooled["runs"] - 1) * max(0.0, pooled["icc"])
+    rows = [r for r in settings_rows if r["trials"]]
+    return block, reading(p, rows, original, block, deff)
 
 
 def _conclusion(r: Mapping[str, Any]) -> str:
@@ -322,21 +406,26 @@ def _conclusion(r: Mapping[str, Any]) -> str:
     side = {"larger": "treatment > control", "smaller": "treatment < control"}.get(
         r["alternative"], "treatment != control"
     )
-    parts = [f"{'supports' if sig else 'does not support'} {side} at alpha {r['alpha']:g}"]
+    unit = r.get("unit") or "trial"
+    parts = [
+        f"trial level: {'supports' if sig else 'no evidence for'} {side} at alpha {r['alpha']:g}"
+    ]
     c = r.get("consistency")
+    readings = r.get("readings") or {}
     if c is not None:
         o = r["original"]["estimate"]
         same = (r["estimate"] > 0) == (o > 0) if o != 0 else None
         if sig and same:
             parts.append("significant in the original's direction")
+        order = ["run", "trial"] if unit == "run" else ["trial", "run"]
+        for u in order:
+            label = readings.get(u)
+            if label:
+                tag = " (declared unit)" if u == unit else ""
+                parts.append(f"{u}-level reading{tag}: {label} with the original")
         parts.append(
-            "consistent with the original"
-            if c["consistent"]
-            else "inconsistent with the original (between-studies test rejects)"
-        )
-        parts.append(
-            "original estimate inside the replication interval"
+            "original estimate inside the (trial-level) replication interval"
             if c["original_in_interval"]
-            else "original estimate outside the replication interval"
+            else "original estimate outside the (trial-level) replication interval"
         )
     return "; ".join(parts)

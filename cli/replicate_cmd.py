@@ -276,6 +276,24 @@ def verdict(
     emit_output(fmt, result, rows, table=lambda: _print_verdict(result))
 
 
+def _print_run_level(r: dict[str, Any]) -> None:
+    """The verdict's run-level reading (training run as the unit) and the primary's TOST/BF."""
+    from mpreg.analysis.report_readings import primary_table, run_inference_table
+
+    doc = {"run_level": r.get("run_level"), "replication": r.get("replication")}
+    for title, table in (
+        ("run level (unit: training run)", run_inference_table(doc)),
+        ("primary against the original's effect", primary_table(doc)),
+    ):
+        if table is not None:
+            cols, rows = table
+            emit_rows(
+                [dict(zip(cols, row, strict=True)) for row in rows], "table", cols, title=title
+            )
+    if r.get("replication"):
+        typer.echo(f"rule: {r['replication']['rule']}")
+
+
 def _print_verdict(r: dict[str, Any]) -> None:
     pr = r["protocol"]
     if r["deviations"]:  # first, so that no reader misses it (the list is at the end)
@@ -309,7 +327,8 @@ def _print_verdict(r: dict[str, Any]) -> None:
                 "original_p": "" if o is None else _p(o["p_value"]),
                 "original_in_interval": "" if c is None else c["original_in_interval"],
                 "between_studies_p": "" if c is None else _p(c["between_studies"]["p_value"]),
-                "consistent": "" if c is None else c["consistent"],
+                "reading_trial": (h.get("readings") or {}).get("trial") or "",
+                "reading_run": (h.get("readings") or {}).get("run") or "",
             }
         )  # fmt: skip
     title = (
@@ -317,7 +336,13 @@ def _print_verdict(r: dict[str, Any]) -> None:
         "percentage points"
     )
     emit_rows(est, "table", list(est[0]) if est else [], title=title)
-    emit_rows(orig, "table", list(orig[0]) if orig else [], title="compared with the original")
+    emit_rows(
+        orig,
+        "table",
+        list(orig[0]) if orig else [],
+        title=f"compared with the original (declared unit: {r.get('unit', 'trial')})",
+    )
+    _print_run_level(r)
     for h in r["hypotheses"]:
         typer.echo(f"{h['name']}: {h['conclusion']}  [test: {h['test']}; interval: "
                    f"{h['interval_method']}]")  # fmt: skip
@@ -395,6 +420,14 @@ def power(
             "(optimistic; by default such a protocol's power is shown by between-run ICC).",
         ),
     ] = False,
+    simulate: Annotated[
+        int,
+        typer.Option(
+            "--simulate",
+            help="With a between-run term: also simulate this many beta-binomial studies at the "
+            "ICC for the run-level t-test's power and runs needed (0: closed form only).",
+        ),
+    ] = 0,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
@@ -476,6 +509,14 @@ def power(
     res["clustering"] = P.clustered(
         res["p0"], res["p1"], res["alpha"], k, res["trials_per_arm"] / k, icc,
         res["target_power"], res["primary_sidedness"], source, interval, **grids,
+    )  # fmt: skip
+    if simulate < 0:
+        raise MpregError(f"--simulate must be 0 or more, got {simulate}")
+    from mpreg.analysis.power_runs import run_level_power
+
+    res["clustering"]["run_level"] = run_level_power(
+        res["p0"], res["p1"], res["alpha"], k, res["trials_per_arm"] / k,
+        res["clustering"]["icc_used"], res["target_power"], res["primary_sidedness"], simulate,
     )  # fmt: skip
     emit_output(fmt, res, res["clustering"]["grid"], table=lambda: _print_power(res))
 
@@ -639,6 +680,21 @@ def _print_clustering(res: dict[str, Any]) -> None:
         title=f"{c['grid_sidedness']} power: training runs per setting x trials per run",
     )
     typer.echo(f"method: {c['method']}")
+    rl = c.get("run_level")
+    if rl:
+        sim = ("" if rl["power_simulated"] is None else
+               f"{rl['power_simulated']:.3f} (MC SE {rl['power_simulated_se']:.3f})")  # fmt: skip
+        row = {"unit": "training run", "sidedness": rl["sidedness"], "df": rl["df"],
+               "power_closed_form": "" if rl["power_closed_form"] is None
+               else f"{rl['power_closed_form']:.3f}",
+               "power_simulated": sim,
+               "runs_needed_closed_form": rl["runs_needed_closed_form"] or "> 1000",
+               "runs_needed_simulated": "" if not rl["simulations"]
+               else (rl["runs_needed_simulated"] or "> 1000")}  # fmt: skip
+        emit_rows([row], "table", list(row),
+                  title=f"run-level t-test on run rates ({rl['runs_per_arm']} runs per arm, "
+                  f"{rl['simulations']} simulated studies)")  # fmt: skip
+        typer.echo(f"method: {rl['method']}; {rl['note']}")
 
 
 def register(root: typer.Typer) -> None:

@@ -80,6 +80,14 @@ def register(app: App) -> None:
             ),
         ] = None,
         quiet: QuietOpt = False,
+        mediation: Annotated[
+            bool,
+            typer.Option(
+                "--mediation",
+                help="Also fit the executed-motion mediation models (slow; off by default: "
+                "their sequential-ignorability assumption fails by construction).",
+            ),
+        ] = False,
     ) -> None:
         """Analyse success counts: Wilson intervals, 2 x 2 decomposition, pairwise, Fig. 2."""
         if sum((ledger is not None, counts is not None, paper, archive is not None)) > 1:
@@ -113,7 +121,7 @@ def register(app: App) -> None:
         n = sum(int(r["trials"]) for r in ds.settings)
         stage(f"read {n} trials in {len(ds.settings)} settings; analysing")
         try:
-            doc = R.build(ds, confidence)
+            doc = R.build(ds, confidence, mediation=mediation)
         finally:
             if ds.ledger is not None:
                 ds.ledger.close()

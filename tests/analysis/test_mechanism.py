@@ -157,7 +157,7 @@ def test_insufficient_data_gives_reasons_not_exceptions():
 def test_report_has_the_mechanism_section(ledger_path, tmp_path):
     ds = C.from_ledger(f"sqlite:///{ledger_path}")
     try:
-        doc = R.build(ds)
+        doc = R.build(ds, mediation=True)
     finally:
         ds.ledger.close()
     mech = doc["mechanism"]
@@ -191,7 +191,7 @@ def test_report_on_too_few_trials_states_why(tmp_path):
     build_ledger(tmp_path / "small.db", per_cell=1).close()  # 8 trials per setting
     ds = C.from_ledger(f"sqlite:///{tmp_path / 'small.db'}")
     try:
-        doc = R.build(ds)
+        doc = R.build(ds, mediation=True)
     finally:
         ds.ledger.close()
     rows = doc["mechanism"]["comparisons"]
@@ -213,7 +213,7 @@ def test_report_uses_the_protocols_hypotheses(tmp_path):
             r["log_dimensionless_jerk"] = float(rng.normal(-8, 1))
         study.append(recs)
         ds = C.from_ledger(study.url)
-        doc = R.build(ds)
+        doc = R.build(ds, mediation=True)
         ds.ledger.close()
     finally:
         study.ledger.close()

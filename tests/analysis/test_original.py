@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import pytest
-from scipy.stats import norm
 from statsmodels.stats.proportion import confint_proportions_2indep, proportion_confint
 
 from mpreg.analysis.original import comparison
@@ -36,15 +35,19 @@ def _rows(k: dict[str, int]) -> list[dict]:
     return [{"setting": s, "successes": v, "trials": 80} for s, v in k.items()]
 
 
-def _z(rep: tuple[int, int, int, int], orig: tuple[int, int, int, int]) -> tuple[float, float]:
-    """The difference of the two differences and its two-sided Wald z p-value, by hand."""
-
-    def dv(k1, n1, k2, n2):
-        p1, p2 = k1 / n1, k2 / n2
-        return p1 - p2, p1 * (1 - p1) / n1 + p2 * (1 - p2) / n2
-
-    (d1, v1), (d0, v0) = dv(*rep), dv(*orig)
-    return d1 - d0, 2 * norm.sf(abs(d1 - d0) / math.sqrt(v1 + v0))
+def _mover(rep, orig, conf=0.95):
+    """d_rep - d_orig and its MOVER interval from the four Wilson intervals, by hand (the
+    between-studies method since issue 26; the Wald z-test collapsed at 0/n)."""
+    arms = [(rep[0], rep[1], 1), (rep[2], rep[3], -1), (orig[0], orig[1], -1),
+            (orig[2], orig[3], 1)]  # fmt: skip
+    d = lo_sq = hi_sq = 0.0
+    for k, n, sign in arms:
+        lo, hi = proportion_confint(k, n, alpha=1 - conf, method="wilson")
+        a, b = sorted((sign * lo, sign * hi))
+        d += sign * k / n
+        lo_sq += (sign * k / n - a) ** 2
+        hi_sq += (b - sign * k / n) ** 2
+    return d, d - math.sqrt(lo_sq), d + math.sqrt(hi_sq)
 
 
 def test_comparison_on_the_papers_counts():
@@ -62,11 +65,19 @@ def test_comparison_on_the_papers_counts():
         assert r["estimate"] == pytest.approx((rt - rc) / 80)
         lo, hi = confint_proportions_2indep(rt, 80, rc, 80, method="newcomb", compare="diff")
         assert (r["low"], r["high"]) == pytest.approx((lo, hi))
-        delta, p = _z((rt, 80, rc, 80), (kt, nt, kc, nc))
+        delta, lo_b, hi_b = _mover((rt, 80, rc, 80), (kt, nt, kc, nc))
         b = h["between_studies"]
-        assert b["difference"] == pytest.approx(delta) and b["p_value"] == pytest.approx(p)
-        assert h["consistent"] == (p >= 0.05)
-        assert h["original_in_interval"] == (r["low"] <= o["estimate"] <= r["high"])
+        assert b["difference"] == pytest.approx(delta)
+        assert (b["low"], b["high"]) == (pytest.approx(lo_b), pytest.approx(hi_b))
+        if b["p_value"] > 1e-9:  # p inverts the interval: at 1 - p one end touches 0
+            ends = _mover((rt, 80, rc, 80), (kt, nt, kc, nc), 1 - b["p_value"])[1:]
+            assert min(abs(x) for x in ends) == pytest.approx(0, abs=1e-6)
+        inside = r["low"] <= o["estimate"] <= r["high"]
+        rejects = not (lo_b <= 0 <= hi_b)
+        assert h["original_in_interval"] == inside
+        assert h["consistent"] == (inside and not rejects)
+        if rejects and not inside:
+            assert h["reading"] == "inconsistent"
     # the paper's headline: jerk only 70/80 vs neither 66/80 is +5 points
     h1 = oc["hypotheses"][0]
     assert h1["original"]["estimate"] == 0.05 and h1["role"] == "primary"

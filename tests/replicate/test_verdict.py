@@ -6,7 +6,6 @@ import math
 
 import pytest
 from replicate_synth import protocol_text
-from scipy.stats import norm
 from statsmodels.stats import proportion as smp
 
 from mpreg.analysis.verdict import VerdictRefused, between_studies, read_counts, verdict
@@ -56,15 +55,31 @@ def test_primary_and_secondary_estimates(study):
     assert o["p_value"] == pytest.approx(po)
     c = h["consistency"]
     assert c["original_in_interval"] == (lo <= 0.05 <= hi)
-    v = (
-        (15 / 16) * (1 / 16) / 16
-        + (10 / 16) * (6 / 16) / 16
-        + 70 / 80 * 10 / 80 / 80
-        + (66 / 80 * 14 / 80 / 80)
-    )
-    z = (5 / 16 - 0.05) / math.sqrt(v)
-    assert c["between_studies"]["p_value"] == pytest.approx(2 * norm.sf(z))
-    assert c["consistent"] == (2 * norm.sf(z) >= 0.05)
+    # between studies (changed on purpose, issue 26: Wald variances collapse at 0/n): the
+    # MOVER interval of (p_t - p_c)_rep - (p_t - p_c)_orig from the four Wilson intervals
+    b = c["between_studies"]
+
+    def mover(conf):
+        arms = [(15, 16, 1), (10, 16, -1), (70, 80, -1), (66, 80, 1)]
+        d, lo_sq, hi_sq = 0.0, 0.0, 0.0
+        for k, n, sign in arms:
+            p_, (lo_, hi_) = k / n, proportion_confint(k, n, alpha=1 - conf, method="wilson")
+            a_, b_ = sorted((sign * lo_, sign * hi_))
+            d += sign * p_
+            lo_sq += (sign * p_ - a_) ** 2
+            hi_sq += (b_ - sign * p_) ** 2
+        return d, d - math.sqrt(lo_sq), d + math.sqrt(hi_sq)
+
+    d, lo_b, hi_b = mover(0.95)
+    assert b["difference"] == pytest.approx(5 / 16 - 0.05)
+    assert (b["low"], b["high"]) == (pytest.approx(lo_b), pytest.approx(hi_b))
+    # its p inverts the interval: at level 1 - p one end touches 0
+    assert min(abs(x) for x in mover(1 - b["p_value"])[1:]) == pytest.approx(0, abs=1e-6)
+    rejects = not (lo_b <= 0 <= hi_b)
+    inside = c["original_in_interval"]
+    want = "consistent" if inside and not rejects else "inconclusive"
+    want = "inconsistent" if rejects and not inside else want
+    assert c["reading"] == want and c["consistent"] == (want == "consistent")
 
     # secondary: full vs neither, two-sided, Holm over the (one-member) family
     s = r["hypotheses"][1]
@@ -120,3 +135,15 @@ def test_paper_counts_file_and_between_studies_identity():
     assert counts["jerk_only"] == (70, 80) and counts["neither"] == (66, 80)
     same = between_studies((70, 80, 66, 80), (70, 80, 66, 80), 0.05)
     assert same["difference"] == 0 and same["p_value"] == pytest.approx(1.0)
+
+
+def test_between_studies_does_not_collapse_at_zero_successes():
+    # the quickstart's 0/4 vs 0/4 against the paper's 70/80 vs 66/80: Wald variances were 0 on
+    # the replication side (interval -16.04 to +6.04, narrower than the replication's own);
+    # the MOVER interval is at least as wide as the replication's Newcombe interval
+    from mpreg.analysis.intervals import newcombe_difference
+
+    b = between_studies((0, 4, 0, 4), (70, 80, 66, 80), 0.05)
+    _, lo, hi = newcombe_difference(0, 4, 0, 4)
+    assert b["high"] - b["low"] >= hi - lo > 0.9
+    assert b["low"] < 0 < b["high"] and b["p_value"] > 0.5

@@ -1,0 +1,323 @@
+"""Reading the replication against the original, as replication science does.
+
+Per preregistered hypothesis (treatment minus control), at two units, labelled:
+
+* **one rule** for consistent / inconsistent / inconclusive (``classify``; the verdict and the
+  report use it): *consistent* when the original's estimate lies inside the replication's
+  interval AND the between-studies interval of d_replication - d_original contains 0;
+  *inconsistent* when the between-studies interval excludes 0 AND the original's estimate lies
+  outside the replication's interval; *inconclusive* otherwise (the two signals disagree).
+  The between-studies interval is a MOVER interval (Zou & Donner 2008) built from each study's
+  own interval for its difference, so it never collapses at 0/n or n/n as Wald variances do:
+  at the trial level from the four arms' Wilson intervals (the Newcombe-style contrast
+  (p1 - p2) - (p3 - p4), ``factorial.contrast``), at the run level from the replication's
+  Welch interval on run rates and the original's Newcombe interval; its p is the largest
+  alpha at which the interval still excludes 0 (found by bisection on the level).
+* **TOST** of the primary hypothesis against the original's effect: equivalence bounds
+  +-margin (``analysis.equivalence_margin``, else |original effect|), trial level with
+  statsmodels ``tost_proportions_2indep`` (score method), run level with statsmodels
+  ``ttost_ind`` on the run rates (Welch); the upper one-sided part alone says whether an
+  effect as large as the original's is rejected.
+* **replication Bayes factor** (Verhagen & Wagenmakers 2014, J Exp Psychol Gen 143:1457-
+  1475), normal approximation on the log odds ratio: the original's posterior under a flat
+  prior, N(theta_o, s_o^2), is the replication hypothesis' prior, so BF_r0 =
+  N(theta_r; theta_o, s_o^2 + s_r^2) / N(theta_r; 0, s_r^2); s_r is the trial-level Wald SE
+  (trials independent) or the run-level CR2 SE (``analysis/cluster_robust.py``).
+* **heterogeneity** between the two studies on the log odds ratio: Cochran's Q on 1 df and
+  I^2 = max(0, (Q - 1)/Q) (Higgins & Thompson 2002), with trial-level variances, with ours
+  times the design effect 1 + (m - 1) ICC, and with both studies' times it (if the original's
+  trials were clustered as ours). Heterogeneity, not refutation: the cells differ in base rate.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from fractions import Fraction
+from typing import Any
+
+RULE = (
+    "consistent: the original's estimate inside the replication's interval and the "
+    "between-studies interval (MOVER, d_replication - d_original) containing 0; inconsistent: "
+    "the between-studies interval excluding 0 and the original outside the replication's "
+    "interval; inconclusive: otherwise"
+)
+BETWEEN_METHOD = {
+    "trial": "MOVER interval for (p1 - p2)_replication - (p1 - p2)_original from the four "
+    "arms' Wilson intervals (Zou & Donner 2008); p by inverting it",
+    "run": "MOVER interval from the replication's Welch interval on run rates and the "
+    "original's Newcombe interval; p by inverting it",
+}
+
+
+def classify(in_interval: bool | None, rejects: bool | None) -> str | None:
+    """The one rule (``RULE``): consistent / inconsistent / inconclusive."""
+    if in_interval is None or rejects is None:
+        return None
+    if in_interval and not rejects:
+        return "consistent"
+    if rejects and not in_interval:
+        return "inconsistent"
+    return "inconclusive"
+
+
+def _invert(interval: Any, lo_p: float = 1e-12) -> float:
+    """p of a nested family of intervals: the largest alpha whose interval excludes 0."""
+    lo, hi = interval(0.5)
+    if lo <= 0 <= hi:  # contains 0 even at 50%: p >= 0.5; search (0.5, 1)
+        a, b = 0.5, 1.0 - 1e-12
+        for _ in range(60):
+            m = (a + b) / 2
+            lo, hi = interval(1 - m)
+            a, b = (a, m) if not (lo <= 0 <= hi) else (m, b)
+        return (a + b) / 2
+    a, b = lo_p, 0.5
+    lo, hi = interval(1 - lo_p)
+    if not (lo <= 0 <= hi):
+        return lo_p
+    for _ in range(60):
+        m = (a + b) / 2
+        lo, hi = interval(1 - m)
+        a, b = (m, b) if lo <= 0 <= hi else (a, m)
+    return (a + b) / 2
+
+
+def between_trials(rep: Sequence[int], orig: Sequence[int], confidence: float) -> dict[str, Any]:
+    """MOVER-Wilson interval and p of d_rep - d_orig; rep/orig = (kt, nt, kc, nc)."""
+    from mpreg.analysis.factorial import contrast
+
+    counts = {
+        "rt": (rep[0], rep[1]),
+        "rc": (rep[2], rep[3]),
+        "ot": (orig[0], orig[1]),
+        "oc": (orig[2], orig[3]),
+    }
+    coef = {"rt": Fraction(1), "rc": Fraction(-1), "ot": Fraction(-1), "oc": Fraction(1)}
+
+    def interval(conf: float) -> tuple[float, float]:
+        c = contrast(coef, counts, conf)
+        return c["low"] / 100, c["high"] / 100
+
+    c = contrast(coef, counts, confidence)
+    return {
+        "difference": c["estimate"] / 100,
+        "low": c["low"] / 100,
+        "high": c["high"] / 100,
+        "p_value": _invert(interval),
+        "method": BETWEEN_METHOD["trial"],
+    }
+
+
+def between_runs(
+    t_rates: Sequence[float], c_rates: Sequence[float], orig: Sequence[int], confidence: float
+) -> dict[str, Any] | None:
+    """MOVER interval and p of (mean run difference) - d_orig (Welch x Newcombe)."""
+    from mpreg.analysis.intervals import newcombe_difference
+    from mpreg.analysis.run_level import welch
+
+    if len(t_rates) < 2 or len(c_rates) < 2:
+        return None
+
+    def interval(conf: float) -> tuple[float, float]:
+        w = welch(t_rates, c_rates, "two-sided", conf)
+        d_o, l_o, u_o = newcombe_difference(*orig, conf)
+        if not w["estimated"]:
+            return (-math.inf, math.inf)
+        d = w["difference"] - d_o
+        return (
+            d - math.hypot(w["difference"] - w["low"], u_o - d_o),
+            d + math.hypot(w["high"] - w["difference"], d_o - l_o),
+        )
+
+    w = welch(t_rates, c_rates, "two-sided", confidence)
+    if not w["estimated"]:
+        return None
+    lo, hi = interval(confidence)
+    d_o = newcombe_difference(*orig, confidence)[0]
+    return {
+        "difference": w["difference"] - d_o,
+        "low": lo,
+        "high": hi,
+        "p_value": _invert(interval),
+        "method": BETWEEN_METHOD["run"],
+    }
+
+
+def tost_trials(kt: int, nt: int, kc: int, nc: int, margin: float) -> dict[str, Any]:
+    """TOST of |p_t - p_c| < margin (statsmodels tost_proportions_2indep, score)."""
+    import warnings
+
+    from statsmodels.stats.proportion import tost_proportions_2indep
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = tost_proportions_2indep(
+            kt, nt, kc, nc, -margin, margin, method="score", compare="diff"
+        )
+    return {
+        "p_value": float(res.pvalue),
+        "p_lower": float(res.results_larger.pvalue),
+        "p_upper": float(res.results_smaller.pvalue),
+        "margin": margin,
+        "method": "statsmodels tost_proportions_2indep (score), bounds +-margin",
+    }
+
+
+def tost_runs(t_rates: Sequence[float], c_rates: Sequence[float], margin: float) -> dict[str, Any]:
+    """TOST on run rates (statsmodels ttost_ind, Welch), bounds +-margin."""
+    import numpy as np
+    from statsmodels.stats.weightstats import ttost_ind
+
+    p, lower, upper = ttost_ind(
+        np.asarray(t_rates, float), np.asarray(c_rates, float), -margin, margin, usevar="unequal"
+    )
+    return {
+        "p_value": float(p),
+        "p_lower": float(lower[1]),
+        "p_upper": float(upper[1]),
+        "margin": margin,
+        "method": "statsmodels ttost_ind on run rates (Welch), bounds +-margin",
+    }
+
+
+def log_odds_ratio(kt: int, nt: int, kc: int, nc: int) -> tuple[float, float]:
+    """log OR and its Wald variance (0.5 added to every cell when one is empty)."""
+    a, b, c, d = kt, nt - kt, kc, nc - kc
+    if 0 in (a, b, c, d):
+        a, b, c, d = a + 0.5, b + 0.5, c + 0.5, d + 0.5
+    return math.log(a * d / (b * c)), 1 / a + 1 / b + 1 / c + 1 / d
+
+
+def replication_bf(theta_r: float, se_r: float, theta_o: float, se_o: float) -> dict[str, Any]:
+    """Verhagen & Wagenmakers' replication BF_r0, normal approximation (module doc)."""
+    from scipy.stats import norm
+
+    log_h_r = norm.logpdf(theta_r, theta_o, math.hypot(se_o, se_r))
+    log_h_0 = norm.logpdf(theta_r, 0.0, se_r)
+    return {
+        "bf_r0": math.exp(log_h_r - log_h_0),
+        "log10_bf_r0": (log_h_r - log_h_0) / math.log(10),
+        "theta_replication": theta_r,
+        "se_replication": se_r,
+        "theta_original": theta_o,
+        "se_original": se_o,
+    }
+
+
+def heterogeneity(theta_r: float, v_r: float, theta_o: float, v_o: float) -> dict[str, Any]:
+    """Cochran's Q (1 df), its p and I^2 for two estimates."""
+    from scipy.stats import chi2
+
+    q = (theta_r - theta_o) ** 2 / (v_r + v_o)
+    return {
+        "q": q,
+        "df": 1,
+        "p_value": float(chi2.sf(q, 1)),
+        "i2": max(0.0, (q - 1) / q) if q > 0 else 0.0,
+    }
+
+
+def reading(
+    protocol: Any,
+    settings: Sequence[Mapping[str, Any]],
+    original: Mapping[str, tuple[int, int]],
+    run_level: Mapping[str, Any] | None,
+    design_effect: float | None,
+) -> dict[str, Any]:
+    """The report's and verdict's ``replication`` block (see the module doc)."""
+    from mpreg.analysis.verdict import estimate
+
+    rep = {str(r["setting"]): (int(r["successes"]), int(r["trials"])) for r in settings}
+    alpha = protocol.analysis.consistency_alpha
+    conf = 1 - alpha
+    rl = {r["name"]: r for r in ((run_level or {}).get("comparisons") or [])}
+    rows = []
+    hyps = [("primary", protocol.primary)] + [("secondary", h) for h in protocol.secondary]
+    for role, h in hyps:
+        row: dict[str, Any] = {
+            "name": h.name,
+            "role": role,
+            "treatment": h.treatment,
+            "control": h.control,
+            "trial": None,
+            "run": None,
+        }
+        if h.treatment not in original or h.control not in original:
+            rows.append(row)
+            continue
+        if not rep.get(h.treatment, (0, 0))[1] or not rep.get(h.control, (0, 0))[1]:
+            rows.append(row)
+            continue
+        (kt, nt), (kc, nc) = rep[h.treatment], rep[h.control]
+        (okt, ont), (okc, onc) = original[h.treatment], original[h.control]
+        r_est, o_est = estimate(kt, nt, kc, nc, h), estimate(okt, ont, okc, onc, h)
+        b = between_trials((kt, nt, kc, nc), (okt, ont, okc, onc), conf)
+        inside = bool(r_est["low"] <= o_est["estimate"] <= r_est["high"])
+        rejects = bool(not (b["low"] <= 0 <= b["high"]))
+        th_r, v_r = log_odds_ratio(kt, nt, kc, nc)
+        th_o, v_o = log_odds_ratio(okt, ont, okc, onc)
+        deff = max(1.0, design_effect or 1.0)
+        row["trial"] = {
+            "unit": "trial (every trial independent)",
+            "replication": {k: r_est[k] for k in ("estimate", "low", "high")},
+            "original": {k: o_est[k] for k in ("estimate", "low", "high")},
+            "original_in_interval": inside,
+            "between_studies": b,
+            "rejects": rejects,
+            "reading": classify(inside, rejects),
+            "bf": (
+                replication_bf(th_r, math.sqrt(v_r), th_o, math.sqrt(v_o))
+                if role == "primary"
+                else None
+            ),
+            "heterogeneity": heterogeneity(th_r, v_r, th_o, v_o),
+            "heterogeneity_design_effect": heterogeneity(th_r, v_r * deff, th_o, v_o),
+            "heterogeneity_both_clustered": heterogeneity(th_r, v_r * deff, th_o, v_o * deff),
+            "design_effect": deff,
+        }
+        run = rl.get(h.name)
+        if run is not None and run.get("estimated"):
+            t_rates = [x["rate"] for x in run["treatment_runs"]]
+            c_rates = [x["rate"] for x in run["control_runs"]]
+            br = between_runs(t_rates, c_rates, (okt, ont, okc, onc), conf)
+            inside_r = bool(run["low"] <= o_est["estimate"] <= run["high"])
+            rej_r = None if br is None else bool(not (br["low"] <= 0 <= br["high"]))
+            cr2 = run.get("cr2") or {}
+            row["run"] = {
+                "unit": "training run",
+                "replication": {
+                    "estimate": run["difference"],
+                    "low": run["low"],
+                    "high": run["high"],
+                },
+                "original_in_interval": inside_r,
+                "between_studies": br,
+                "rejects": rej_r,
+                "reading": classify(inside_r, rej_r),
+                "bf": (
+                    replication_bf(cr2["log_odds_ratio"], cr2["se"], th_o, math.sqrt(v_o))
+                    if cr2.get("estimated") and role == "primary"
+                    else None
+                ),
+            }
+        if role == "primary":
+            effect = protocol.analysis.original_effect
+            effect = o_est["estimate"] if effect is None else effect
+            margin = protocol.analysis.equivalence_margin or abs(effect)
+            row["original_effect"] = effect
+            if margin > 0:
+                row["trial"]["tost"] = tost_trials(kt, nt, kc, nc, margin)
+                if row["run"] is not None:
+                    row["run"]["tost"] = tost_runs(t_rates, c_rates, margin)
+        rows.append(row)
+    return {
+        "rule": RULE,
+        "alpha": alpha,
+        "hypotheses": rows,
+        "bf_note": "replication Bayes factor BF_r0 (Verhagen & Wagenmakers 2014), normal "
+        "approximation on the log odds ratio, for the primary hypothesis: > 1 favours an "
+        "effect like the original's over none, < 1 favours none over it (it compares only "
+        "these two; an effect far from both, e.g. of the opposite sign, can give BF > 1)",
+        "heterogeneity_note": "Q and I^2 on the log odds ratio between the two studies: "
+        "heterogeneity of the two cells (their base rates differ), not a refutation",
+    }

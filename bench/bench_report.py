@@ -20,6 +20,10 @@ Then, in the same run, it times (best of --repeat):
 - ``imports``: `python -c "import <the libraries the report needs>"` (numpy, pandas, scipy,
   statsmodels, sqlalchemy, mpreg.analysis), i.e. the fixed cost any Python implementation pays.
 
+With ``--baseline-src DIR`` the same report is timed with another checkout's code (e.g. a
+worktree of the commit before a change), once, under an address-space cap. Peak resident
+memory (``ru_maxrss`` of each child) is printed for both.
+
 Target: report <= 2 x (raw + startup). The ratio with the import floor included is also
 printed, since the statistics libraries' import alone exceeds a 10^6-row GROUP BY.
 """
@@ -104,13 +108,41 @@ def build(path: Path, n: int, n_metrics: int, n_corrections: int, batch: int = 1
     ledger.close()
 
 
-def best(cmd: list[str], repeat: int) -> float:
-    times = []
+def best(cmd: list[str], repeat: int, env: dict | None = None, limit_gb: float = 0) -> float:
+    """Best wall time of ``cmd`` over ``repeat`` runs (peak RSS in ``best.peak_mb``)."""
+    import os
+    import resource
+
+    def cap() -> None:  # an address-space cap, so a runaway baseline cannot take the machine
+        if limit_gb:
+            b = int(limit_gb * 2**30)
+            resource.setrlimit(resource.RLIMIT_AS, (b, b))
+
+    times, peak = [], 0
     for _ in range(repeat):
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, env=env, preexec_fn=cap)
+        _, status, usage = os.wait4(proc.pid, 0)
         times.append(time.perf_counter() - t0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            raise SystemExit(f"{cmd[:4]}... exited {proc.returncode}")
+        peak = max(peak, usage.ru_maxrss // 1024)
+    best.peak_mb = peak
     return min(times)
+
+
+def baseline_env(src: Path) -> dict:
+    """An environment whose ``mpreg`` is the checkout at ``src`` (another commit's code):
+    a temporary package dir with links to its rooms, first on PYTHONPATH."""
+    import os
+
+    pkg = Path(tempfile.mkdtemp(prefix="mpreg-baseline-")) / "mpreg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for room in ("ledger", "cli", "analysis", "policy", "sim", "runner", "data"):
+        (pkg / room).symlink_to(Path(src).resolve() / room)
+    return {**os.environ, "PYTHONPATH": str(pkg.parent)}
 
 
 def raw_query(path: Path, repeat: int) -> tuple[float, str]:
@@ -137,6 +169,14 @@ def main() -> None:
     ap.add_argument("--metrics", type=int, default=1, help="metric columns filled per trial")
     ap.add_argument("--corrections", type=int, default=100)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument(
+        "--baseline-src",
+        type=Path,
+        default=None,
+        help="also time this checkout's `mpreg report` (e.g. a worktree of the "
+        "commit before a change), capped at --baseline-limit-gb of address space",
+    )
+    ap.add_argument("--baseline-limit-gb", type=float, default=8.0)
     args = ap.parse_args()
 
     tmp = None
@@ -154,6 +194,16 @@ def main() -> None:
     py = sys.executable
     mpreg = [py, "-c", "from mpreg.cli.main import main; main()"]
     report = best([*mpreg, "report", "--format", "json", "--ledger", url], args.repeat)
+    report_peak = best.peak_mb
+    baseline = baseline_peak = None
+    if args.baseline_src is not None:
+        try:
+            baseline = best([*mpreg, "report", "--format", "json", "--ledger", url], 1,
+                            env=baseline_env(args.baseline_src),
+                            limit_gb=args.baseline_limit_gb)  # fmt: skip
+            baseline_peak = best.peak_mb
+        except SystemExit as exc:
+            baseline = f"failed: {exc} (address space capped at {args.baseline_limit_gb} GB)"
     raw, raw_how = raw_query(path, args.repeat)
     startup = best([py, "-c", "pass"], args.repeat)
     imports = best([py, "-c", IMPORTS], args.repeat)
@@ -168,6 +218,10 @@ def main() -> None:
         "metric_columns": args.metrics,
         "corrections": len(doc["corrections"]["listed"]),
         "report_s": round(report, 3),
+        "report_peak_rss_mb": report_peak,
+        "baseline_src": None if args.baseline_src is None else str(args.baseline_src),
+        "baseline_report_s": round(baseline, 3) if isinstance(baseline, float) else baseline,
+        "baseline_peak_rss_mb": baseline_peak,
         "raw_groupby_s": round(raw, 3),
         "raw_how": raw_how,
         "python_startup_s": round(startup, 3),

@@ -125,3 +125,32 @@ def test_report_prints_its_stages_on_stderr(tmp_path):
     ]
     quiet = _mpreg("report", "--paper", "-q", "-f", "json")
     assert "[report]" not in quiet.stderr
+
+
+def test_duplicates_found_on_both_backends(ledger_url, tmp_path):
+    """The API: an import run twice is refused, an export read back is found row for row
+    (timestamps, metrics and notes as each backend returns them), and allowed when asked."""
+    from mpreg.ledger.csvio import (
+        duplicate_rows,
+        export_rows,
+        import_csv,
+        read_trial_csv,
+        write_export,
+    )
+    from mpreg.ledger.errors import LedgerError
+
+    with Ledger.init(ledger_url) as lg:
+        import_csv(lg, SAMPLE)
+        exported = tmp_path / "export.csv"
+        write_export(export_rows(lg), "csv", path=exported)
+        rows = read_trial_csv(exported)
+        found = duplicate_rows(lg, rows)
+        assert [tid for _, tid in found] == [t["id"] for t in lg.trials()]
+        try:
+            import_csv(lg, SAMPLE)
+            raise AssertionError("a second import was not refused")
+        except LedgerError as exc:
+            assert "100 of 100 rows are already in the ledger" in str(exc)
+        assert lg.count() == 100
+        import_csv(lg, exported, allow_duplicates=True)
+        assert lg.count() == 200 and lg.verify().ok

@@ -101,25 +101,41 @@ def print_table(
     from rich.table import Table
 
     console = Console(soft_wrap=True)
-    if _min_width(columns, rows) > console.width:
+    words = _longest_words(columns, rows)
+    if sum(words) + 3 * len(words) + 1 > console.width:
         _print_records(columns, rows, title, console.width)
         return
     table = Table(title=escape(title) if title else None)
-    for c in columns:
-        table.add_column(escape(c))
+    for c, w in zip(columns, _fitted_widths(columns, rows, words, console.width), strict=True):
+        table.add_column(escape(c), width=w)  # wraps at spaces, never cuts a word
     for r in rows:
         table.add_row(*(escape(v) for v in r))
     console.print(table)
 
 
-def _min_width(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> int:
-    """The width a table needs to show every header and cell with words whole (cells wrap
-    only at spaces): each column's longest word, plus rich's borders and padding."""
+def _fitted_widths(
+    columns: Sequence[str], rows: Sequence[Sequence[str]], floors: list[int], width: int
+) -> list[int]:
+    """Column widths within ``width``: each column's widest line, the widest narrowed first,
+    one character at a time, never below its longest word (``floors``, which fit)."""
     widths = [
+        max(len(ln) for v in [c, *(r[i] for r in rows)] for ln in (v.splitlines() or [""]))
+        for i, c in enumerate(columns)
+    ]
+    room = width - 3 * len(widths) - 1
+    while sum(widths) > room:
+        i = max((j for j in range(len(widths)) if widths[j] > floors[j]), key=lambda j: widths[j])
+        widths[i] -= 1
+    return widths
+
+
+def _longest_words(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> list[int]:
+    """Each column's longest word (header or cell): the least width that shows every word
+    whole (a table needs their sum plus 3 per column and 1 for rich's borders and padding)."""
+    return [
         max((len(w) for v in [c, *(r[i] for r in rows)] for w in v.split()), default=0)
         for i, c in enumerate(columns)
     ]
-    return sum(widths) + 3 * len(widths) + 1
 
 
 def _print_records(

@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import DEFAULT_LEDGER, App, QuietOpt, Stages, ledger_url, note
+from mpreg.cli.common import DEFAULT_LEDGER, App, QuietOpt, Stages, ledger_url, note, print_table
 from mpreg.ledger.defaults import LEDGER_ENV
 from mpreg.ledger.errors import MpregError
 
@@ -158,8 +158,6 @@ def _emit(doc, fmt: ReportFormat) -> None:
             w.writerow(r)
         return
     from rich.console import Console
-    from rich.markup import escape
-    from rich.table import Table
 
     console = Console(soft_wrap=True)
     console.print(f"Source: {doc['source']['description']}", highlight=False)
@@ -168,13 +166,8 @@ def _emit(doc, fmt: ReportFormat) -> None:
     for title, table in R.sections(doc):
         if table is None:
             continue
-        cols, rows = table
-        t = Table(title=title)
-        for c in cols:
-            t.add_column(c)
-        for r in rows:
-            t.add_row(*(escape(str(c)) for c in r))
-        console.print(t)
+        cols, rows = table  # whole words at any width (cli.common.print_table)
+        print_table([str(c) for c in cols], [[str(c) for c in r] for r in rows], title)
     for title, lines in R._text_blocks(doc):
         console.print(f"[bold]{title}[/bold]")
         for ln in lines:

@@ -154,3 +154,11 @@ def test_duplicates_found_on_both_backends(ledger_url, tmp_path):
         assert lg.count() == 100
         import_csv(lg, exported, allow_duplicates=True)
         assert lg.count() == 200 and lg.verify().ok
+
+
+def test_report_tables_keep_words_whole_at_80_columns():
+    res = _mpreg("report", "--paper", "-q", env={"COLUMNS": "80"})
+    assert res.exit_code == 0, res.output
+    assert "…" not in res.stdout
+    assert "│ curvature_only │ neither" in res.stdout  # the pairwise table, names whole
+    assert max(len(ln) for ln in res.stdout.splitlines() if ln.startswith(("│", "┃"))) <= 80

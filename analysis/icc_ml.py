@@ -26,11 +26,13 @@ METHOD = (
 RHO_MIN = 1e-7
 
 
-def _ll(k: np.ndarray, n: np.ndarray, mu: float, rho: float) -> float:
-    """Beta-binomial log-likelihood of one setting's runs (binomial coefficients included)."""
+def _ll(k: np.ndarray, n: np.ndarray, mu: float, rho: float, const: Any = None) -> float:
+    """Beta-binomial log-likelihood of one setting's runs (binomial coefficients included;
+    ``const``, their logs, may be passed in precomputed)."""
     from scipy.special import betaln, gammaln
 
-    const = gammaln(n + 1) - gammaln(k + 1) - gammaln(n - k + 1)
+    if const is None:
+        const = gammaln(n + 1) - gammaln(k + 1) - gammaln(n - k + 1)
     if rho <= RHO_MIN:
         return float(np.sum(const + k * math.log(mu) + (n - k) * math.log1p(-mu)))
     s = (1 - rho) / rho
@@ -86,7 +88,7 @@ def icc_ml(runs: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> dict[
     def neg(z: float) -> float:
         return -_profile(groups, 1 / (1 + math.exp(-z)))
 
-    grid = np.linspace(-12, 3, 31)
+    grid = np.linspace(-12, 3, 16)
     vals = [neg(z) for z in grid]
     i = int(np.argmin(vals))
     lo_z, hi_z = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from fractions import Fraction
 from typing import Any
 
 RULE = (
@@ -66,7 +65,7 @@ def _invert(interval: Any, lo_p: float = 1e-12) -> float:
     lo, hi = interval(0.5)
     if lo <= 0 <= hi:  # contains 0 even at 50%: p >= 0.5; search (0.5, 1)
         a, b = 0.5, 1.0 - 1e-12
-        for _ in range(60):
+        for _ in range(45):
             m = (a + b) / 2
             lo, hi = interval(1 - m)
             a, b = (a, m) if not (lo <= 0 <= hi) else (m, b)
@@ -75,67 +74,92 @@ def _invert(interval: Any, lo_p: float = 1e-12) -> float:
     lo, hi = interval(1 - lo_p)
     if not (lo <= 0 <= hi):
         return lo_p
-    for _ in range(60):
+    for _ in range(45):
         m = (a + b) / 2
         lo, hi = interval(1 - m)
         a, b = (m, b) if lo <= 0 <= hi else (a, m)
     return (a + b) / 2
 
 
+def _wilson(k: int, n: int, conf: float) -> tuple[float, float]:
+    """Wilson score limits in closed form (the same as statsmodels' ``wilson``; fast, for the
+    bisection that inverts the MOVER interval)."""
+    from scipy.special import ndtri
+
+    z = float(ndtri(0.5 + conf / 2))
+    p = k / n
+    d = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _mover(terms: Sequence[tuple[float, float, float, float]]) -> tuple[float, float, float]:
+    """MOVER (Zou & Donner 2008) for sum c_i e_i from (c_i, e_i, low_i, high_i)."""
+    est = lo_sq = hi_sq = 0.0
+    for c, e, lo, hi in terms:
+        a, b = sorted((c * lo, c * hi))
+        est += c * e
+        lo_sq += (c * e - a) ** 2
+        hi_sq += (b - c * e) ** 2
+    return est, est - math.sqrt(lo_sq), est + math.sqrt(hi_sq)
+
+
+def _trials_interval(rep: Sequence[int], orig: Sequence[int], conf: float) -> tuple[float, ...]:
+    arms = [
+        (1.0, rep[0], rep[1]),
+        (-1.0, rep[2], rep[3]),
+        (-1.0, orig[0], orig[1]),
+        (1.0, orig[2], orig[3]),
+    ]
+    return _mover([(c, k / n, *_wilson(k, n, conf)) for c, k, n in arms])
+
+
 def between_trials(rep: Sequence[int], orig: Sequence[int], confidence: float) -> dict[str, Any]:
     """MOVER-Wilson interval and p of d_rep - d_orig; rep/orig = (kt, nt, kc, nc)."""
-    from mpreg.analysis.factorial import contrast
+    d, lo, hi = _trials_interval(rep, orig, confidence)
+    p = _invert(lambda conf: _trials_interval(rep, orig, conf)[1:])
+    return {"difference": d, "low": lo, "high": hi, "p_value": p, "method": BETWEEN_METHOD["trial"]}
 
-    counts = {
-        "rt": (rep[0], rep[1]),
-        "rc": (rep[2], rep[3]),
-        "ot": (orig[0], orig[1]),
-        "oc": (orig[2], orig[3]),
-    }
-    coef = {"rt": Fraction(1), "rc": Fraction(-1), "ot": Fraction(-1), "oc": Fraction(1)}
 
-    def interval(conf: float) -> tuple[float, float]:
-        c = contrast(coef, counts, conf)
-        return c["low"] / 100, c["high"] / 100
+def _welch_parts(t: Sequence[float], c: Sequence[float]) -> tuple[float, float, float] | None:
+    """Difference of means, Welch SE and df (None when both arms have zero variance)."""
+    import statistics
 
-    c = contrast(coef, counts, confidence)
-    return {
-        "difference": c["estimate"] / 100,
-        "low": c["low"] / 100,
-        "high": c["high"] / 100,
-        "p_value": _invert(interval),
-        "method": BETWEEN_METHOD["trial"],
-    }
+    vt, vc = statistics.variance(t) / len(t), statistics.variance(c) / len(c)
+    if vt + vc == 0:
+        return None
+    df = (vt + vc) ** 2 / (vt**2 / (len(t) - 1) + vc**2 / (len(c) - 1))
+    return statistics.fmean(t) - statistics.fmean(c), math.sqrt(vt + vc), df
 
 
 def between_runs(
     t_rates: Sequence[float], c_rates: Sequence[float], orig: Sequence[int], confidence: float
 ) -> dict[str, Any] | None:
     """MOVER interval and p of (mean run difference) - d_orig (Welch x Newcombe)."""
-    from mpreg.analysis.intervals import newcombe_difference
-    from mpreg.analysis.run_level import welch
+    from scipy.special import stdtrit
 
     if len(t_rates) < 2 or len(c_rates) < 2:
         return None
+    parts = _welch_parts(t_rates, c_rates)
+    if parts is None:
+        return None
+    d_r, se, df = parts
+    d_o = orig[0] / orig[1] - orig[2] / orig[3]
 
     def interval(conf: float) -> tuple[float, float]:
-        w = welch(t_rates, c_rates, "two-sided", conf)
-        d_o, l_o, u_o = newcombe_difference(*orig, conf)
-        if not w["estimated"]:
-            return (-math.inf, math.inf)
-        d = w["difference"] - d_o
-        return (
-            d - math.hypot(w["difference"] - w["low"], u_o - d_o),
-            d + math.hypot(w["high"] - w["difference"], d_o - l_o),
+        q = float(stdtrit(df, 0.5 + conf / 2))
+        _, l_o, u_o = _mover(
+            [
+                (1.0, orig[0] / orig[1], *_wilson(orig[0], orig[1], conf)),
+                (-1.0, orig[2] / orig[3], *_wilson(orig[2], orig[3], conf)),
+            ]
         )
+        return _mover([(1.0, d_r, d_r - q * se, d_r + q * se), (-1.0, d_o, l_o, u_o)])[1:]
 
-    w = welch(t_rates, c_rates, "two-sided", confidence)
-    if not w["estimated"]:
-        return None
     lo, hi = interval(confidence)
-    d_o = newcombe_difference(*orig, confidence)[0]
     return {
-        "difference": w["difference"] - d_o,
+        "difference": d_r - d_o,
         "low": lo,
         "high": hi,
         "p_value": _invert(interval),

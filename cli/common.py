@@ -18,10 +18,21 @@ from mpreg.ledger.errors import MpregError
 DEFAULT_LEDGER = DEFAULT_URL  # the one default of every command's --ledger
 
 
+def _ledger_env_set(value: str | None) -> None:
+    """Refuse a set but empty $MPREG_LEDGER (click reads it as unset: the default file), as
+    ``--ledger ''`` is refused (``ledger.engine.resolve_url``)."""
+    import os
+
+    env = os.environ.get(LEDGER_ENV)
+    if value == DEFAULT_URL and env is not None and not env.strip():
+        raise typer.BadParameter(f"${LEDGER_ENV} is set but empty: give a ledger URL or unset it")
+
+
 def ledger_url(value: str | None) -> str | None:
     """``--ledger``: a plain file path (no ``:`` and no space anywhere, so it cannot be meant
     as a URL) is read as the SQLite file ``sqlite:///PATH``, as Datasette and sqlite-utils
     take a path; anything else is handed on as a URL for the ledger to check."""
+    _ledger_env_set(value)
     if value is None or not value or ":" in value or any(c.isspace() for c in value):
         return value
     return f"sqlite:///{value}"

@@ -48,6 +48,30 @@ class ExportFormat(str, Enum):
     parquet = "parquet"
 
 
+def _strict_int(value: str | None, field: str, lo: int) -> int | None:
+    """An integer option or argument in the ledger's one value grammar (``records.to_int``:
+    ASCII digits, no '+', no spaces, no '_'), at least ``lo``: one error line if not."""
+    if value is None:
+        return None
+    from mpreg.ledger.records import to_int
+    from mpreg.ledger.schema import INT64_MAX
+
+    return to_int(value, field, lo, INT64_MAX)
+
+
+def _expect_lines(path: Path) -> list[str]:
+    """The heads in an --expect-file (``-``: stdin), one a line; a file that is missing,
+    unreadable or not UTF-8 text is one clear error."""
+    try:
+        data = sys.stdin.buffer.read() if str(path) == "-" else path.read_bytes()
+        return data.decode("utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise fail(f"--expect-file {path} is not UTF-8 text (heads are written one a line, as "
+                   "`mpreg ledger head --all` prints them)") from None  # fmt: skip
+    except OSError as exc:
+        raise fail(f"--expect-file {path}: cannot read it ({exc.strerror or exc})") from None
+
+
 def _open(url: str, read_only: bool = False):
     """Open the ledger; read commands open it read-only (so a read-only medium is fine)."""
     from mpreg.ledger.store import Ledger
@@ -158,13 +182,16 @@ def trials(
     setting: Annotated[str | None, typer.Option(help="Only this setting.")] = None,
     condition: Annotated[str | None, typer.Option(help="Only this condition.")] = None,
     runner: Annotated[str | None, typer.Option(help="Only this runner.")] = None,
-    limit: Annotated[int | None, typer.Option(help="At most this many rows.")] = None,
+    limit: Annotated[
+        str | None, typer.Option(help="At most this many rows (0 or more).", metavar="INTEGER")
+    ] = None,
     fmt: FormatOpt = Format.table,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """List trials with corrections applied."""
     with _open(ledger, read_only=True) as lg:
-        rows = lg.trials(setting=setting, condition=condition, runner=runner, limit=limit)
+        rows = lg.trials(setting=setting, condition=condition, runner=runner,
+                         limit=_strict_int(limit, "limit", 0))  # fmt: skip
         if not rows:
             _check_filters(lg, setting=setting, condition=condition, runner=runner)
     for r in rows:
@@ -210,7 +237,7 @@ def corrections(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGE
 
 @app.command("correct")
 def correct(
-    trial_id: Annotated[int, typer.Argument(help="Trial id.")],
+    trial_id: Annotated[str, typer.Argument(help="Trial id.", metavar="TRIAL_ID")],
     reason: Annotated[str, typer.Option(help="Why (required).")],
     operator: Annotated[str, typer.Option(help="Who makes the correction.")],
     exclude: Annotated[bool, typer.Option("--exclude", help="Exclude the trial.")] = False,
@@ -257,8 +284,7 @@ def verify(
 
     expected = list(expect or ())
     if expect_file is not None:
-        text = sys.stdin.read() if str(expect_file) == "-" else expect_file.read_text()
-        expected += text.splitlines()
+        expected += _expect_lines(expect_file)
     parse_expected_heads(expected)  # a malformed head is a one-line error before opening
     if archive is not None:
         from mpreg.ledger.archive import ArchiveError, verify_archive

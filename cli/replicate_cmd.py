@@ -7,6 +7,7 @@ whole result, unrounded; CSV the command's main table) and ``--ledger URL``. Hea
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -463,6 +464,10 @@ def power(
             if p0 is None and p1 is None
             else "given on the command line",
         )
+    for name, value in (("--p0", p0), ("--p1", p1), ("--alpha", alpha), ("--icc", icc),
+                        ("--between-run-variance", between_run_variance)):  # fmt: skip
+        if value is not None and not math.isfinite(value):  # nan read as 0, NaN in the JSON
+            raise MpregError(f"{name} must be a finite number, got {value!r}")
     given = [x is not None for x in (icc, between_run_variance)] + [icc_from_ledger]
     if sum(given) > 1:
         raise MpregError("give one of --icc, --between-run-variance, --icc-from-ledger")

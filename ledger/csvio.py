@@ -108,7 +108,8 @@ def read_csv_table(
     and quotes exactly. Refused with one clear message: a missing or non-UTF-8 file, no
     header, duplicate, missing or (when ``allowed`` is given) unknown columns, a row longer
     than the header, a quote never closed, a field over ``CSV_FIELD_MAX_CHARS``, no rows.
-    ``comments`` skips ``#`` lines and blank lines (outside quoted fields).
+    ``comments`` skips ``#`` lines and blank lines (outside quoted fields); without it an
+    empty line is still no record (skipped), and a line of only spaces is a row like any.
     """
     path = Path(path)
     if not path.is_file():
@@ -148,6 +149,8 @@ def read_csv_table(
             raise LedgerError(f"{path}: unknown column(s): {', '.join(extra)}")
     rows = []
     for line_no, fields in records[1:]:
+        if not fields:  # an empty line: no record (the csv module reads it as no fields)
+            continue
         if len(fields) > len(header):
             raise LedgerError(f"{path} line {line_no}: more fields than columns")
         rows.append((line_no, dict(zip(header, fields + [""] * (len(header) - len(fields)),

@@ -35,7 +35,13 @@ def resolve_url(url: str | None) -> str:
     silently meaning the default file.
     """
     if url is None:
-        return os.environ.get(LEDGER_ENV) or DEFAULT_URL
+        env = os.environ.get(LEDGER_ENV)
+        if env is not None and not env.strip():
+            raise LedgerURLError(
+                f"${LEDGER_ENV} is set but empty: {_URL_HINT} (or unset it for the default "
+                f"{DEFAULT_URL})"
+            )
+        return env or DEFAULT_URL
     return url
 
 
@@ -56,6 +62,17 @@ def parse_url(url: str) -> URL:
                 f"{url!r} is an in-memory SQLite database, lost when the command exits: "
                 "give a file, sqlite:///PATH"
             )
+        if parsed.query:
+            # mpreg sets every connection option itself (busy timeout, journal, read-only
+            # opening for read commands); one passed through would be ignored, half applied
+            # or a traceback (?mode=ro on a write, ?timeout=abc)
+            raise LedgerURLError(
+                f"a SQLite ledger URL takes no ?options (got {', '.join(sorted(parsed.query))}):"
+                f" give sqlite:///PATH; the wait for a busy ledger is ${BUSY_TIMEOUT_ENV}, and "
+                "read commands open the file read-only by themselves"
+            )
+        if Path(db).is_dir():
+            raise LedgerURLError(f"{db} is a directory, not a ledger file: give sqlite:///FILE")
     elif backend != "postgresql":
         raise LedgerURLError(f"unsupported ledger backend {backend!r} (use sqlite or postgresql)")
     return parsed

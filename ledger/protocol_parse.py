@@ -98,12 +98,17 @@ class _Table:
             raise _err(self.key(name), "must not be empty")
         return v
 
-    def int(self, name: str, default: Any = ..., minimum: int | None = None) -> int:
+    def int(
+        self, name: str, default: Any = ..., minimum: int | None = None,
+        maximum: int | None = None,
+    ) -> int:  # fmt: skip
         v = self.raw(name, default)
         if isinstance(v, bool) or not isinstance(v, int):
             raise _err(self.key(name), "must be an integer")
         if minimum is not None and v < minimum:
             raise _err(self.key(name), f"must be an integer >= {minimum}")
+        if maximum is not None and v > maximum:
+            raise _err(self.key(name), f"must be an integer <= {maximum}")
         return v
 
     def num(
@@ -359,10 +364,18 @@ def _conditions(root: _Table) -> tuple[Condition, ...]:
     return tuple(conditions)
 
 
+# Bounds on a design, checked when a protocol is parsed (so before it can be locked): the
+# schedule is built in memory and stored in one transaction, and slot ids and trial seeds are
+# 32-bit; a design past these would run for minutes and then fail (or never finish).
+SCHEDULE_SLOTS_MAX = 1_000_000
+TRAINING_RUNS_MAX = 10_000
+DEMONSTRATIONS_MAX = 1_000_000
+
+
 def _design(root: _Table) -> Design:
     """The ``[design]`` table: sample size per cell, training runs and seeds, demonstrations."""
     des_t = root.table("design")
-    runs = des_t.int("training_runs_per_setting", minimum=1)
+    runs = des_t.int("training_runs_per_setting", minimum=1, maximum=TRAINING_RUNS_MAX)
     seeds = des_t.raw("training_seeds", list(range(runs)))
     if (
         not isinstance(seeds, list)
@@ -379,10 +392,10 @@ def _design(root: _Table) -> Design:
     if demos_hash != ANY_DEMOS and not _HEX64.match(demos_hash):
         raise _err(des_t.key("demos_sha256"), 'must be 64 hex digits or "any"')
     design = Design(
-        trials_per_cell=des_t.int("trials_per_cell", minimum=1),
+        trials_per_cell=des_t.int("trials_per_cell", minimum=1, maximum=SCHEDULE_SLOTS_MAX),
         training_runs_per_setting=runs,
         training_seeds=tuple(seeds),
-        demonstrations=des_t.int("demonstrations", minimum=1),
+        demonstrations=des_t.int("demonstrations", minimum=1, maximum=DEMONSTRATIONS_MAX),
         demos_sha256=demos_hash,
         observation=des_t.str("observation", choices=OBSERVATIONS),
         policy_preset=des_t.str("policy_preset"),
@@ -536,6 +549,13 @@ def _parse(data: Mapping[str, Any]) -> Protocol:
     conventions = _conventions(root)
     conditions = _conditions(root)
     design = _design(root)
+    total = len(settings) * len(conditions) * design.trials_per_cell
+    if total > SCHEDULE_SLOTS_MAX:
+        raise _err(
+            "design.trials_per_cell",
+            f"gives {total} slots ({len(settings)} settings x {len(conditions)} conditions x "
+            f"{design.trials_per_cell}); a schedule holds at most {SCHEDULE_SLOTS_MAX}",
+        )
     criteria = _criteria(root)
     randomisation = _randomisation(root)
     blinding = _blinding(root)

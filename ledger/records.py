@@ -5,6 +5,19 @@ A value is refused here, with a ``LedgerError`` naming the field, or it is one t
 PostgreSQL both store unchanged: the limits are the schema's (``ledger/schema.py``: integer
 ranges, ``String(n)`` lengths, ``TEXT_MAX_CHARS``, no NUL), checked once before any write, so
 no driver error (and no backend difference) reaches a user.
+
+One value grammar on every path (CSV, CLI options, the Python API), nothing trimmed or
+reinterpreted on the way in:
+
+- an integer given as text is ASCII digits with an optional leading ``-``: no ``+``, no
+  surrounding whitespace, no ``_`` separators, no other scripts' digits (``int()`` takes
+  ``'+5'``, ``' 5'``, ``'1_0'`` and ``'١٢'``; the ledger does not);
+- a number given as text is a decimal (``-1.5``, ``.5``, ``2e-3``): the same exclusions,
+  and no ``nan``/``inf`` (``float()`` takes ``' 1_0 '`` as 10.0);
+- a boolean given as text is ``true``/``false``/``1``/``0`` (any case), nothing around it;
+- a text is stored exactly as given; empty means none where the field may be empty, and a
+  text of only whitespace is refused (it would read as present but says nothing);
+- names (setting, condition, runner, phase) must match exactly.
 """
 
 from __future__ import annotations
@@ -29,7 +42,8 @@ TRIAL_FIELDS = frozenset({
     "started_at", "ended_at", "success", "abort", "aborted", "abort_reason", "note",
     "phase_reached", "software_version", "protocol_id", "slot_id", "run_params", *METRICS,
 })  # fmt: skip
-_INT_TEXT = re.compile(r"[+-]?[0-9]+")  # ASCII digits only: int() also reads '١٢' and '1_0'
+_INT_TEXT = re.compile(r"-?[0-9]+")  # ASCII digits only: int() also reads '+5', ' 5', '1_0'
+_FLOAT_TEXT = re.compile(r"-?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?")
 _NONNEG = frozenset(S.NONNEGATIVE_METRICS)
 
 
@@ -69,7 +83,7 @@ def to_bool(value: Any, field: str) -> bool:
     if isinstance(value, int) and value in (0, 1):
         return bool(value)
     if isinstance(value, str):
-        v = value.strip().lower()
+        v = value.lower()
         if v in ("true", "1"):
             return True
         if v in ("false", "0"):
@@ -88,9 +102,12 @@ def to_int(value: Any, field: str, lo: int = -S.INT64_MAX - 1, hi: int = S.INT64
             raise LedgerError(f"{field} must be an integer, got {value!r}")
         out = int(value)
     elif isinstance(value, str):
-        s = value.strip()
-        if not (s.isascii() and s.isdigit()) and not _INT_TEXT.fullmatch(s):
-            raise LedgerError(f"{field} must be an integer (ASCII digits), got {_show(value)}")
+        s = value
+        if not _INT_TEXT.fullmatch(s):
+            raise LedgerError(
+                f"{field} must be an integer (ASCII digits, optional leading '-', nothing "
+                f"around them), got {_show(value)}"
+            )
         if len(s.lstrip("+-").lstrip("0")) > 19:  # beyond any limit; skip the big conversion
             raise LedgerError(f"{field} must be between {lo} and {hi}, got {_show(value)}")
         out = int(s)
@@ -105,10 +122,15 @@ def to_int(value: Any, field: str, lo: int = -S.INT64_MAX - 1, hi: int = S.INT64
 
 def to_float(value: Any, field: str, nonnegative: bool = False) -> float | None:
     """A finite float (None for a missing value); NaN and infinities are refused, not dropped."""
-    if value is None or (isinstance(value, str) and value.strip() == ""):
+    if value is None or (isinstance(value, str) and value == ""):
         return None
-    if isinstance(value, bool) or (isinstance(value, str) and not value.isascii()):
-        raise LedgerError(f"{field} must be a number, got {_show(value)}")
+    if isinstance(value, str) and value.lower().lstrip("+-") in ("nan", "inf", "infinity"):
+        raise LedgerError(f"{field} must be a finite number, got {_show(value)}")
+    if isinstance(value, bool) or (isinstance(value, str) and not _FLOAT_TEXT.fullmatch(value)):
+        raise LedgerError(
+            f"{field} must be a number (a decimal such as -1.5 or 2e-3, nothing around it), "
+            f"got {_show(value)}"
+        )
     try:
         out = float(value)
     except OverflowError:
@@ -140,13 +162,23 @@ def check_text(value: str, field: str, max_chars: int = S.TEXT_MAX_CHARS) -> str
 
 
 def to_text(value: Any, field: str, max_chars: int = S.TEXT_MAX_CHARS) -> str | None:
-    """Text as given (None for a missing or blank value), checked against the limits."""
+    """Text exactly as given (None for a missing or empty value), checked against the
+    limits; a text of only whitespace is refused, not stored and not dropped."""
     if value is None:
         return None
     s = value if type(value) is str else str(value)
-    if s.strip() == "":
+    if s == "":
         return None
+    if s.strip() == "":
+        raise LedgerError(
+            f"{field} is only whitespace ({_show(s)}): leave it empty for none, or write text"
+        )
     return check_text(s, field, max_chars)
+
+
+def to_name(value: Any, field: str) -> str:
+    """A name (setting, condition, runner) exactly as given: no whitespace trimmed."""
+    return value if type(value) is str else str(value)
 
 
 def to_json_text(value: Any, field: str = "run_params") -> str | None:
@@ -230,8 +262,8 @@ def validate_trial(
     for field in ("setting", "condition", "seed", "success"):
         if record.get(field) in (None, ""):
             raise LedgerError(f"trial is missing {field}")
-    setting = str(record["setting"]).strip()
-    condition = str(record["condition"]).strip()
+    setting = to_name(record["setting"], "setting")
+    condition = to_name(record["condition"], "condition")
     if setting not in vocab.settings:
         raise LedgerError(f"unknown setting {_show(setting)} (valid: {', '.join(vocab.settings)})")
     if condition not in vocab.conditions:
@@ -243,7 +275,7 @@ def validate_trial(
     aborted = to_bool(aborted_raw if aborted_raw not in (None, "") else False, "abort")
     if success and aborted:
         raise LedgerError("a trial cannot both succeed and abort (an abort is a failure)")
-    runner = str(record.get("runner") or "import").strip()
+    runner = to_name(record.get("runner") or "import", "runner")
     if runner not in RUNNERS:
         raise LedgerError(f"unknown runner {_show(runner)} (valid: {', '.join(RUNNERS)})")
     phase = to_text(record.get("phase_reached"), "phase_reached")
@@ -301,21 +333,23 @@ def validate_correction(
     if action not in actions:
         raise LedgerError(f"correction action must be one of {', '.join(actions)}")
     if isinstance(trial_id, bool) or not isinstance(trial_id, int):
+        if isinstance(trial_id, str) and _INT_TEXT.fullmatch(trial_id) and len(trial_id) > 19:
+            raise LedgerError(f"no trial with id {_show(trial_id)} (trial ids are 1..{S.ID_MAX})")
         trial_id = to_int(trial_id, "trial id")
     if not 1 <= trial_id <= S.ID_MAX:
         raise LedgerError(f"no trial with id {_show(trial_id)} (trial ids are 1..{S.ID_MAX})")
-    if not reason or not str(reason).strip():
-        raise LedgerError("a correction needs a reason")
-    if not operator or not str(operator).strip():
-        raise LedgerError("a correction needs an operator")
+    if reason is None or str(reason).strip() == "":
+        raise LedgerError("a correction needs a reason (not only whitespace)")
+    if operator is None or str(operator).strip() == "":
+        raise LedgerError("a correction needs an operator (not only whitespace)")
+    reason = to_text(reason, "reason", _max_len(S.corrections, "reason"))
+    operator = to_text(operator, "operator", _max_len(S.corrections, "operator"))
     if action == "relabel":
         if new_success is None:
             raise LedgerError("relabel needs the corrected outcome (--success true|false)")
         new_success = to_bool(new_success, "success")
     elif new_success is not None:
         raise LedgerError("exclude takes no outcome")
-    reason = check_text(str(reason).strip(), "reason", _max_len(S.corrections, "reason"))
-    operator = check_text(str(operator).strip(), "operator", _max_len(S.corrections, "operator"))
     return {"trial_id": trial_id, "action": action, "reason": reason, "operator": operator,
             "new_success": new_success}  # fmt: skip
 

@@ -115,6 +115,13 @@ class Ledger:
             if create and not path.parent.exists():
                 raise NotFoundError(f"cannot create ledger at {path}: directory does not exist")
         read_only = read_only and not create and not _upgrade
+        if path is not None and not read_only and path.exists():
+            unwritable = _unwritable(path)
+            if unwritable:
+                raise ReadOnlyLedgerError(
+                    f"ledger {path} {unwritable}: writing needs write access to the file and "
+                    "its folder (read commands work without it)"
+                )
         engine = make_engine(url, read_only=read_only)
         ledger = cls(engine, url, read_only=read_only)
         try:
@@ -854,6 +861,23 @@ class Ledger:
         """The ledger's own metadata (schema version, creation time)."""
         with self.engine.connect() as conn:
             return {k: v for k, v in conn.execute(select(S.ledger_meta)).fetchall()}
+
+
+def _unwritable(path: Any) -> str | None:
+    """Why a SQLite ledger's file cannot be written here (None if it can): a read-only file
+    system (mount, medium), or a file this user may not write. (SQLite would open
+    such a file read-only, or fail to make its -shm, and report 'cannot open'.)"""
+    import os
+
+    folder = path.resolve().parent
+    try:
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return "is on a read-only file system (a read-only mount or medium)"
+    except OSError:
+        return None  # let the open report it
+    if not os.access(path, os.W_OK):
+        return "is read-only to this user (the file is not writable)"
+    return None
 
 
 def _not_stored(table: str, why: str, url: str) -> LedgerError:

@@ -149,6 +149,8 @@ def plan_schedule(
     """
     from mpreg.ledger.protocol import load_protocol
 
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
+        raise MpregError(f"--limit must be a whole number of slots, 0 or more, got {limit!r}")
     row = ledger.latest_protocol()
     if row is None:
         raise MpregError("no locked protocol in the ledger (mpreg replicate init PROTOCOL.toml)")

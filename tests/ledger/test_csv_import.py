@@ -51,9 +51,10 @@ _chars = st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"
 _tricky = st.sampled_from(['"', ",", "\n", "\r", "\r\n", "\t", " ", "é", "漢", "😀", "١٢",
                            "\u2028", "\x0b", "#", '""', "'"])  # fmt: skip
 _short = st.lists(st.one_of(_tricky, st.text(_chars, max_size=8)), max_size=12).map("".join)
-_long = st.builds(lambda piece, n: (piece * n)[:CSV_FIELD_MAX_CHARS], _short.filter(bool),
+_long = st.builds(lambda piece, n: (piece * n)[:CSV_FIELD_MAX_CHARS], _short.filter(str.strip),
                   st.integers(10_000, 200_000))  # fmt: skip
-_note = st.one_of(st.none(), _short, _long)
+# (a text of only whitespace is refused, not stored: test_value_grammar.py)
+_note = st.one_of(st.none(), _short.filter(str.strip), _long)
 _metric = st.one_of(st.none(), st.floats(allow_nan=False, allow_infinity=False))
 _when = st.datetimes(
     min_value=datetime(1000, 1, 1), max_value=datetime(9998, 1, 1), timezones=st.just(UTC)

@@ -31,9 +31,10 @@ BEYOND_64 = 2**70
         ({"seed": 1e30}, "seed must be between 0 and"),
         ({"seed": -1}, "seed must be between 0 and"),
         ({"seed": "-7"}, "seed must be between 0 and"),
-        ({"seed": "١٢"}, "seed must be an integer (ASCII digits)"),
-        ({"seed": "１２"}, "seed must be an integer (ASCII digits)"),
-        ({"seed": "1_000"}, "seed must be an integer (ASCII digits)"),
+        ({"seed": "١٢"}, "seed must be an integer (ASCII digits"),
+        ({"seed": "１２"}, "seed must be an integer (ASCII digits"),
+        ({"seed": "1_000"}, "seed must be an integer (ASCII digits"),
+        ({"seed": " +12 "}, "seed must be an integer (ASCII digits"),
         ({"seed": "9" * 5000}, "seed must be between 0 and"),
         ({"slot_id": 2**40}, "slot_id must be between 1 and"),
         ({"protocol_id": BEYOND_64}, "protocol_id must be between 1 and"),
@@ -81,7 +82,6 @@ def test_values_no_backend_can_hold_refused_alike(ledger_url, make_trial, overri
         {"seed": 2**40},
         {"seed": str(2**33)},
         {"seed": 0},
-        {"seed": " +12 "},
         {"operator": "ö" * 128},
         {"software_version": "v" * 64},
         {"note": "漢字 and a long note " * 20_000},
@@ -213,14 +213,16 @@ def test_seed_columns_widened_by_migration(ledger_url, make_trial, make_version)
 
 def test_valid_record_normalises_and_hashes_as_before():
     """Moving validation into ledger.records changed nothing for a valid record: the values
-    and the trial hash are the ones the code before the move produced (pinned)."""
+    and the trial hash are the ones the code before the move produced (pinned). (Padded
+    names, a padded seed and a whitespace-only reason, once trimmed, are refused since
+    issue 22's one value grammar: test_value_grammar.py.)"""
     from mpreg.ledger.records import Vocabulary, validate_trial
 
     rec = {
-        "setting": " full ", "condition": "pose", "seed": "  42 ", "checkpoint": "A" * 64,
+        "setting": "full", "condition": "pose", "seed": "42", "checkpoint": "A" * 64,
         "success": "1", "abort": "false", "runner": "real", "operator": "  Zoë Ångström ",
         "started_at": "2026-03-01T12:00:00+02:00", "ended_at": "2026-03-01 10:00:30.25",
-        "note": 'line one\nline "two", tab\there', "abort_reason": "  ",
+        "note": 'line one\nline "two", tab\there', "abort_reason": "",
         "phase_reached": "insert", "run_params": {"b": [1, 2.5], "a": "x"},
         "software_version": "9.9.9", "protocol_id": "3", "slot_id": 7.0,
         "executed_jerk_rms": "1.5e-3", "log_dimensionless_jerk": -7.25, "sc_exponent": None,

@@ -435,6 +435,21 @@ def datasette_app(served: Served) -> Any:
     )
 
 
+def check_address(host: str, port: int) -> None:
+    """Refuse, in one line, a port out of range or an address this process cannot listen on
+    (in use, not local), before anything is started."""
+    import socket
+
+    if not 1 <= int(port) <= 65535:
+        raise MpregError(f"--port must be within 1..65535, not {port}")
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host, int(port)))
+    except OSError as exc:
+        raise MpregError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+
+
 def run_server(served: Served, host: str = "127.0.0.1", port: int = 8001) -> None:
     """Serve until interrupted (uvicorn, as `datasette serve` does)."""
     import asyncio

@@ -50,8 +50,11 @@ def serve(
     rates, the report at /report/. Blinded while a locked, blinded study is running."""
     from contextlib import ExitStack
 
-    from mpreg.analysis.browse import prepare, run_server
+    from mpreg.analysis.browse import check_address, prepare, run_server
 
+    check_address(host, port)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        note(f"listening on {host}: anyone who can reach it can read what is served")
     with ExitStack() as stack:
         work = stack.enter_context(tempfile.TemporaryDirectory(prefix="mpreg-serve-"))
         label = None

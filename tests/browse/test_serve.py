@@ -51,9 +51,11 @@ def test_every_table_and_column_is_described(finished_study, tmp_path):
 
 def test_served_read_only_with_queries_that_match_the_report(finished_study, tmp_path):
     before = hashlib.sha256(_file(finished_study).read_bytes()).hexdigest()
-    served = prepare(finished_study, tmp_path / "w")
+    pages = tmp_path / "pages"  # the real report is built and opened in test_browser.py
+    pages.mkdir()
+    (pages / "report.html").write_text("<html><body><svg></svg></body></html>")
+    served = prepare(finished_study, tmp_path / "w", report_dir=pages)
     assert not served.blinded and served.db_path == _file(finished_study)
-    assert (served.report_dir / "report.html").is_file()
     dbs, rates, runs, eff, page, pages, write = _get(
         served,
         "/-/databases.json",
@@ -117,6 +119,15 @@ def test_bad_ledgers_are_refused_in_one_line(tmp_path):
         assert res.exit_code == 2, res.output
         assert msg in res.stderr and "secret" not in res.output and "Traceback" not in res.output
         assert len(res.stderr.strip().splitlines()) == 1
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        taken = busy.getsockname()[1]
+        for port, msg in ((70000, "within 1..65535"), (taken, "cannot listen")):
+            res = runner.invoke(app, ["serve", "--port", str(port), "--ledger", url])
+            assert res.exit_code == 2 and msg in res.stderr, res.output
 
 
 def test_a_ledger_archive_is_served_from_its_checked_copy(finished_study, tmp_path):

@@ -108,6 +108,21 @@ TABLES: dict[str, tuple[str, dict[str, str]]] = {
             "purpose": "run (to run it) or record (to log an interruption)",
         },
     ),
+    "training_claims": (
+        "Which trainer held a protocol's training run (append-only): N trainers on one locked "
+        "protocol train and register each (setting, training seed) once.",
+        {
+            "id": "claim id",
+            "protocol_id": "the locked protocol whose training it is",
+            "setting": "the setting being trained",
+            "training_seed": "the training run's seed",
+            "claimed_at": "UTC time",
+            "host": "claiming host",
+            "pid": "claiming process id",
+            "pid_start": "that process's start time (tells a reused pid apart)",
+            "token": "the trainer session's token",
+        },
+    ),
     "trials": (
         "Every trial as logged (append-only, hash-chained); corrections live in their own table "
         "and are applied by the trials_effective view.",

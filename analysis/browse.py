@@ -172,6 +172,7 @@ EFFECTIVE = (
     "excluded and effective_success.",
     {"excluded": "1 if a correction excluded it", "effective_success": "success after relabels"},
 )
+UNDOCUMENTED = "(not described: add it to mpreg.analysis.browse.TABLES)"
 # What a blinded copy leaves out: outcomes, anything that tells which setting a slot ran, and
 # the trials' times (a trial's length, or the gap between two, tells a success from a timeout).
 HIDDEN_WHILE_BLINDED: dict[str, set[str]] = {
@@ -195,6 +196,7 @@ class Served:
     blinded: bool
     report_dir: Path | None = None
     notes: list[str] = field(default_factory=list)
+    undocumented: list[str] = field(default_factory=list)  # tables/columns TABLES lacks
 
     @property
     def db_name(self) -> str:
@@ -240,8 +242,9 @@ def _ro(path: Path) -> sqlite3.Connection:
 
 
 def blinded_copy(src: Path, dest: Path) -> list[str]:
-    """Write ``dest``: every table of ``src`` without the `HIDDEN_WHILE_BLINDED` columns and
-    without views. Returns the ``table.column`` names left out."""
+    """Write ``dest``: every table of ``src`` that `TABLES` describes, without the
+    `HIDDEN_WHILE_BLINDED` columns and without views (a table it does not know might hold
+    outcomes: left out). Returns what was left out (``table.column``, or a whole table)."""
     if dest.exists():
         raise MpregError(f"{dest} exists")
     left_out: list[str] = []
@@ -253,6 +256,9 @@ def blinded_copy(src: Path, dest: Path) -> list[str]:
             "'sqlite_%' ORDER BY name")]  # fmt: skip
         for t in tables:
             cols = [r[1] for r in con.execute(f'PRAGMA src.table_info("{t}")')]
+            if t not in TABLES:  # a newer schema's table: it might hold outcomes
+                left_out.append(f"{t} (whole table)")
+                continue
             hide = HIDDEN_WHILE_BLINDED.get(t, set())
             keep = [c for c in cols if c not in hide]
             left_out += [f"{t}.{c}" for c in cols if c in hide]
@@ -319,20 +325,24 @@ def build_metadata(
     where: str | None,
     title: str,
     report: bool,
+    undocumented: list[str] | None = None,
 ) -> dict[str, Any]:
     """Datasette metadata: a description of every table and column present, canned queries
-    (not while blinded), and a link to the report pages when they are served."""
+    (not while blinded), and a link to the report pages when they are served. Tables or
+    columns `TABLES` does not describe (a newer schema) are marked so and appended to
+    ``undocumented`` (the tests require it to stay empty for mpreg's own schema)."""
+    undocumented = [] if undocumented is None else undocumented
     described: dict[str, Any] = {}
     for t, cols in tables.items():
         if t == "trials_effective":
             doc, extra = EFFECTIVE[0], {**TABLES["trials"][1], **EFFECTIVE[1]}
-        elif t in TABLES:
-            doc, extra = TABLES[t]
         else:
-            raise MpregError(f"table {t} has no description in mpreg.analysis.browse.TABLES")
+            doc, extra = TABLES.get(t, (UNDOCUMENTED, {}))
+        if doc == UNDOCUMENTED:
+            undocumented.append(t)
         missing = [c for c in cols if c not in extra]
-        if missing:
-            raise MpregError(f"columns without a description in {t}: {', '.join(missing)}")
+        undocumented += [f"{t}.{c}" for c in missing if doc != UNDOCUMENTED]
+        extra = {**extra, **dict.fromkeys(missing, UNDOCUMENTED)}
         hidden = HIDDEN_WHILE_BLINDED.get(t, set()) if blinded else set()
         if hidden:
             doc += f" Blinded while the study runs: {', '.join(sorted(hidden))} left out."
@@ -432,8 +442,12 @@ def prepare(
             report = _build_report(src_url, work / "report")
             if report is None:
                 notes.append("no report pages: the ledger has no analysed trials yet")
-    meta = build_metadata(db_path.stem, _tables(db_path), blinded, where, title, report is not None)
-    return Served(db_path, meta, blinded, report, notes)
+    undocumented: list[str] = []
+    meta = build_metadata(db_path.stem, _tables(db_path), blinded, where, title,
+                          report is not None, undocumented)  # fmt: skip
+    if undocumented:
+        notes.append(f"not described in the metadata: {', '.join(undocumented)}")
+    return Served(db_path, meta, blinded, report, notes, undocumented)
 
 
 def datasette_app(served: Served) -> Any:

@@ -35,6 +35,7 @@ def _get(served, *paths: str) -> list:
 
 def test_every_table_and_column_is_described(finished_study, tmp_path):
     served = prepare(finished_study, tmp_path / "w", build_report=False)
+    assert served.undocumented == [] and served.notes == []
     con = sqlite3.connect(_file(finished_study))
     names = [r[0] for r in con.execute(
         "SELECT name FROM sqlite_master WHERE type IN ('table','view') "
@@ -148,3 +149,18 @@ def test_a_ledger_archive_is_served_from_its_checked_copy(finished_study, tmp_pa
     res = runner.invoke(app, ["serve", "--no-report", "--archive", str(arc)])
     assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1, res.output
     assert "Traceback" not in res.output
+
+
+def test_a_newer_schemas_table_is_marked_and_left_out_while_blinded(running_study, tmp_path):
+    con = sqlite3.connect(_file(running_study))
+    con.execute("CREATE TABLE future_outcomes (trial_id INTEGER, success INTEGER)")
+    con.execute("INSERT INTO future_outcomes VALUES (1, 1)")
+    con.commit()
+    con.close()
+    opened = prepare(running_study, tmp_path / "u", unblind=True, build_report=False)
+    assert opened.undocumented == ["future_outcomes"] and "future_outcomes" in opened.notes[-1]
+    blind = prepare(running_study, tmp_path / "b")
+    assert "future_outcomes" not in blind.metadata["databases"]["running"]["tables"]
+    tables = sqlite3.connect(blind.db_path).execute(
+        "SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()  # fmt: skip
+    assert ("future_outcomes",) not in tables and ("trials",) in tables

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import App, note
+from mpreg.cli.common import App, ledger_url, note
 from mpreg.ledger.defaults import LEDGER_ENV
 
 
@@ -104,7 +104,9 @@ def train_command(
         typer.Option(
             "--ledger",
             envvar=LEDGER_ENV,
-            help="Register the checkpoint in this ledger URL (none given: not registered).",
+            help="Register the checkpoint in this ledger URL or SQLite file (none given: not "
+            "registered).",
+            callback=ledger_url,
         ),
     ] = None,
     iterations: Annotated[

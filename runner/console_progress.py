@@ -59,7 +59,7 @@ def _plain_progress_class() -> type:
     """``PlainProgress``, defined on first use (so importing this module imports no rich)."""
     if _PLAIN:
         return _PLAIN[0]
-    from rich.progress import BarColumn, Progress, TaskID
+    from rich.progress import BarColumn, Progress, TaskID, TaskProgressColumn
     from rich.text import Text
 
     class PlainProgress(Progress):
@@ -117,9 +117,11 @@ def _plain_progress_class() -> type:
         def _line(self, task_id: TaskID, prefix: str = "") -> None:
             task = self._tasks[task_id]
             parts = []
+            shown = any(isinstance(c, TaskProgressColumn) for c in self.columns)
             for col in self.columns:
-                if isinstance(col, BarColumn):
-                    parts.append(f"{self._percent(task_id):3.0f}%" if task.total else "")
+                if isinstance(col, BarColumn):  # the bar as its percentage (once)
+                    if task.total and not shown:
+                        parts.append(f"{self._percent(task_id):3.0f}%")
                     continue
                 out = col.format(task=task) if isinstance(col, str) else col(task)
                 text = out.plain if isinstance(out, Text) else str(out)

@@ -65,6 +65,8 @@ def test_demos_progress_goes_to_stderr_not_stdout(tmp_path):
     assert res.exit_code == 0, res.output
     assert len(res.stdout.strip()) == 64 and "\n" not in res.stdout.strip()  # the sha256 only
     assert "recording demos" in res.stderr and "100%" in res.stderr
+    last = [ln for ln in res.stderr.splitlines() if ln.startswith("recording demos")][-1]
+    assert last.count("100%") == 1, last  # the bar's percentage once, not twice
 
 
 def test_stdout_is_line_buffered_under_the_console_script(tmp_path):

@@ -332,6 +332,25 @@ def _check_rehearsal(out: _Collector, ctx: _Context) -> None:
         )  # fmt: skip
 
 
+UNBLINDED_MARK = "unblinded: "  # how `mpreg run --unblind` notes a trial (runner.session)
+
+
+def _check_unblinded(out: _Collector, ctx: _Context) -> None:
+    """unblinded: trials whose outcome was shown per blinding code as they were logged
+    (`mpreg run --unblind`, recorded in each trial's note): an interim look, reported."""
+    seen = [
+        t for t in ctx.attached
+        if any(ln.startswith(UNBLINDED_MARK) for ln in (t["note"] or "").splitlines())
+    ]  # fmt: skip
+    if seen and ctx.p.blinding.enabled:
+        out.add(
+            "unblinded", WARNING,
+            "outcomes shown per blinding code while the study ran (`mpreg run --unblind`): "
+            "an interim look at these trials",
+            _ids(seen),
+        )  # fmt: skip
+
+
 def _check_unattached(out: _Collector, ctx: _Context) -> None:
     """unattached: trials recorded after the lock without protocol or slot (not analysed)."""
     if ctx.unattached:
@@ -768,6 +787,7 @@ CHECKS: tuple[Callable[[_Collector, _Context], None], ...] = (
     _check_schedule,
     _check_superseded,
     _check_unattached,
+    _check_unblinded,
     _check_rehearsal,
     _check_pre_lock,
     _check_outside_schedule,

@@ -97,7 +97,7 @@ def with_note(note: str | None, extra: str) -> str:
 
 def unblinding_note(claimant: Claimant, at: str) -> str:
     """What an unblinded run records in each trial it logs: who looked, from where, when."""
-    return (
+    return (  # `replicate check` finds these by their first word (conformance.UNBLINDED_MARK)
         "unblinded: this trial's outcome was shown per blinding code as it was logged "
         f"(mpreg run --unblind; host {claimant.host}, pid {claimant.pid}, session "
         f"{claimant.token[:12]}, started {at})"

@@ -59,6 +59,8 @@ def test_blinded_run_shows_no_outcomes(blinded_ledger):
     assert "--unblind to look" in res.stderr
     with Ledger.open(url) as lg:
         assert all(not (t["note"] or "").startswith("unblinded") for t in lg.trials())
+    res = CliRunner().invoke(app, ["replicate", "check", "-f", "json", "--ledger", url])
+    assert "unblinded" not in {d["kind"] for d in json.loads(res.stdout)["deviations"]}
     table = CliRunner().invoke(app, ["run", "--limit", "1", "-q", "-f", "table", "--ledger", url])
     assert table.exit_code == 0 and "successes" not in table.stdout
 
@@ -78,6 +80,12 @@ def test_unblinded_run_shows_and_records_it(blinded_ledger):
     notes = [t["note"] or "" for t in trials]
     assert [n.startswith("unblinded: ") for n in notes] == [False, False, True, True, True, True]
     assert "mpreg run --unblind" in notes[-1]
+    # replicate check reports the look, naming exactly those trials
+    res = CliRunner().invoke(app, ["replicate", "check", "-f", "json", "--ledger", url])
+    devs = [d for d in json.loads(res.stdout)["deviations"] if d["kind"] == "unblinded"]
+    assert [(d["severity"], d["trials"]) for d in devs] == [
+        ("warning", [t["id"] for t in trials[2:]])
+    ]
 
 
 def test_unblinded_study_shows_outcomes_without_a_note(trained_study, tmp_path, fast_protocol):

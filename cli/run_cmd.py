@@ -145,7 +145,14 @@ def run(
             )
         if not plan.specs and not plan.interrupted:
             if plan.other_policy and not plan.held:
-                note("nothing to run under this policy")
+                note(
+                    "nothing to run: "
+                    + (
+                        "no pending slot runs under this policy"
+                        if policy
+                        else "every pending slot runs under a foreign policy"
+                    )
+                )
             elif plan.held:
                 note(f"nothing to run: {plan.held} pending slot(s) are held by other runners")
             else:

@@ -81,7 +81,7 @@ def _design(treated: Any, conditions: Any, metric: Any = None) -> tuple[Any, lis
     """Design matrix [1, treated, (metric), condition dummies] and its column names."""
     import numpy as np
 
-    levels = sorted({int(c) for c in np.asarray(conditions).tolist()})
+    levels = [int(c) for c in np.unique(np.asarray(conditions))]
     cols = [np.ones(len(treated)), np.asarray(treated, dtype=float)]
     names = ["intercept", "treated"]
     if metric is not None:
@@ -97,7 +97,7 @@ def _arm(values: Any, groups: Any) -> dict[str, Any]:
     """n, median, quartiles and checkpoints of one arm's metric values."""
     import numpy as np
 
-    out: dict[str, Any] = {"n": int(values.size), "checkpoints": len(set(groups.tolist()))}
+    out: dict[str, Any] = {"n": int(values.size), "checkpoints": int(np.unique(groups).size)}
     if values.size:
         q1, med, q3 = (float(x) for x in np.quantile(values, [0.25, 0.5, 0.75]))
         out.update({"median": med, "q1": q1, "q3": q3, "iqr": q3 - q1})
@@ -353,6 +353,17 @@ def compare(
 
 
 # --------------------------------------------------------------- the report
+def extra_columns(conds: Sequence[str]) -> list[str]:
+    """The SQL columns read with each trial's metrics: its checkpoint and condition code."""
+    case = (
+        "CASE condition "
+        + " ".join(f"WHEN '{str(c).replace(chr(39), chr(39) * 2)}' THEN {i}"
+                   for i, c in enumerate(conds))
+        + f" ELSE {len(conds)} END"
+    )  # fmt: skip
+    return ["checkpoint_id", case]
+
+
 def mechanism(
     engine: Any,
     corrections: Sequence[Mapping[str, Any]],
@@ -364,9 +375,12 @@ def mechanism(
     where: str | None = None,
     confidence: float = 0.95,
     mediate: bool = False,
+    loaded: Any = None,
 ) -> dict[str, Any] | None:
     """The report's ``mechanism`` block over the trials ``where`` selects (None: no metric);
-    mediation only with ``mediate`` (see ``MEDIATION_OFF``)."""
+    mediation only with ``mediate`` (see ``MEDIATION_OFF``). ``loaded``: the trials already
+    read by ``motion.load_metrics`` with ``extra=extra_columns(conditions)`` (the report
+    reads them once for this block and the motion summary)."""
     import numpy as np
 
     from mpreg.analysis.motion import load_metrics
@@ -375,19 +389,15 @@ def mechanism(
     if not metrics or not pairs:
         return None
     conds = list(dict.fromkeys(conditions))
-    case = (
-        "CASE condition "
-        + " ".join(f"WHEN '{str(c).replace(chr(39), chr(39) * 2)}' THEN {i}"
-                   for i, c in enumerate(conds))
-        + f" ELSE {len(conds)} END"
-    )  # fmt: skip
-    loaded = load_metrics(
-        engine, corrections, settings, metrics, where, extra=["checkpoint_id", case]
-    )
+    if loaded is None:
+        loaded = load_metrics(engine, corrections, settings, metrics, where,
+                              extra=extra_columns(conds))  # fmt: skip
     if loaded is None:
         return None
-    codes, success, values, _ = loaded
-    ckpt, cond = values[:, len(metrics)].astype(np.int64), values[:, len(metrics) + 1]
+    codes, success, values, names = loaded
+    cols = [names.index(m) for m in metrics]  # the metric columns, then the two extras
+    ckpt, cond = values[:, len(names)].astype(np.int64), values[:, len(names) + 1]
+    values = np.column_stack([values[:, c] for c in cols])
     rows = []
     for pair in pairs:
         tname, cname = str(pair["treatment"]), str(pair["control"])

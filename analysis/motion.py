@@ -132,12 +132,15 @@ def motion_summary(
     settings: Sequence[str],
     metrics: Sequence[str] | None = None,
     where: str | None = None,
+    loaded: Any = None,
 ) -> dict[str, Any] | None:
     """Per-setting median/IQR of each recorded metric and its association with success
-    (over the trials ``where`` selects; all of them by default)."""
+    (over the trials ``where`` selects; all of them by default). ``loaded``: the trials as
+    ``load_metrics`` returned them (extra columns after the metrics are ignored)."""
     import numpy as np
 
-    loaded = load_metrics(engine, corrections, settings, metrics, where)
+    if loaded is None:
+        loaded = load_metrics(engine, corrections, settings, metrics, where)
     if loaded is None:
         return None
     codes, success, values, metrics = loaded

@@ -153,16 +153,21 @@ def build(ds: Dataset, confidence: float = 0.95, mediation: bool = False) -> dic
                 unit=unit, primary_test=test,
             )  # fmt: skip
         if ds.ledger is not None and ds.metric_counts:
+            from mpreg.analysis.mechanism import extra_columns
+            from mpreg.analysis.motion import load_metrics
+
             present = [m for m, n in ds.metric_counts.items() if n]
+            where = ds.scope.where_sql if ds.scope is not None else None
+            names = [r["setting"] for r in settings]
+            conds = [str(c["condition"]) for c in ds.conditions]
+            # read once for the motion summary and the mechanism (10^6 trials: seconds each)
+            loaded = load_metrics(ds.ledger.engine, ds.corrections, names, present, where,
+                                  extra=extra_columns(list(dict.fromkeys(conds))))  # fmt: skip
             doc["motion"] = motion_summary(
-                ds.ledger.engine,
-                ds.corrections,
-                [r["setting"] for r in settings],
-                present,
-                ds.scope.where_sql if ds.scope is not None else None,
+                ds.ledger.engine, ds.corrections, names, present, where, loaded=loaded
             )
             doc["mechanism"] = _mechanism(
-                ds, doc, present, pairs, pairs_from, confidence, mediation
+                ds, doc, present, pairs, pairs_from, confidence, mediation, loaded
             )
         doc["original_comparison"] = _original_comparison(protocol, doc, confidence)
         doc["replication"] = _replication(protocol, doc)
@@ -223,6 +228,7 @@ def _mechanism(
     pairs_from: str,
     confidence: float,
     mediation: bool = False,
+    loaded: Any = None,
 ) -> dict[str, Any] | None:
     """The executed-motion mechanism block (analysis/mechanism.py) on the analysed trials,
     for the preregistered comparisons (`_preregistered_pairs`)."""
@@ -240,6 +246,7 @@ def _mechanism(
         ds.scope.where_sql if ds.scope is not None else None,
         confidence,
         mediation,
+        loaded,
     )
 
 

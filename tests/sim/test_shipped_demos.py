@@ -148,7 +148,7 @@ def test_train_locked_without_demos_trains_on_the_shipped_files(shipped, tmp_pat
     with Ledger.init(url) as lg:
         lock(lg, load_protocol(pinned))
     args = ["train", "--locked", "--ledger", url, "--out", str(tmp_path / "ck"),
-            "--iterations", "2", "-q"]  # fmt: skip
+            "--iterations", "2", "--deviation", "test: 2 iterations", "-q"]  # fmt: skip
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     with Ledger.open(url) as lg:

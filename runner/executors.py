@@ -179,7 +179,9 @@ class RayExecutor(_WindowedExecutor):
         self._owns = not ray.is_initialized()
         if self._owns:
             kwargs: dict[str, Any] = {
-                "address": address,
+                # "local": always a fresh instance, never a cluster that `ray start` left on
+                # this machine (ray.init() with no address attaches to one it finds).
+                "address": address or "local",
                 "log_to_driver": False,
                 "include_dashboard": False,
             }

@@ -265,34 +265,66 @@ def write_export(
     out: io.TextIOBase | None = None,
     path: str | Path | None = None,
 ) -> None:
-    """Write exported trials as csv or json to a stream, or parquet to a file."""
-    if fmt == "parquet":
-        if path is None:
-            raise LedgerError("parquet export needs --out FILE")
-        try:
-            import pandas as pd
-            import pyarrow  # noqa: F401
-        except ModuleNotFoundError:
-            raise LedgerError(
-                "parquet export needs pyarrow: pip install 'mpreg[parquet]'"
-            ) from None
-        pd.DataFrame(list(rows), columns=list(EXPORT_COLUMNS)).to_parquet(path, index=False)
-        return
-    if fmt not in ("csv", "json"):
+    """Write exported trials as csv or json to a stream, or (any format) to a file: the file
+    is written whole or not at all (a temporary file beside it, flushed to disk, then renamed
+    over it), and a failure (disk full, no access) names the file."""
+    if fmt not in ("csv", "json", "parquet"):
         raise LedgerError(f"unknown export format {fmt!r} (csv, json, parquet)")
-    stream = open(path, "w", newline="", encoding="utf-8") if path else out
+    if fmt == "parquet" and path is None:
+        raise LedgerError("parquet export needs --out FILE")
+    if path is None:
+        _write_rows(rows, fmt, out)
+        return
+    import os
+    import tempfile
+
+    path = Path(path)
     try:
-        if fmt == "json":
-            stream.write(json.dumps(list(rows), indent=2) + "\n")
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise LedgerError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        if fmt == "parquet":
+            os.close(fd)
+            _write_parquet(rows, tmp)
         else:
-            w = csv.writer(stream, lineterminator="\n")
-            # the writer quotes fields with "\n" but not those with a lone "\r" (not in its
-            # line terminator), which a reader would take for a line end: quote those rows
-            quoted = csv.writer(stream, lineterminator="\n", quoting=csv.QUOTE_ALL)
-            w.writerow(EXPORT_COLUMNS)
-            for r in rows:
-                cells = [_cell(r.get(c)) for c in EXPORT_COLUMNS]
-                (quoted if any("\r" in c for c in cells) else w).writerow(cells)
-    finally:
-        if path:
-            stream.close()
+            with open(fd, "w", newline="", encoding="utf-8") as stream:
+                _write_rows(rows, fmt, stream)
+                stream.flush()
+                os.fsync(stream.fileno())
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)  # as open() would have made it (mkstemp's is 0600)
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise LedgerError(
+            f"cannot write {path}: {exc.strerror or exc}; nothing was written (free space or "
+            "choose another --out)"
+        ) from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _write_parquet(rows: Sequence[dict[str, Any]], path: str) -> None:
+    try:
+        import pandas as pd
+        import pyarrow  # noqa: F401
+    except ModuleNotFoundError:
+        raise LedgerError("parquet export needs pyarrow: pip install 'mpreg[parquet]'") from None
+    pd.DataFrame(list(rows), columns=list(EXPORT_COLUMNS)).to_parquet(path, index=False)
+
+
+def _write_rows(rows: Sequence[dict[str, Any]], fmt: str, stream: Any) -> None:
+    if fmt == "json":
+        stream.write(json.dumps(list(rows), indent=2) + "\n")
+        return
+    w = csv.writer(stream, lineterminator="\n")
+    # the writer quotes fields with "\n" but not those with a lone "\r" (not in its line
+    # terminator), which a reader would take for a line end: quote those rows
+    quoted = csv.writer(stream, lineterminator="\n", quoting=csv.QUOTE_ALL)
+    w.writerow(EXPORT_COLUMNS)
+    for r in rows:
+        cells = [_cell(r.get(c)) for c in EXPORT_COLUMNS]
+        (quoted if any("\r" in c for c in cells) else w).writerow(cells)

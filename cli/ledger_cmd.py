@@ -353,6 +353,13 @@ def summary(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -
     """Successes and trials per setting (corrections applied)."""
     with _open(ledger, read_only=True) as lg:
         rows = lg.summary()
+        mixed = lg.summary_mix()
+    if mixed["rehearsal"] or (mixed["off_schedule"] and mixed["scheduled"]):
+        note(
+            f"note: these counts include {mixed['rehearsal']} rehearsal trial(s) and "
+            f"{mixed['off_schedule']} off-schedule trial(s) (no study slot); `mpreg report` "
+            "analyses only the locked protocol's"
+        )
     emit_rows(
         rows,
         fmt,

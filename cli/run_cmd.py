@@ -177,6 +177,12 @@ def run(
                 from mpreg.runner.rehearsal import REHEARSAL, cli_trial_fn
 
                 label = REHEARSAL
+                if any(s.slot_id is not None for s in plan.specs) and not lg.is_rehearsal_ledger():
+                    raise fail(
+                        "a rehearsal against the simulator cannot take this study's slots (they "
+                        "would never get their real trial): `mpreg rehearse` runs them in a "
+                        "scratch ledger"
+                    )
                 fn = cli_trial_fn(lg, plan, manual, calibration, operator, sim_paced,
                                   sim_calibration_error_mm, sim_interactive)  # fmt: skip
             else:

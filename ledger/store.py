@@ -46,13 +46,16 @@ from mpreg.ledger.version import software_version  # one place: ledger.version
 from mpreg.ledger.vocabulary import CONDITIONS, SETTINGS
 
 _PG_LOCK_KEY = 0x6D70726567  # "mpreg"
+REHEARSAL_META = "rehearsal_ledger"  # ledger_meta key of a rehearsal's scratch ledger
+REHEARSAL_RUNNER = "rehearsal"
 CORRECTION_ACTIONS = ("exclude", "relabel")
 _TRIAL_COLUMNS = tuple(c.name for c in S.trials.columns)
 _STATE_SQL = (
     "SELECT (SELECT id FROM trials ORDER BY id DESC LIMIT 1), "
     "(SELECT hash FROM trials ORDER BY id DESC LIMIT 1), "
     "(SELECT settings_json FROM protocols ORDER BY id DESC LIMIT 1), "
-    "(SELECT conditions_json FROM protocols ORDER BY id DESC LIMIT 1)"
+    "(SELECT conditions_json FROM protocols ORDER BY id DESC LIMIT 1), "
+    f"(SELECT value FROM ledger_meta WHERE key = '{REHEARSAL_META}')"
 )
 
 
@@ -71,9 +74,21 @@ class Ledger:
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def init(cls, url: str | None = None) -> Ledger:
-        """Create a new ledger at ``url`` (or open it if it already is a current ledger)."""
-        return cls.open(url, create=True)
+    def init(cls, url: str | None = None, rehearsal: bool = False) -> Ledger:
+        """Create a new ledger at ``url`` (or open it if it already is a current ledger).
+
+        ``rehearsal``: a scratch ledger for ``mpreg rehearse`` (its metadata says so), the only
+        kind whose slots a ``runner = "rehearsal"`` trial may occupy."""
+        lg = cls.open(url, create=True)
+        # only an empty ledger becomes a scratch ledger (a study's is never relabelled)
+        if rehearsal and not lg.is_rehearsal_ledger() and not lg.count() and not lg.protocols():
+            with lg._write() as conn:
+                conn.execute(S.ledger_meta.insert().values(key=REHEARSAL_META, value="true"))
+        return lg
+
+    def is_rehearsal_ledger(self) -> bool:
+        """Whether this is a rehearsal's scratch ledger (``init(rehearsal=True)``)."""
+        return self.meta().get(REHEARSAL_META) == "true"
 
     @classmethod
     def open_for_reading(cls, url: str | None = None, verify: bool = False) -> Ledger:
@@ -409,13 +424,20 @@ class Ledger:
             # one round trip for the chain head and the names in force
             cur = conn.connection.driver_connection.cursor()
             cur.execute(_STATE_SQL)
-            head_id, head_hash, settings_json, conditions_json = cur.fetchone()
+            head_id, head_hash, settings_json, conditions_json, scratch = cur.fetchone()
             vocab = self._vocab_from(settings_json, conditions_json)
             version = software_version()
             clean = []
             for i, r in enumerate(records):
                 try:
                     clean.append(validate_trial(r, vocab, version))
+                    if (clean[-1]["runner"] == REHEARSAL_RUNNER and clean[-1]["slot_id"]
+                            is not None and scratch != "true"):  # fmt: skip
+                        raise LedgerError(
+                            "a rehearsal trial cannot take a study slot (runner rehearsal, "
+                            f"slot {clean[-1]['slot_id']}): rehearse with `mpreg rehearse`, which "
+                            "logs into a scratch ledger"
+                        )
                 except LedgerError as exc:
                     where = f"row {i + 1}: " if len(records) > 1 else ""
                     raise InvalidRecordError(f"{where}{exc}", row=i + 1) from None
@@ -539,6 +561,19 @@ class Ledger:
                 }
             )
         return out
+
+    def summary_mix(self) -> dict[str, int]:
+        """What ``summary`` counts that is not study evidence: rehearsal trials, trials in no
+        slot (off-schedule), and trials in a slot (scheduled)."""
+        t = S.trials.c
+        stmt = select(
+            func.sum(case((t.runner == REHEARSAL_RUNNER, 1), else_=0)),
+            func.sum(case((t.slot_id.is_(None), 1), else_=0)),
+            func.sum(case((t.slot_id.is_not(None), 1), else_=0)),
+        )
+        with self.engine.connect() as conn:
+            r, off, on = conn.execute(stmt).one()
+        return {"rehearsal": int(r or 0), "off_schedule": int(off or 0), "scheduled": int(on or 0)}
 
     def count(self) -> int:
         """Number of trials recorded (corrections do not change it)."""

@@ -444,7 +444,7 @@ def scratch_ledger(source_url: str, scratch_url: str) -> tuple[int, Any]:
     with Ledger.open(source_url) as src:
         locked = locked_protocol(src)
         cks = [c for c in src.checkpoints() if not c["external"]]
-    with Ledger.init(scratch_url) as lg:
+    with Ledger.init(scratch_url, rehearsal=True) as lg:
         if lg.protocols() or lg.count():
             raise MpregError(f"the rehearsal ledger {scratch_url} is not empty")
         new = lock(lg, locked.protocol)

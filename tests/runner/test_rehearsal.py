@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from mpreg.analysis.conformance import check
 from mpreg.cli.main import app
+from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.protocol import load_protocol, lock
 from mpreg.ledger.schedule import store_schedule
 from mpreg.ledger.store import Ledger
@@ -282,11 +283,13 @@ def test_check_treats_rehearsal_trials_as_outside_the_protocol(tmp_path):
         base = {"setting": slot["setting"], "condition": slot["condition"],
                 "seed": int(slot["trial_seed"]), "checkpoint_id": ck, "success": True,
                 "abort": False, "phase_reached": "done", "runner": "rehearsal"}  # fmt: skip
-        lg.append_trial({**base, "protocol_id": pid, "slot_id": slot["id"]})
+        # a rehearsal trial never takes a study slot (issue 22): the ledger refuses it
+        with pytest.raises(LedgerError, match="rehearsal trial cannot take a study slot"):
+            lg.append_trial({**base, "protocol_id": pid, "slot_id": slot["id"]})
         lg.append_trial(base)
         devs = [d for d in check(lg) if d.kind == "rehearsal"]
-        assert {d.severity for d in devs} == {"violation", "warning"}
-        assert sorted(i for d in devs for i in d.trials) == [1, 2]
+        assert {d.severity for d in devs} == {"warning"}
+        assert sorted(i for d in devs for i in d.trials) == [1]
         # The slot holds no trial of the protocol: its cell is short of trials.
         assert any(d.kind == "missing_trials" for d in check(lg))
 
@@ -328,14 +331,13 @@ def test_rehearse_command_runs_the_first_block_in_a_scratch_ledger(trained_study
     assert bad.exit_code == 2 and "no block 99" in bad.stderr and "\n" not in bad.stderr.strip()
     assert not (tmp_path / "r2.db").exists() and not (tmp_path / "r2-calibration.json").exists()
 
-    # `mpreg run --runner real --robot sim`: the same path, trials logged as rehearsal.
+    # `mpreg run --runner real --robot sim` on the study's own ledger: refused before any
+    # slot is claimed (its rehearsal trial took a study slot that never got its real trial)
     res = CliRunner().invoke(app, ["run", "--runner", "real", "--robot", "sim", "--limit", "1",
                                    "--ledger", study_url])  # fmt: skip
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 2 and "mpreg rehearse" in res.stderr, res.output
     with Ledger.open(study_url) as lg:
-        (t,) = lg.trials()
-        assert t["runner"] == "rehearsal"
-        assert any(d.kind == "rehearsal" and d.severity == "violation" for d in check(lg))
+        assert lg.count() == 0 and lg.slot_claims(lg.latest_protocol()["id"]) == []
 
 
 def test_a_person_can_answer_the_prompts_against_the_simulator(tmp_path):

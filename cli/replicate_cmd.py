@@ -242,6 +242,17 @@ def status(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) ->
                    f"{t['logged']} logged, {t['pending']} pending")  # fmt: skip
         typer.echo(f"next: {doc['next']}")
 
+    # csv: one table, so the study's progress rides on each training run's row (it carried
+    # the trainings alone: no schedule, no logged or pending trials)
+    sc, t = doc["schedule"], doc["trials"]
+    progress = {"protocol_id": p["id"], "trainings_registered": tr["registered"],
+                "trainings_expected": tr["expected"], "slots_stored": sc["slots"],
+                "slots_expected": sc["expected"], "trials_logged": t["logged"],
+                "trials_pending": t["pending"], "next": doc["next"]}  # fmt: skip
+    csv_rows = [{**r, **progress} for r in doc["trainings"]["runs"]] or [progress]
+    if Format(fmt) is Format.csv:
+        emit_output(fmt, doc, csv_rows, [*STATUS_COLUMNS, *progress])
+        return
     emit_output(fmt, doc, doc["trainings"]["runs"], STATUS_COLUMNS, table=table)
 
 

@@ -119,3 +119,20 @@ def test_a_binary_expect_file_is_one_line(sqlite_url, tmp_path):
     assert res.stderr.count("\n") == 1
     res = cli("ledger", "verify", "--ledger", sqlite_url, "--expect-file", str(tmp_path))
     assert res.exit_code == 2 and "cannot read it" in res.stderr, res.output
+
+
+def test_replicate_status_csv_carries_the_progress(sqlite_url):
+    """Cause 10: `replicate status --format csv` carried only the trainings table."""
+    import csv
+    import io
+
+    for args in (["replicate", "init", str(data_path("protocols", "smoke.toml"))],
+                 ["replicate", "schedule"]):  # fmt: skip
+        assert cli(*args, "--ledger", sqlite_url).exit_code == 0
+    res = cli("replicate", "status", "--format", "csv", "--ledger", sqlite_url)
+    assert res.exit_code == 0, res.output
+    rows = list(csv.DictReader(io.StringIO(res.stdout)))
+    doc = json.loads(cli("replicate", "status", "--format", "json", "--ledger", sqlite_url).stdout)
+    assert rows and all(int(r["slots_stored"]) == doc["schedule"]["slots"] for r in rows)
+    assert all(int(r["trials_pending"]) == doc["trials"]["pending"] for r in rows)
+    assert rows[0]["next"] == doc["next"]

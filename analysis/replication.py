@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from fractions import Fraction
 from typing import Any
 
 RULE = (
@@ -112,7 +113,11 @@ def _trials_interval(rep: Sequence[int], orig: Sequence[int], conf: float) -> tu
         (-1.0, orig[0], orig[1]),
         (1.0, orig[2], orig[3]),
     ]
-    return _mover([(c, k / n, *_wilson(k, n, conf)) for c, k, n in arms])
+    est, lo, hi = _mover([(c, k / n, *_wilson(k, n, conf)) for c, k, n in arms])
+    # the estimate in exact rational arithmetic, as factorial.contrast: -0.08125, not
+    # -0.08125000000000004 (which a table would round the other way)
+    exact = float(sum(Fraction(int(c)) * Fraction(k, n) for c, k, n in arms))
+    return exact, exact - (est - lo), exact + (hi - est)
 
 
 def between_trials(rep: Sequence[int], orig: Sequence[int], confidence: float) -> dict[str, Any]:

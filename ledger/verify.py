@@ -4,13 +4,13 @@
 the tables are those of the schema version the ledger declares (``structure_problems``: a
 forged version number is caught, and a migration refuses to run over it); the trials' chain
 from genesis; on PostgreSQL, that no rule or row-level security sits on a record table; the
-append-only triggers (their definitions, and, when the ledger
-is writable, that an UPDATE and a DELETE on each immutable table that has rows is refused,
-inside a savepoint that is rolled back); the trials' quoted head (``--expect``); the
-corrections' chain; and the checkpoints' and protocols' chains (which bind a checkpoint's
-sha256 to its id, so trials cannot be re-attributed to another policy, and a locked
-protocol's text and sha256 to its id), each against its quoted head when one is given. It
-reports the first thing that does not hold.
+append-only triggers (their definitions, and, when the ledger is writable, that an UPDATE, a
+DELETE and a REPLACE / UPSERT on each immutable table that has rows is refused, inside a
+savepoint that is rolled back: verify never changes the file); the trials' quoted head
+(``--expect``); the corrections' chain; and the checkpoints' and protocols' chains (which
+bind a checkpoint's sha256 to its id, so trials cannot be re-attributed to another policy,
+and a locked protocol's text and sha256 to its id), each against its quoted head when one is
+given. It reports the first thing that does not hold.
 
 A trial row that reproduces its hash only with a zero metric read as -0.0 is valid
 (``chain.signed_zero_match``: SQLite ledgers written before -0.0 was stored as 0.0); the

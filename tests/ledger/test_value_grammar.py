@@ -123,3 +123,12 @@ def test_a_negative_run_limit_is_refused(sqlite_url):
         for limit in (-5, -1, True, 2.5):
             with pytest.raises(MpregError, match="--limit must be a whole number"):
                 plan_schedule(lg, limit=limit)
+
+
+def test_run_limit_negative_on_the_command_line(sqlite_url):
+    Ledger.init(sqlite_url).close()
+    res = CliRunner().invoke(app, ["run", "--limit", "-5", "--ledger", sqlite_url])
+    assert res.exit_code == 2 and "--limit must be a whole number" in res.stderr, res.output
+    assert res.stderr.count("\n") == 1
+    with Ledger.open(sqlite_url, read_only=True) as lg:
+        assert lg.count() == 0

@@ -15,8 +15,8 @@ from mpreg.cli.common import App, Group
 class _Root(Group):
     """The root group: commands in the order a study uses them."""
 
-    ORDER = ("quickstart", "replicate", "demos", "train", "rehearse", "run", "serve", "ledger",
-             "report")  # fmt: skip
+    ORDER = ("quickstart", "replicate", "demos", "train", "checkpoint", "rehearse", "run",
+             "replay", "serve", "ledger", "report")  # fmt: skip
 
 
 app = App(
@@ -33,8 +33,10 @@ def _register() -> None:
         "replicate_cmd",
         "demos_cmd",
         "train_cmd",
+        "checkpoint_cmd",
         "rehearse_cmd",
         "run_cmd",
+        "replay_cmd",
         "serve_cmd",
         "ledger_cmd",
         "report_cmd",

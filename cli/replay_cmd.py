@@ -1,0 +1,64 @@
+"""`mpreg replay TRIAL_ID`: re-simulate a logged sim trial, write its video and trajectory."""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Annotated
+
+import typer
+
+from mpreg.cli.common import DEFAULT_LEDGER, Format, FormatOpt, LedgerOpt, emit_output, note
+
+
+class Camera(str, Enum):
+    scene = "scene"
+    wrist = "wrist"
+    both = "both"
+
+
+def replay(
+    trial_id: Annotated[int, typer.Argument(help="The trial's id in the ledger.")],
+    out: Annotated[str, typer.Option("--out", help="Directory for the video and trajectory.")],
+    camera: Annotated[
+        Camera,
+        typer.Option(help="scene (the cell's overview camera), wrist (eye-in-hand) or both."),
+    ] = Camera.both,
+    video: Annotated[bool, typer.Option(help="Write the video (--no-video: only the CSV).")] = (
+        True
+    ),
+    fmt: FormatOpt = Format.json,
+    ledger: LedgerOpt = DEFAULT_LEDGER,
+) -> None:
+    """Re-simulate a logged sim trial: write its video and trajectory, check its outcome.
+
+    The trial's seed, checkpoint (file checked against the ledger's sha256 before loading) and
+    run parameters come from the ledger. Exit 1 when the replay does not reproduce the logged
+    success, abort reason, phase reached, drawn condition and metrics (relative tolerance
+    1e-6); refused (exit 2): real-robot and rehearsal trials, a missing or changed
+    checkpoint file. The video is MP4 (imageio-ffmpeg) or else an animated GIF; the
+    trajectory is a CSV, one row per policy step."""
+    from mpreg.ledger.store import Ledger
+    from mpreg.runner.replay import replay_trial
+
+    with Ledger.open_for_reading(ledger) as lg:
+        result = replay_trial(lg, trial_id, out, camera=camera.value if video else None)
+    doc = result.to_dict()
+    row = {"trial_id": result.trial_id, "reproduced": result.reproduced,
+           "success": result.replayed["success"], "abort_reason": result.replayed["abort_reason"],
+           "phase_reached": result.replayed["phase_reached"],
+           "video": doc["video"]["path"] if doc["video"] else None,
+           "trajectory": doc["trajectory"]}  # fmt: skip
+    emit_output(fmt, doc, [row])
+    if result.video is not None:
+        note(f"video: {result.video.path} ({result.video.format}, {result.video.frames} frames "
+             f"at {result.video.fps} fps)")  # fmt: skip
+    if not result.reproduced:
+        note(f"mpreg: error: trial {trial_id} was NOT reproduced: " + "; ".join(result.differences))
+        raise typer.Exit(1)
+    note(f"trial {trial_id} reproduced: same outcome, drawn condition and metrics (rel. tol. "
+         f"{doc['tolerance']['metrics_rtol']:g})")  # fmt: skip
+
+
+def register(app: typer.Typer) -> None:
+    """Attach `mpreg replay` to the root app."""
+    app.command("replay")(replay)

@@ -1,0 +1,126 @@
+"""`mpreg replay`: a logged sim trial re-simulated from the ledger, filmed, and checked."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import numpy as np
+from typer.testing import CliRunner
+
+from mpreg.cli.main import app
+from mpreg.ledger.store import Ledger
+
+runner = CliRunner()
+COPIED = ("setting", "condition", "seed", "checkpoint_id", "success", "abort_reason",
+          "phase_reached", "run_params", "executed_jerk_rms", "log_dimensionless_jerk",
+          "sc_exponent", "sc_r2", "peak_contact_force", "mean_contact_force", "duration_s",
+          "path_length")  # fmt: skip
+
+
+def _run_two(url: str) -> list[dict]:
+    res = runner.invoke(app, ["run", "--executor", "serial", "--limit", "2", "-q",
+                              "--ledger", url])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    with Ledger.open(url) as lg:
+        return lg.trials()
+
+
+def _append_like(url: str, trial: dict, **changes) -> int:
+    """Append a copy of a logged trial (no slot) with some fields changed; its id."""
+    rec = {k: trial[k] for k in COPIED}
+    rec["abort"] = bool(trial["aborted"])
+    rec["runner"] = "sim"
+    rec.update(changes)
+    with Ledger.open(url) as lg:
+        return int(lg.append_trial(rec)["id"])
+
+
+def test_replay_reproduces_a_logged_trial_with_video_and_trajectory(study_ledger, tmp_path):
+    import imageio.v3 as iio
+
+    trial = _run_two(study_ledger)[0]
+    out = tmp_path / "replay"
+    res = runner.invoke(app, ["replay", str(trial["id"]), "--out", str(out),
+                              "--ledger", study_ledger])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert doc["reproduced"] is True and doc["differences"] == []
+    assert doc["replayed"]["success"] == bool(trial["success"])
+    assert doc["replayed"]["phase_reached"] == trial["phase_reached"]
+    assert doc["replayed"]["metrics"]["duration_s"] == trial["duration_s"]
+    # the video: MP4 (imageio-ffmpeg is installed), scene and wrist cameras side by side
+    assert doc["video"]["format"] == "mp4" and doc["video"]["path"].endswith(".mp4")
+    frames = iio.imread(doc["video"]["path"], index=None)
+    assert frames.shape[1:] == (336, 448 + 336, 3)
+    rows = list(csv.DictReader(open(doc["trajectory"])))
+    assert frames.shape[0] == doc["video"]["frames"] == len(rows)
+    first = frames[0].astype(float)
+    assert first.std() > 10  # a rendered scene, not a blank frame
+    assert abs(first[:, :448].mean() - first[:, 448:].mean()) > 1  # two different cameras
+    # the trajectory ends where the logged trial ended
+    assert float(rows[-1]["time_s"]) == trial["duration_s"]
+    assert rows[-1]["phase"] == trial["phase_reached"]
+    assert np.isnan(float(rows[0]["action_gripper"]))  # the reset row: no action yet
+    assert np.isfinite([float(v) for k, v in rows[-1].items() if k.startswith("action_")]).all()
+    assert {"ee_x", "wrench_fz", "gripper_opening"} <= rows[0].keys()
+    assert not list(out.glob(".*part*"))  # nothing half-written left behind
+
+
+def test_replay_says_plainly_when_the_logged_outcome_differs(study_ledger, tmp_path):
+    trial = _run_two(study_ledger)[0]
+    tid = _append_like(study_ledger, trial, executed_jerk_rms=trial["executed_jerk_rms"] * 1.1,
+                       phase_reached="done" if trial["phase_reached"] != "done" else "start",
+                       success=False)  # fmt: skip
+    res = runner.invoke(app, ["replay", str(tid), "--out", str(tmp_path / "r"), "--no-video",
+                              "--ledger", study_ledger])  # fmt: skip
+    assert res.exit_code == 1
+    doc = json.loads(res.stdout)
+    assert doc["reproduced"] is False
+    kinds = {d.split(":")[0] for d in doc["differences"]}
+    assert {"executed_jerk_rms", "phase_reached"} <= kinds
+    assert "NOT reproduced" in res.stderr and "executed_jerk_rms" in res.stderr
+
+
+def test_replay_refusals_are_one_line(study_ledger, tmp_path):
+    trial = _run_two(study_ledger)[0]
+    with Ledger.open(study_ledger) as lg:
+        ck = lg.checkpoint(int(trial["checkpoint_id"]))
+        copy = tmp_path / "copy.pt"
+        shutil.copy(ck["path"], copy)
+        wrong = lg.register_checkpoint("b" * 64, trial["setting"], path=str(copy))
+        gone = lg.register_checkpoint("c" * 64, trial["setting"], path=str(tmp_path / "no.pt"))
+    real = _append_like(study_ledger, trial, runner="real")
+    rehearsal = _append_like(study_ledger, trial, runner="rehearsal")
+    bad_sha = _append_like(study_ledger, trial, checkpoint_id=wrong)
+    missing = _append_like(study_ledger, trial, checkpoint_id=gone)
+    cases = {
+        "9999": "no trial 9999",
+        str(real): "real robot",
+        str(rehearsal): "rehearsal",
+        str(bad_sha): "the ledger expects bbbbbbbbbbbb",
+        str(missing): "checkpoint file not found",
+    }
+    for tid, says in cases.items():
+        out = tmp_path / f"out-{tid}"
+        res = runner.invoke(app, ["replay", tid, "--out", str(out), "--ledger", study_ledger])
+        assert res.exit_code == 2, (tid, res.output)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and says in lines[0], (tid, res.stderr)
+        assert "Traceback" not in res.output and not out.exists()
+
+
+def test_without_ffmpeg_the_video_is_an_animated_gif(tmp_path, monkeypatch):
+    import sys
+
+    from PIL import Image
+
+    from mpreg.runner.replay import write_video
+
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # import fails: no encoder
+    frames = [np.full((32, 48, 3), 40 * i, dtype=np.uint8) for i in range(4)]
+    video = write_video(frames, tmp_path / "v", fps=10)
+    assert video.format == "gif" and video.path.suffix == ".gif" and video.frames == 4
+    with Image.open(video.path) as im:
+        assert im.n_frames == 4 and im.size == (48, 32)

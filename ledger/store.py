@@ -942,24 +942,27 @@ def _confirm(conn: Connection, tbl: Any, first: int, want: Sequence[str] | int, 
 def _confirm_trials(
     conn: Connection, first: tuple[int, str] | None, hashes: Sequence[str], url: str
 ) -> None:
-    """Read back the trials just inserted (``first``: the first id and the hash before it)
-    and recompute their chain: each must be stored with exactly the content it was hashed
-    with."""
+    """Read back the trials just inserted (``first``: the first id and the hash before it):
+    every id with the hash it was given, in order, and the new head's content recomputed (it
+    must be stored exactly as it was hashed)."""
     if first is None:
         return
     start, prev = first
+    t = S.trials.c
     got = conn.execute(
-        select(S.trials).where(S.trials.c.id >= start).where(S.trials.c.id < start + len(hashes))
-        .order_by(S.trials.c.id)
+        select(t.id, t.prev_hash, t.hash).where(t.id >= start).where(t.id < start + len(hashes))
+        .order_by(t.id)
     ).fetchall()  # fmt: skip
     if len(got) != len(hashes):
         raise _not_stored("trials", f"{len(got)} of {len(hashes)} rows found after the insert", url)
-    for r, want in zip(got, hashes, strict=True):
-        m = r._mapping
-        if m["prev_hash"] != prev or m["hash"] != want or trial_hash(prev, m) != want:
-            raise _not_stored("trials", f"trial {m['id']} read back differs from what was hashed",
-                              url)  # fmt: skip
+    for (rid, p, h), want in zip(got, hashes, strict=True):
+        if p != prev or h != want:
+            raise _not_stored("trials", f"trial {rid} read back with another hash", url)
         prev = want
+    head = conn.execute(select(S.trials).where(t.id == got[-1][0])).one()._mapping
+    if trial_hash(head["prev_hash"], head) != head["hash"]:
+        raise _not_stored("trials", f"trial {head['id']} read back differs from what was hashed",
+                          url)  # fmt: skip
 
 
 def _quoted(trials: tuple[int, str], corrections: tuple[int, str]) -> str:

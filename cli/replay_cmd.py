@@ -26,6 +26,10 @@ def replay(
     video: Annotated[bool, typer.Option(help="Write the video (--no-video: only the CSV).")] = (
         True
     ),
+    unblind: Annotated[
+        bool,
+        typer.Option("--unblind", help="Replay a trial of a blinded study that is still running."),
+    ] = False,
     fmt: FormatOpt = Format.json,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
@@ -41,7 +45,8 @@ def replay(
     from mpreg.runner.replay import replay_trial
 
     with Ledger.open_for_reading(ledger) as lg:
-        result = replay_trial(lg, trial_id, out, camera=camera.value if video else None)
+        result = replay_trial(lg, trial_id, out, camera=camera.value if video else None,
+                              unblind=unblind)  # fmt: skip
     doc = result.to_dict()
     row = {"trial_id": result.trial_id, "reproduced": result.reproduced,
            "success": result.replayed["success"], "abort_reason": result.replayed["abort_reason"],

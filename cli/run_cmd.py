@@ -115,11 +115,24 @@ def run(
             "An interim look per arm: each trial this run logs records it in its note.",
         ),
     ] = False,
+    record_video: Annotated[
+        int,
+        typer.Option(
+            help="Film the first N trials this run logs (sim): each is replayed after the run "
+            "(`mpreg replay`), so what is logged is the same as without it."
+        ),
+    ] = 0,
+    video_dir: Annotated[
+        str | None,
+        typer.Option(help="--record-video: where (default: videos/ beside a SQLite ledger)."),
+    ] = None,
     quiet: QuietOpt = False,
     fmt: FormatOpt = Format.json,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Run trials and append each to the ledger as it ends (resumable; Ctrl-C stops cleanly)."""
+    if record_video < 0 or (record_video and runner is not RunnerKind.sim):
+        raise fail("--record-video takes a number of trials, 0 or more, and films sim trials")
     from mpreg.ledger.store import Ledger
     from mpreg.runner.plan import plan_adhoc, plan_schedule
     from mpreg.runner.progress import RichProgress
@@ -159,6 +172,8 @@ def run(
                 note("nothing to run: every scheduled slot is logged")
             _emit_summary(fmt, {"logged": 0, "held": plan.held, "head": lg.quoted_head()})
             return
+        if record_video and plan.blinded and not unblind:
+            raise fail("--record-video on a blinded study shows outcomes per arm: add --unblind")
         label = runner.value  # the trials' runner value ("rehearsal" against the simulator)
         if runner is RunnerKind.sim:
             from mpreg.runner.executors import make_executor
@@ -218,6 +233,16 @@ def run(
             close = getattr(fn, "close", None)
             if close is not None:
                 close()
+        films = None
+        if record_video:
+            from mpreg.runner.replay import default_video_dir, film_trials
+
+            where = video_dir or default_video_dir(ledger)
+            films = film_trials(lg, summary.trial_ids[:record_video], where, unblind=unblind)
+            for f in films:
+                note(f"video of trial {f['trial_id']}: {f['video']}" + (
+                    "" if f["reproduced"] else " -- replay NOT reproduced: "
+                    + "; ".join(f["differences"])))  # fmt: skip
         head = lg.quoted_head()
     _emit_summary(fmt, {
         "logged": summary.logged,
@@ -228,6 +253,7 @@ def run(
         # outcomes per arm only where the study is not blinded or the runner unblinded it
         **({"successes": dict(summary.successes)} if show_outcomes else {}),
         "trials": dict(summary.trials),
+        **({"videos": films} if films is not None else {}),
         "head": head,
     })  # fmt: skip
     stopped = stop_notice(summary)

@@ -295,14 +295,17 @@ def replay_trial(
     camera: str | None = "both",
     trajectory: bool = True,
     stem: str | None = None,
+    unblind: bool = False,
 ) -> ReplayResult:
     """Re-simulate logged sim trial ``trial_id``, write its video and trajectory to
     ``out_dir``, and compare the replayed outcome with the logged one.
 
     Refuses (``MpregError``, one line) an unknown trial, a real-robot or rehearsal trial, an
     interrupted one, one without run parameters, and a checkpoint whose file is missing or
-    whose sha256 is not the ledger's (checked before the file is loaded).
+    whose sha256 is not the ledger's (checked before the file is loaded). A trial of a
+    blinded study still running is refused unless ``unblind`` (a video shows its outcome).
     """
+    from mpreg.analysis.browse import study_running
     from mpreg.runner.sim_trial import outcome_record, policy_for
     from mpreg.sim.env import EnvConfig, InsertionEnv
 
@@ -310,6 +313,11 @@ def replay_trial(
         raise MpregError(f"camera must be one of {', '.join(CAMERAS)}, not {camera!r}")
     trial = find_trial(ledger, trial_id)
     spec = replay_spec(ledger, trial)
+    if not unblind and trial.get("protocol_id") is not None and study_running(ledger):
+        raise MpregError(
+            f"trial {trial_id} belongs to a blinded study that is still running: its replay "
+            "shows the outcome (--unblind to look anyway)"
+        )
     policy = policy_for(spec)  # sha256 against the ledger's before loading
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -330,3 +338,27 @@ def replay_trial(
     if trajectory:
         result.trajectory = write_trajectory(rows, columns, out / f"{name}-trajectory.csv")
     return result
+
+
+def default_video_dir(url: str | None) -> Path:
+    """Where `mpreg run --record-video` keeps videos: ``videos/`` beside a SQLite ledger's
+    file, else ``./videos``."""
+    from mpreg.ledger.engine import resolve_url, sqlite_path
+
+    path = sqlite_path(resolve_url(url)) if url else None
+    return (path.parent if path is not None else Path.cwd()) / "videos"
+
+
+def film_trials(
+    ledger: Any, trial_ids: list[int], out_dir: str | Path, unblind: bool = False
+) -> list[dict[str, Any]]:
+    """Video and trajectory of each logged trial, by replaying it after the session (so the
+    logged trials ran exactly as they would unfilmed); one summary per trial."""
+    films = []
+    for tid in trial_ids:
+        result = replay_trial(ledger, tid, out_dir, unblind=unblind)
+        films.append({"trial_id": tid, "video": str(result.video.path) if result.video else None,
+                      "format": result.video.format if result.video else None,
+                      "trajectory": str(result.trajectory), "reproduced": result.reproduced,
+                      "differences": result.differences})  # fmt: skip
+    return films

@@ -19,8 +19,8 @@ COPIED = ("setting", "condition", "seed", "checkpoint_id", "success", "abort_rea
           "path_length")  # fmt: skip
 
 
-def _run_two(url: str) -> list[dict]:
-    res = runner.invoke(app, ["run", "--executor", "serial", "--limit", "2", "-q",
+def _run_two(url: str, *extra: str) -> list[dict]:
+    res = runner.invoke(app, ["run", "--executor", "serial", "--limit", "2", "-q", *extra,
                               "--ledger", url])  # fmt: skip
     assert res.exit_code == 0, res.output
     with Ledger.open(url) as lg:
@@ -42,7 +42,11 @@ def test_replay_reproduces_a_logged_trial_with_video_and_trajectory(study_ledger
 
     trial = _run_two(study_ledger)[0]
     out = tmp_path / "replay"
-    res = runner.invoke(app, ["replay", str(trial["id"]), "--out", str(out),
+    # the smoke protocol is blinded and its schedule unfinished: a replay shows an outcome
+    refused = runner.invoke(app, ["replay", str(trial["id"]), "--out", str(out),
+                                  "--ledger", study_ledger])  # fmt: skip
+    assert refused.exit_code == 2 and "blinded study" in refused.stderr and not out.exists()
+    res = runner.invoke(app, ["replay", str(trial["id"]), "--out", str(out), "--unblind",
                               "--ledger", study_ledger])  # fmt: skip
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
@@ -124,3 +128,35 @@ def test_without_ffmpeg_the_video_is_an_animated_gif(tmp_path, monkeypatch):
     assert video.format == "gif" and video.path.suffix == ".gif" and video.frames == 4
     with Image.open(video.path) as im:
         assert im.n_frames == 4 and im.size == (48, 32)
+
+
+def test_record_video_films_the_first_trials_and_changes_no_outcome(study_ledger, tmp_path):
+    import imageio.v3 as iio
+
+    plain = tmp_path / "plain.db"
+    shutil.copy(study_ledger.removeprefix("sqlite:///"), plain)
+    refused = runner.invoke(app, ["run", "--limit", "2", "-q", "--record-video", "1",
+                                  "--ledger", study_ledger])  # fmt: skip
+    assert refused.exit_code == 2 and "--unblind" in refused.stderr
+    videos = tmp_path / "videos"
+    res = runner.invoke(app, ["run", "--executor", "serial", "--limit", "2", "-q", "--unblind",
+                              "--record-video", "1", "--video-dir", str(videos),
+                              "--ledger", study_ledger])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    filmed = _outcomes(study_ledger)
+    assert len(filmed) == 2 and [f["trial_id"] for f in doc["videos"]] == [1]
+    assert doc["videos"][0]["reproduced"] is True
+    assert sorted(p.name for p in videos.iterdir()) == ["trial-1-trajectory.csv", "trial-1.mp4"]
+    assert iio.imread(videos / "trial-1.mp4", index=None).shape[0] > 1
+    _run_two(f"sqlite:///{plain}", "--unblind")
+    assert _outcomes(f"sqlite:///{plain}") == filmed  # same outcomes with and without filming
+
+
+def _outcomes(url: str) -> list[tuple]:
+    from mpreg.ledger.vocabulary import METRICS
+
+    keys = ("setting", "condition", "seed", "success", "aborted", "abort_reason",
+            "phase_reached", "slot_id", *METRICS)  # fmt: skip
+    with Ledger.open(url) as lg:
+        return [tuple(t[k] for k in keys) for t in lg.trials()]

@@ -78,7 +78,13 @@ def _p(x: float | None) -> str:
 # ----------------------------------------------------------------------------- init
 @app.command("init")
 def init(
-    protocol: Annotated[Path, typer.Argument(help="Protocol TOML file (docs/protocol.md).")],
+    protocol: Annotated[
+        Path,
+        typer.Argument(
+            help="Protocol TOML file (docs/protocol.md), or the name of a shipped protocol "
+            "(`mpreg replicate protocols`)."
+        ),
+    ],
     amends: Annotated[
         int | None, typer.Option("--amends", help="Id of the locked protocol this amends.")
     ] = None,
@@ -87,9 +93,10 @@ def init(
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Validate a protocol and lock it in the ledger: canonical text, sha256, UTC time."""
+    from mpreg.data import resolve_protocol
     from mpreg.ledger.protocol import load_protocol, lock
 
-    proto = load_protocol(protocol)
+    proto = load_protocol(resolve_protocol(protocol))
     with _open(ledger, create=True) as lg:
         lp = lock(lg, proto, amends_id=amends, reason=reason)
     info = {
@@ -104,6 +111,30 @@ def init(
         typer.echo(lp.sha256)
 
     emit_output(fmt, info, [info], table=table)
+
+
+# ----------------------------------------------------------------------------- protocols
+PROTOCOL_COLUMNS = ["name", "version", "preset", "observation", "slots", "demos"]
+
+
+@app.command("protocols")
+def protocols(fmt: FormatOpt = Format.table) -> None:
+    """The protocols mpreg ships: `replicate init NAME` and `power --protocol NAME` take a name."""
+    from mpreg.data import shipped_protocols
+    from mpreg.ledger.protocol import load_protocol
+
+    rows = []
+    for name, path in shipped_protocols().items():
+        p = load_protocol(path)
+        d = p.design
+        rows.append({
+            "name": name, "title": p.title, "version": p.version, "preset": d.policy_preset,
+            "observation": d.observation,
+            "slots": d.trials_per_cell * len(p.settings) * len(p.conditions),
+            "demos": d.demos_sha256 if d.demos_sha256 == "any" else d.demos_sha256[:12] + "...",
+            "path": str(path),
+        })  # fmt: skip
+    emit_rows(rows, fmt, PROTOCOL_COLUMNS if fmt in (Format.table, "table") else None)
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -382,7 +413,10 @@ def _print_verdict(r: dict[str, Any]) -> None:
 def power(
     protocol: Annotated[
         Path | None,
-        typer.Option("--protocol", help="Protocol TOML (default: the ledger's locked one)."),
+        typer.Option(
+            "--protocol",
+            help="Protocol TOML or a shipped protocol's name (default: the ledger's locked one).",
+        ),
     ] = None,
     p0: Annotated[float | None, typer.Option("--p0", help="Control success rate.")] = None,
     p1: Annotated[float | None, typer.Option("--p1", help="Treatment success rate.")] = None,
@@ -452,7 +486,9 @@ def power(
 
     proto = None
     if protocol is not None:
-        proto = load_protocol(protocol)
+        from mpreg.data import resolve_protocol
+
+        proto = load_protocol(resolve_protocol(protocol))
     else:
         try:
             with _open(ledger, reading=True) as lg:

@@ -30,6 +30,8 @@ SHIPPED_SHA256 = {
     "sim-replication-cpu.toml": "bb5089162e5513c162d5d23cb9ad0deccd7ed200f0a1f28f22dbecf12187e4cb",
     "sim-replication-v3.toml": "6649d7a2b70249d343fae6af29f8d782f587463edad23e1d7042b3e3b60e3bc5",
     "smoke.toml": "3b3c8401411dff809619f837315b13d6058e610509634fab713122f25bf360cf",
+    "walkthrough-cpu.toml": "956136c2a2463bbfd8989450b59516eaa1aefdaeba476234187ed23bdb251913",
+    "walkthrough-smoke.toml": "61901c5fc4c773df76e48b3eea6538975772cee0b25095a6f94c7f9042519ab2",
 }
 
 # Protocols built in tests: the replicate fixtures' default, and one with every odd string

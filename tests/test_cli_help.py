@@ -80,7 +80,7 @@ def test_root_help_lists_commands_in_workflow_order():
     text = _help("").split("Commands:", 1)[1]
     firsts = [ln.split()[0] for ln in text.splitlines() if ln.startswith("  ") and ln[2] != " "]
     assert firsts == [
-        "quickstart", "replicate", "demos", "train", "rehearse", "run", "replay", "serve",
-        "ledger", "report"
+        "quickstart", "replicate", "demos", "train", "checkpoint", "rehearse", "run", "replay",
+        "serve", "ledger", "report"
     ]  # fmt: skip
     assert "Reproduce Fig. 2, then run" in text  # whole first sentences, not cut at "Fig."

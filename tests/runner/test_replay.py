@@ -160,3 +160,41 @@ def _outcomes(url: str) -> list[tuple]:
             "phase_reached", "slot_id", *METRICS)  # fmt: skip
     with Ledger.open(url) as lg:
         return [tuple(t[k] for k in keys) for t in lg.trials()]
+
+
+class _Recorder:
+    """A fixed open-loop controller that keeps every image observation it is shown."""
+
+    def __init__(self) -> None:
+        self.images: list[np.ndarray] = []
+
+    def reset(self, seed: int) -> None:
+        self.images.clear()
+
+    def act(self, obs: dict) -> np.ndarray:
+        self.images.append(obs["image"].copy())
+        a = np.zeros(11)
+        a[2], a[3], a[7] = -0.004, 1.0, 1.0  # down, identity rotation (6-D), open, stiff
+        return a
+
+
+def test_filming_leaves_the_policys_image_observations_untouched():
+    """Image mode: the replay's own renderers share the model with the env's observation
+    renderer; the policy sees the same pixels and the episode ends the same with or without."""
+    from mpreg.runner.replay import filmed_rollout
+    from mpreg.sim.env import EnvConfig, InsertionEnv
+
+    runs = []
+    for camera in (None, "both"):
+        env = InsertionEnv(EnvConfig(obs_mode="image", image_size=32, task_budget_s=0.6))
+        rec = _Recorder()
+        outcome, rows, frames = filmed_rollout(rec, env, seed=7, camera=camera)
+        env.close()
+        runs.append((outcome, rows, rec.images, frames))
+    (o1, r1, i1, f1), (o2, r2, i2, f2) = runs
+    assert not f1 and len(f2) == len(r2) == len(i2) + 1
+    assert len(i1) == len(i2) > 1 and all(np.array_equal(a, b) for a, b in zip(i1, i2, strict=True))
+    assert i1[0].std() > 0 and not np.array_equal(i1[0], i1[-1])  # real, changing pixels
+    assert o1.metrics == o2.metrics and o1.phase_reached == o2.phase_reached
+    traj1, traj2 = (np.array([row[3:] for row in r], dtype=float) for r in (r1, r2))
+    assert np.array_equal(traj1, traj2, equal_nan=True)  # the reset row has no action (NaN)

@@ -131,7 +131,7 @@ def protocols(fmt: FormatOpt = Format.table) -> None:
             "name": name, "title": p.title, "version": p.version, "preset": d.policy_preset,
             "observation": d.observation,
             "slots": d.trials_per_cell * len(p.settings) * len(p.conditions),
-            "demos": d.demos_sha256 if d.demos_sha256 == "any" else d.demos_sha256[:12] + "...",
+            "demos": d.demos_sha256[:8], "demos_sha256": d.demos_sha256,
             "path": str(path),
         })  # fmt: skip
     emit_rows(rows, fmt, PROTOCOL_COLUMNS if fmt in (Format.table, "table") else None)

@@ -92,6 +92,8 @@ def test_unknown_protocol_name_is_one_line(tmp_path):
 
 
 def test_replicate_protocols_lists_every_shipped_file():
+    from mpreg.ledger.protocol import load_protocol
+
     res = runner.invoke(app, ["replicate", "protocols", "-f", "json"])
     assert res.exit_code == 0, res.output
     rows = {r["name"]: r for r in json.loads(res.stdout)}
@@ -99,6 +101,8 @@ def test_replicate_protocols_lists_every_shipped_file():
     assert set(rows) == files == set(shipped_protocols())
     assert rows["walkthrough-cpu"]["preset"] == "cpu" and rows["walkthrough-cpu"]["slots"] == 80
     assert rows["walkthrough-smoke"]["slots"] == 20
+    pin = load_protocol(resolve_protocol("walkthrough-cpu")).design.demos_sha256
+    assert rows["walkthrough-cpu"]["demos_sha256"] == pin and len(pin) == 64
     assert rows["paper-replication"]["preset"] == "paper"
     assert (
         resolve_protocol("walkthrough-cpu") == ROOT / "data" / "protocols" / "walkthrough-cpu.toml"

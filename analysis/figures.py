@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 from collections.abc import Mapping, Sequence
 from decimal import ROUND_HALF_UP, Decimal
 from fractions import Fraction
@@ -15,10 +16,32 @@ from pathlib import Path
 from typing import Any
 
 FIG2_CAPTION = (
-    "Points: success rates; bars: two-sided Wilson {conf:g}% confidence intervals. Overlapping "
-    "intervals are not a test of a difference, and a tie is not equivalence; these marginal "
-    "intervals are not confidence intervals for pairwise differences."
+    "Dots: each training run's success rate; diamonds: the setting's pooled rate; bars: "
+    "{interval}. Overlapping intervals are not a test of a difference, and a tie is not "
+    "equivalence; these marginal intervals are not confidence intervals for differences."
 )
+WILSON_TRIAL = "two-sided Wilson {conf:g}% intervals treating every trial as independent ({why})"
+WILSON_DEFF = (
+    "two-sided Wilson {conf:g}% intervals on the effective sample size n/D, design effect "
+    "D = 1 + (m - 1) x ICC per setting (m trials per training run; pooled between-run ICC "
+    "{icc:.3f}, ANOVA estimator): D = {deffs}"
+)
+
+# Readable metric names for the figures (the ledger's column names are for tables).
+# The sign of the log dimensionless jerk follows sim/metrics.py (ln of the dimensionless
+# jerk integral, no minus sign): its values are positive and larger means jerkier.
+METRIC_LABELS: dict[str, str] = {
+    "executed_jerk_rms": "RMS jerk of the executed path (m/s³)",
+    "log_dimensionless_jerk": "Log dimensionless jerk (lower is smoother)",
+    "sc_exponent": "Speed-curvature exponent β (two-thirds law: −1/3)",
+    "sc_r2": "R² of the speed-curvature fit",
+    "peak_contact_force": "Peak wrist force during insertion (N)",
+    "mean_contact_force": "Mean wrist force during insertion (N)",
+    "duration_s": "Trial duration (s): failures run to the time budget",
+    "path_length": "Executed end-effector path length (m)",
+}
+TWO_THIRDS = -1.0 / 3.0
+CAPTION_GID = "mpreg-caption"  # the caption's SVG group id (the files have it, the page not)
 
 
 def rate_label(successes: int, trials: int) -> str:
@@ -38,41 +61,208 @@ def _plt():
     return plt
 
 
-def _xlim(rows: Sequence[Mapping[str, Any]], paper: bool) -> tuple[float, float]:
-    if paper:
-        return 65.0, 100.0
-    lo = min(100 * r["wilson_low"] for r in rows)
-    hi = max(100 * r["wilson_high"] for r in rows)
-    lo = max(0.0, 5 * math.floor((lo - 2) / 5))
-    hi = min(100.0, 5 * math.ceil((hi + 2) / 5))
-    if hi - lo < 10:
-        lo, hi = max(0.0, lo - 5), min(100.0, hi + 5)
-    return lo, hi
+def _basename(url: str) -> str:
+    """The last path part of a ledger URL or path (a reader has no file at the full path)."""
+    tail = re.sub(r"^[a-z0-9+]+://", "", url.strip(), flags=re.I).rstrip("/")
+    tail = tail.split("?", 1)[0]
+    return tail.rsplit("/", 1)[-1] or tail
 
 
-def _interval_panel(ax, rows, xlim, label_size=9.0, show_labels=True) -> None:
-    n = len(rows)
-    ys = list(range(n))[::-1]  # first row at the top
-    for y, r in zip(ys, rows, strict=True):
-        rate, lo, hi = 100 * r["rate"], 100 * r["wilson_low"], 100 * r["wilson_high"]
-        ax.errorbar(
-            rate, y, xerr=[[rate - lo], [hi - rate]], fmt="o", color="#1f4e79",
-            ecolor="#1f4e79", elinewidth=1.6, capsize=4, markersize=6,
-        )  # fmt: skip
-        if show_labels:
-            ax.annotate(
-                rate_label(r["successes"], r["trials"]),
-                xy=(min(hi, xlim[1]), y), xytext=(6, 0), textcoords="offset points",
-                va="center", ha="left", fontsize=label_size,
-            )  # fmt: skip
-    ax.set_yticks(ys)
-    ax.set_yticklabels([r.get("label") or r["setting"] for r in rows])
-    ax.set_xlim(*xlim)
-    ax.set_ylim(-0.6, n - 0.4)
+def context_line(doc: Mapping[str, Any]) -> str:
+    """What a figure is of: the study (protocol title and version) or the paper's published
+    counts, the ledger head, and n with its unit, so a figure pasted alone still says it."""
+    src = doc.get("source") or {}
+    settings = doc.get("settings") or []
+    n = sum(int(r["trials"]) for r in settings)
+    if src.get("kind") == "paper":
+        return (
+            f"Seed paper's published counts (Fig. 2 / Table I), not this software's trials; "
+            f"n = {n} trials, unit: trial (no training-run structure published)"
+        )
+    parts = []
+    proto = ((doc.get("scope") or {}).get("protocol")) or None
+    if proto:
+        parts.append(f"{proto.get('title', 'study')} — protocol v{proto.get('version', '?')}")
+    head = src.get("ledger_head")
+    name = src.get("ledger_name")
+    if head:
+        count, _, digest = str(head).partition(":")
+        short = f"{count}:{digest[:12]}" if digest else str(head)
+        parts.append(f"ledger {name + ', ' if name else ''}head {short}")
+    elif name:
+        parts.append(f"ledger {name}")
+    elif src.get("kind") == "counts":
+        parts.append("counts file")
+    runs = ((doc.get("training_runs") or {}).get("runs")) or []
+    unit = f"n = {n} trials"
+    if runs:
+        declared = (doc.get("run_level") or {}).get("unit") == "run"
+        unit += f" in {len(runs)} training runs" + (
+            "; unit of inference: the training run" if declared
+            else "; unit of inference (the protocol's): the trial")  # fmt: skip
+    parts.append(unit)
+    return "; ".join(parts)
+
+
+def _wrap(text: str, width: int) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width)) if text else ""
+
+
+def _margin_text(ax, y: float, text: str, **kw: Any) -> None:
+    """Text just right of the axes at data height y (inside the layout, unlike an annotation
+    in axes-fraction coordinates, so tight_layout leaves room for it)."""
+    from matplotlib.transforms import blended_transform_factory
+
+    ax.text(1.01, y, text, transform=blended_transform_factory(ax.transAxes, ax.transData),
+            va="center", ha="left", **kw)  # fmt: skip
+
+
+def _style_axis(ax) -> None:
     ax.grid(axis="x", color="#dddddd", linewidth=0.8)
     ax.set_axisbelow(True)
     for side in ("top", "right"):
         ax.spines[side].set_visible(False)
+
+
+def _factorial_label(setting: str, label: str) -> str:
+    """A setting's label with its place in the 2 x 2 (jerk x curvature) on a second line."""
+    from mpreg.ledger.vocabulary import FACTORIAL
+
+    if setting not in FACTORIAL:
+        return f"{label}\n(outside the 2 × 2)" if setting == "generic" else label
+    j, c = FACTORIAL[setting]
+    return f"{label}\njerk {'on' if j else 'off'} · curvature {'on' if c else 'off'}"
+
+
+def _factorial_order(rows: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The 2 x 2 settings first (jerk on: full, jerk only; jerk off: curvature only,
+    neither), then the rest in report order."""
+    from mpreg.ledger.vocabulary import FACTORIAL
+
+    order = list(FACTORIAL)
+    inside = sorted((r for r in rows if r["setting"] in FACTORIAL),
+                    key=lambda r: order.index(r["setting"]))  # fmt: skip
+    return inside + [r for r in rows if r["setting"] not in FACTORIAL]
+
+
+def _group_lines(ax, rows: Sequence[Mapping[str, Any]], ys: Sequence[float]) -> None:
+    """Faint lines between the jerk-on pair, the jerk-off pair and the settings outside."""
+    from mpreg.ledger.vocabulary import FACTORIAL
+
+    def group(r):
+        return FACTORIAL[r["setting"]][0] if r["setting"] in FACTORIAL else None
+
+    for i in range(1, len(rows)):
+        if group(rows[i]) != group(rows[i - 1]):
+            ax.axhline((ys[i] + ys[i - 1]) / 2, color="#999999", linewidth=0.7,
+                       linestyle="--")  # fmt: skip
+
+
+def design_effects(doc: Mapping[str, Any]) -> tuple[float | None, dict[str, float]]:
+    """(pooled between-run ICC, setting -> trials per run) from the report's training runs;
+    (None, {}) when there is no run structure (published counts, a counts file)."""
+    tr = doc.get("training_runs") or {}
+    pooled = (tr.get("icc") or {}).get("pooled") or {}
+    runs = tr.get("runs") or []
+    if pooled.get("icc") is None or not runs:
+        return None, {}
+    per: dict[str, list[int]] = {}
+    for r in runs:
+        per.setdefault(r["setting"], []).append(int(r["trials"]))
+    return max(0.0, float(pooled["icc"])), {s: sum(v) / len(v) for s, v in per.items()}
+
+
+def _wilson_eff(k: float, n: float, confidence: float, deff: float) -> tuple[float, float]:
+    """Wilson interval on the effective counts k/D of n/D (statsmodels)."""
+    from statsmodels.stats.proportion import proportion_confint
+
+    lo, hi = proportion_confint(k / deff, n / deff, alpha=1 - confidence, method="wilson")
+    return float(lo), float(hi)
+
+
+def _interval_panel(ax, rows, confidence, icc=None, m_per_run=None, runs=None,
+                    label_size=8.5) -> dict[str, float]:  # fmt: skip
+    """Rows top to bottom on a 0-100 % axis: run dots, pooled diamond, interval, label in the
+    right margin. Returns the design effect used per setting (1.0 when none applies)."""
+    n = len(rows)
+    ys = list(range(n))[::-1]  # first row at the top
+    used: dict[str, float] = {}
+    for y, r in zip(ys, rows, strict=True):
+        m = (m_per_run or {}).get(r["setting"])
+        deff = 1.0
+        if icc is not None and m:
+            # per-condition rows: the run's trials in this cell (the setting's m scaled)
+            m_cell = m if runs is not None else max(1.0, m * r["trials"] / r["_setting_n"])
+            deff = 1.0 + (m_cell - 1.0) * icc
+        used[r["setting"]] = deff
+        if deff > 1.0:
+            lo, hi = _wilson_eff(r["successes"], r["trials"], confidence, deff)
+        else:
+            lo, hi = r["wilson_low"], r["wilson_high"]
+        rate = 100 * r["rate"]
+        ax.errorbar(
+            rate, y, xerr=[[rate - 100 * lo], [100 * hi - rate]], fmt="D", color="#1f4e79",
+            ecolor="#1f4e79", elinewidth=1.8, capsize=4, markersize=6, zorder=3,
+        )  # fmt: skip
+        mine = [x for x in (runs or []) if x["setting"] == r["setting"]]
+        for i, x in enumerate(mine):
+            dy = 0.22 * ((i + 0.5) / len(mine) - 0.5) - 0.25
+            ax.plot(100 * x["rate"], y + dy, "o", color="#d95f02", markersize=4.5, alpha=0.9,
+                    zorder=4)  # fmt: skip
+        _margin_text(ax, y, rate_label(r["successes"], r["trials"]), fontsize=label_size)
+    from mpreg.ledger.vocabulary import setting_label
+
+    ax.set_yticks(ys)
+    ax.set_yticklabels(
+        [_factorial_label(r["setting"], r.get("label") or setting_label(r["setting"]))
+         for r in rows], fontsize=label_size,
+    )  # fmt: skip
+    _group_lines(ax, rows, ys)
+    ax.set_xlim(0.0, 100.0)
+    ax.set_xticks([0, 25, 50, 75, 100])
+    ax.set_ylim(-0.7, n - 0.4)
+    _style_axis(ax)
+    return used
+
+
+def _interval_text(confidence: float, icc: float | None, used: Mapping[str, float],
+                   why: str) -> str:  # fmt: skip
+    if icc is None or not any(d > 1.0 for d in used.values()):
+        return WILSON_TRIAL.format(conf=100 * confidence, why=why)
+    vals = {f"{d:.2f}" for d in used.values()}
+    if len(vals) == 1:
+        deffs = f"{vals.pop()} for every setting"
+    else:
+        deffs = ", ".join(f"{d:.2f} ({s})" for s, d in used.items())
+    return WILSON_DEFF.format(conf=100 * confidence, icc=icc, deffs=deffs)
+
+
+def _head(fig, title: str, context: str) -> None:
+    """Title and the what-it-is-of line at the top left."""
+    fig.suptitle(title, fontsize=11, x=0.01, y=0.995, ha="left", va="top", fontweight="bold")
+    if context:
+        fig.text(0.01, 0.995 - 0.27 / fig.get_figheight(), _wrap(context, 150), fontsize=7.5,
+                 ha="left", va="top", color="#333333")  # fmt: skip
+
+
+def _caption(fig, text: str, width: int = 160) -> None:
+    """The caption under the figure, kept on the figure for tests and the HTML report
+    (which draws it once, as HTML text: see `save_with_svg`)."""
+    art = fig.text(0.01, 0.005, _wrap(text, width), fontsize=7.5, ha="left", va="bottom",
+                   gid=CAPTION_GID)  # fmt: skip
+    fig._mpreg_caption = text
+    fig._mpreg_caption_artist = art
+
+
+def _layout(fig, top_in: float, bottom_in: float) -> None:
+    """tight_layout inside the band the title, context and caption leave (the suptitle is
+    kept out of the layout: its band is top_in)."""
+    h = fig.get_figheight()
+    if fig._suptitle is not None:
+        fig._suptitle.set_in_layout(False)
+    fig.tight_layout(rect=(0, bottom_in / h, 1, 1 - top_in / h))
 
 
 def fig2(
@@ -80,116 +270,204 @@ def fig2(
     confidence: float = 0.95,
     paper: bool = False,
     title: str | None = None,
+    context: str = "",
+    runs: Sequence[Mapping[str, Any]] | None = None,
+    icc: float | None = None,
+    m_per_run: Mapping[str, float] | None = None,
 ):
-    """Fig. 2: one row per setting (report order), rate with Wilson bars, labelled."""
+    """Fig. 2: one row per setting (the 2 x 2 first), each training run's rate as a dot, the
+    pooled rate with a design-effect-aware interval (Wilson on n/D), on a 0-100 % axis."""
     plt = _plt()
-    xlim = _xlim(rows, paper)
-    # Leave room on the right for the labels: widen the axis by a fraction when fitted.
-    if not paper:
-        xlim = (xlim[0], min(100.0, xlim[1] + 0.18 * (xlim[1] - xlim[0])))
-    fig, ax = plt.subplots(figsize=(7.5, 0.55 * len(rows) + 2.0))
-    _interval_panel(ax, rows, xlim)
+    rows = _factorial_order(rows)
+    fig, ax = plt.subplots(figsize=(8.5, 0.62 * len(rows) + 2.6))
+    used = _interval_panel(ax, rows, confidence, icc, m_per_run, runs or [])
     ax.set_xlabel("Insertion success rate (%)")
-    ax.set_title(title or "Pooled insertion success by regularization setting", fontsize=11)
-    caption = FIG2_CAPTION.format(conf=100 * confidence)
-    if paper:
-        caption += " Axis spans 65-100% for readability."
-    fig.text(0.01, 0.01, caption, fontsize=7.5, wrap=True, ha="left", va="bottom")
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
-    fig._mpreg_caption = caption  # for tests and the HTML report
+    why = ("published counts carry no run structure" if paper
+           else "no between-run ICC estimated")  # fmt: skip
+    caption = FIG2_CAPTION.format(interval=_interval_text(confidence, icc, used, why))
+    if not runs:
+        caption = caption.replace("Dots: each training run's success rate; diamonds", "Diamonds")
+    if runs:
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], color="#d95f02", marker="o", linestyle="none",
+                          label="one training run"),
+                   Line2D([], [], color="#1f4e79", marker="D", linestyle="-",
+                          label="pooled rate, design-effect interval")]  # fmt: skip
+        fig.legend(handles=handles, loc="upper right", ncol=2, fontsize=8, frameon=False,
+                   bbox_to_anchor=(0.99, 1 - 0.62 / fig.get_figheight()))  # fmt: skip
+    _head(fig, title or "Insertion success by regularization setting", context)
+    _caption(fig, caption)
+    _layout(fig, 0.75, 0.75)
     return fig
 
 
-def condition_figure(condition_rows: Sequence[Mapping[str, Any]], confidence: float = 0.95):
-    """Small multiples: one panel per condition, settings as rows, Wilson bars."""
+def condition_figure(
+    condition_rows: Sequence[Mapping[str, Any]],
+    confidence: float = 0.95,
+    context: str = "",
+    icc: float | None = None,
+    m_per_run: Mapping[str, float] | None = None,
+    setting_n: Mapping[str, int] | None = None,
+):
+    """Small multiples: one panel per condition, settings as rows (the 2 x 2 first), the same
+    0-100 % axis and interval as Fig. 2 (the run's trials in the cell set the design effect)."""
     plt = _plt()
     conds = list(dict.fromkeys(r["condition"] for r in condition_rows))
-    settings = list(dict.fromkeys(r["setting"] for r in condition_rows))
     ncol = min(2, len(conds))
     nrow = math.ceil(len(conds) / ncol)
+    n_set = len({r["setting"] for r in condition_rows})
     fig, axes = plt.subplots(
-        nrow, ncol, figsize=(6.0 * ncol, (0.45 * len(settings) + 1.4) * nrow), squeeze=False
+        nrow, ncol, figsize=(6.6 * ncol, (0.55 * n_set + 1.2) * nrow + 1.8), squeeze=False
     )
     for ax in axes.flat[len(conds) :]:
         ax.set_visible(False)
+    used: dict[str, float] = {}
     for ax, cond in zip(axes.flat, conds, strict=False):
-        rows = [r for r in condition_rows if r["condition"] == cond]
-        rows.sort(key=lambda r: settings.index(r["setting"]))
-        _interval_panel(ax, rows, (0.0, 125.0), label_size=7.5)
-        ax.set_xticks([0, 25, 50, 75, 100])
-        ax.set_title(cond, fontsize=10)
+        rows = [dict(r) for r in condition_rows if r["condition"] == cond]
+        for r in rows:
+            r["_setting_n"] = (setting_n or {}).get(r["setting"], r["trials"])
+        rows = _factorial_order(rows)
+        for s, d in _interval_panel(ax, rows, confidence, icc, m_per_run, None, 7.5).items():
+            used[s] = max(used.get(s, 1.0), d)
+        ax.set_title(f"condition: {cond}", fontsize=10)
         ax.set_xlabel("Success rate (%)", fontsize=8)
-    fig.suptitle(
-        f"Success by condition (Wilson {100 * confidence:g}% intervals). Per-condition "
-        "samples are small; pooled results say nothing per condition.",
-        fontsize=9,
+    text = _interval_text(confidence, icc, used, "no between-run ICC estimated")
+    if "design effect" in text:
+        text = text.split(": D =")[0] + " (m: the run's trials in the condition)"
+    caption = (
+        f"Diamonds: success rate within the condition; bars: {text}. Per-condition samples are "
+        "small; the pooled results say nothing per condition."
     )
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    _head(fig, "Insertion success by setting within each evaluation condition", context)
+    _caption(fig, caption, 200)
+    _layout(fig, 0.75, 0.55)
     return fig
 
 
-def metrics_figure(motion: Mapping[str, Any]):
-    """Per metric: median and IQR (q1-q3) per setting."""
+def metrics_figure(motion: Mapping[str, Any], context: str = ""):
+    """Per metric: successes and failures apart (failures run to the time budget), median
+    and IQR per setting, n of each in the row label; the two-thirds law's −1/3 drawn."""
     plt = _plt()
-    metrics = list(dict.fromkeys(r["metric"] for r in motion["per_setting"]))
-    fig, axes = plt.subplots(
-        len(metrics), 1, figsize=(7.0, 1.9 * len(metrics) + 0.8), squeeze=False
-    )
     from mpreg.ledger.vocabulary import setting_label
 
-    for ax, m in zip(axes[:, 0], metrics, strict=True):
-        rows = [r for r in motion["per_setting"] if r["metric"] == m]
+    metrics = list(dict.fromkeys(r["metric"] for r in motion["per_setting"]))
+    assoc = {(a["metric"], a["setting"]): a for a in motion.get("association") or []}
+    ncol = 2 if len(metrics) > 1 else 1
+    nrow = math.ceil(len(metrics) / ncol)
+    settings = list(dict.fromkeys(r["setting"] for r in motion["per_setting"]))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(6.4 * ncol, (0.62 * len(settings) + 1.1)
+                             * nrow + 1.6), squeeze=False)  # fmt: skip
+    for ax in axes.flat[len(metrics) :]:
+        ax.set_visible(False)
+    styles = (("success", "o", "#1b7837", "#1b7837", 0.17),
+              ("failure", "s", "#b2182b", "white", -0.17))  # fmt: skip
+    for ax, m in zip(axes.flat, metrics, strict=False):
+        rows = _factorial_order([{"setting": s} for s in settings
+                                 if any(r["metric"] == m and r["setting"] == s
+                                        for r in motion["per_setting"])])  # fmt: skip
         ys = list(range(len(rows)))[::-1]
+        labels = []
         for y, r in zip(ys, rows, strict=True):
-            ax.errorbar(
-                r["median"], y, xerr=[[r["median"] - r["q1"]], [r["q3"] - r["median"]]],
-                fmt="s", color="#7a3b00", capsize=3, markersize=5,
-            )  # fmt: skip
+            a = assoc.get((m, r["setting"])) or {}
+            for key, mk, col, mfc, dy in styles:
+                med = a.get(f"median_{key}")
+                if med is None:
+                    continue
+                q1, q3 = a.get(f"q1_{key}", med), a.get(f"q3_{key}", med)
+                ax.errorbar(med, y + dy, xerr=[[med - q1], [q3 - med]], fmt=mk, color=col,
+                            mfc=mfc, capsize=3, markersize=5, elinewidth=1.4)  # fmt: skip
+            labels.append(
+                f"{setting_label(r['setting'])}\n"
+                f"n = {a.get('n_success', 0)} succ. / {a.get('n_failure', 0)} fail."
+            )
         ax.set_yticks(ys)
-        ax.set_yticklabels([setting_label(r["setting"]) for r in rows], fontsize=8)
-        ax.set_title(f"{m} ({rows[0]['unit']})", fontsize=9)
-        ax.grid(axis="x", color="#dddddd", linewidth=0.8)
-        for side in ("top", "right"):
-            ax.spines[side].set_visible(False)
-    fig.suptitle("Executed-motion metrics: median and interquartile range", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+        ax.set_yticklabels(labels, fontsize=7.5)
+        _group_lines(ax, rows, ys)
+        ax.set_ylim(-0.6, len(rows) - 0.4)
+        if m == "sc_exponent":
+            ax.axvline(TWO_THIRDS, color="#555555", linestyle=":", linewidth=1.2)
+            ax.annotate("−1/3 (two-thirds law)", xy=(TWO_THIRDS, 1.0),
+                        xycoords=("data", "axes fraction"), xytext=(3, -2),
+                        textcoords="offset points", fontsize=7, va="top")  # fmt: skip
+        ax.set_title(METRIC_LABELS.get(m, m.replace("_", " ")), fontsize=9)
+        _style_axis(ax)
+    from matplotlib.lines import Line2D
+
+    names = {"success": "successes", "failure": "failures"}
+    handles = [Line2D([], [], color=c, marker=mk, mfc=mfc, linestyle="-", label=names[key])
+               for key, mk, c, mfc, _ in styles]  # fmt: skip
+    fig.legend(handles=handles, loc="upper right", ncol=2, fontsize=8, frameon=False,
+               bbox_to_anchor=(0.99, 1 - 0.62 / fig.get_figheight()))  # fmt: skip
+    caption = (
+        "Points: median; bars: interquartile range (q1-q3), successes and failures of each "
+        "setting apart (a failed trial runs until the time budget, so pooling them would mix "
+        "outcome with motion). Metrics are recorded, not randomized: descriptive only. The "
+        "log dimensionless jerk is ln(T³ ∫|jerk|² dt / v_peak²) as sim/metrics.py computes "
+        "it (no minus sign): larger is jerkier, lower is smoother."
+    )
+    _head(fig, "Executed motion per setting: successes and failures apart", context)
+    _caption(fig, caption, 200)
+    _layout(fig, 0.8, 0.55)
     return fig
 
 
-ORIGINAL_STYLE = {"color": "#8c8c8c", "fmt": "s", "mfc": "white", "label": "original"}
+ORIGINAL_STYLE = {"color": "#8c8c8c", "fmt": "s", "mfc": "white", "label": "original (published)"}
 REPLICATION_STYLE = {"color": "#1f4e79", "fmt": "o", "mfc": "#1f4e79", "label": "replication"}
 ORIGINAL_CAPTION = (
     "Grey squares: the original study's published counts; blue circles: this replication's "
-    "analysed trials. Left: preregistered differences (treatment - control, percentage "
-    "points) with each hypothesis's declared interval ({methods}); right: success rates with "
-    "Wilson {conf:g}% intervals. Overlapping intervals are not a test: the between-studies "
-    "test is in the report's table."
+    "analysed trials. Left: preregistered differences (treatment − control, percentage "
+    "points; {methods}); a one-sided hypothesis shows its one-sided bound (the bar runs from "
+    "the bound to the arrow: unbounded on that side), a two-sided one its two-sided interval. "
+    "Middle: the between-studies difference (replication − original) per hypothesis, "
+    "{between}; the reading (consistent / inconsistent / inconclusive) follows the report's "
+    "one rule. Right: success rates, Wilson {conf:g}% intervals, every trial independent."
 )
 
 
-def _pair_point(ax, y: float, est: float, low: float, high: float, style: dict, text: str,
-                xmax: float) -> None:  # fmt: skip
+def _pair_point(ax, y: float, est: float, low: float, high: float, style: dict) -> None:
     ax.errorbar(
         est, y, xerr=[[est - low], [high - est]], fmt=style["fmt"], color=style["color"],
         ecolor=style["color"], mfc=style["mfc"], elinewidth=1.5, capsize=3, markersize=6,
     )  # fmt: skip
-    ax.annotate(
-        text, xy=(min(high, xmax), y), xytext=(5, 0), textcoords="offset points", va="center",
-        ha="left", fontsize=7.5, color=style["color"],
-    )  # fmt: skip
 
 
-def original_figure(comp: Mapping[str, Any]):
-    """Original beside replication: a forest plot of the preregistered differences and the
-    per-setting rates of both studies on one axis (the report's ``original_comparison``)."""
+def _one_sided(ax, y: float, est: float, bound: float, side: str, style: dict,
+               xlim: tuple[float, float]) -> None:  # fmt: skip
+    """A one-sided interval: a capped bar from the bound to the axis edge, an arrow there."""
+    edge = xlim[1] if side == "lower" else xlim[0]
+    ax.plot([bound, edge], [y, y], color=style["color"], linewidth=1.5)
+    ax.plot([bound], [y], marker="|", color=style["color"], markersize=10, mew=1.8)
+    ax.plot([edge], [y], marker=">" if side == "lower" else "<", color=style["color"],
+            markersize=5)  # fmt: skip
+    ax.plot([est], [y], marker=style["fmt"], color=style["color"], mfc=style["mfc"],
+            markersize=6, linestyle="none")  # fmt: skip
+
+
+def _hyp_label(h: Mapping[str, Any]) -> str:
+    """``H1 (primary, one-sided): Jerk only has a higher success rate than neither``."""
+    from mpreg.ledger.vocabulary import setting_label
+
+    short = str(h["name"]).split("_", 1)[0]
+    sided = "two-sided" if h.get("alternative", "two-sided") == "two-sided" else "one-sided"
+    words = str(h.get("statement") or "").split(" (", 1)[0].rstrip(".")
+    if not words:
+        words = f"{setting_label(h['treatment'])} vs {setting_label(h['control'])}"
+    return f"{short} ({h.get('role', '')}, {sided}):\n" + _wrap(words, 34)
+
+
+def original_figure(comp: Mapping[str, Any], replication: Mapping[str, Any] | None = None,
+                    context: str = ""):  # fmt: skip
+    """Original beside replication: the preregistered differences (one-sided hypotheses with
+    their bound), the between-studies difference with its reading, and both studies' rates."""
     plt = _plt()
     from matplotlib.lines import Line2D
 
     hyps = comp["hypotheses"]
     rates = comp["settings"]
-    rows = max(len(hyps), len(rates), 1)
-    fig, (ax_d, ax_r) = plt.subplots(
-        1, 2, figsize=(12.0, 0.62 * rows + 2.6), gridspec_kw={"width_ratios": [1.15, 1.0]}
+    nrows = max(len(hyps), len(rates), 1)
+    fig, (ax_d, ax_b, ax_r) = plt.subplots(
+        1, 3, figsize=(15.0, 0.8 * nrows + 3.2), gridspec_kw={"width_ratios": [1.0, 0.8, 0.9]}
     )
     studies = (("original", ORIGINAL_STYLE, 0.17), ("replication", REPLICATION_STYLE, -0.17))
     bounds = [0.0]
@@ -199,58 +477,101 @@ def original_figure(comp: Mapping[str, Any]):
                 bounds += [100 * h[key]["low"], 100 * h[key]["high"]]
     lo, hi = min(bounds), max(bounds)
     pad = 0.08 * (hi - lo or 10.0)
-    xlim_d = (lo - pad, hi + 4 * pad)
+    xlim_d = (lo - pad, hi + pad)
     ys = list(range(len(hyps)))[::-1]
     for y, h in zip(ys, hyps, strict=True):
         for key, style, dy in studies:
             e = h[key]
             if e is None:
                 continue
-            est, low, high = 100 * e["estimate"], 100 * e["low"], 100 * e["high"]
-            _pair_point(ax_d, y + dy, est, low, high, style, f"{est:+.1f}", xlim_d[1])
+            est = 100 * e["estimate"]
+            if h.get("alternative", "two-sided") != "two-sided" and e.get("bound") is not None:
+                _one_sided(ax_d, y + dy, est, 100 * e["bound"], e.get("bound_side", "lower"),
+                           style, xlim_d)  # fmt: skip
+            else:
+                _pair_point(ax_d, y + dy, est, 100 * e["low"], 100 * e["high"], style)
     ax_d.axvline(0.0, color="#444444", linewidth=0.9)
     ax_d.set_yticks(ys)
-    ax_d.set_yticklabels([f"{h['name']}\n{h['treatment']} - {h['control']}" for h in hyps],
-                         fontsize=8)  # fmt: skip
+    ax_d.set_yticklabels([_hyp_label(h) for h in hyps], fontsize=7.5)
     ax_d.set_xlim(*xlim_d)
     ax_d.set_ylim(-0.6, len(hyps) - 0.4)
-    ax_d.set_xlabel("Difference in success rate (percentage points)")
-    ax_d.set_title("Preregistered differences", fontsize=10)
+    ax_d.set_xlabel("Treatment − control (percentage points)")
+    ax_d.set_title("Preregistered differences, each study", fontsize=10)
+    # between studies: the trial-level MOVER interval and, when the report has it, the run's
+    rep = {h["name"]: h for h in (replication or {}).get("hypotheses") or []}
+    declared = (replication or {}).get("unit") or "trial"
+    b_bounds = [0.0]
+    marks = (("trial", "D", "white", 0.15), ("run", "D", "#1f4e79", -0.15))
+    drawn_units = set()
+    for y, h in zip(ys, hyps, strict=True):
+        r = rep.get(h["name"]) or {}
+        for unit, mk, mfc, dy in marks:
+            block = r.get(unit)
+            if block is None and unit == "trial":
+                block = {"between_studies": h.get("between_studies"), "reading": h.get("reading")}
+            b = (block or {}).get("between_studies")
+            if not b or b.get("low") is None:
+                continue
+            drawn_units.add(unit)
+            d, bl, bh = 100 * b["difference"], 100 * b["low"], 100 * b["high"]
+            b_bounds += [bl, bh]
+            ax_b.errorbar(d, y + dy, xerr=[[d - bl], [bh - d]], fmt=mk, color="#1f4e79",
+                          mfc=mfc, capsize=3, markersize=5, elinewidth=1.4)  # fmt: skip
+            tag = "run" if unit == "run" else "trial"
+            strong = " ◀ declared" if unit == declared else ""
+            _margin_text(ax_b, y + dy, f"{block.get('reading') or ''} ({tag}){strong}",
+                         fontsize=7, fontweight="bold" if strong else "normal")  # fmt: skip
+    blo, bhi = min(b_bounds), max(b_bounds)
+    bpad = 0.08 * (bhi - blo or 10.0)
+    ax_b.axvline(0.0, color="#444444", linewidth=0.9)
+    ax_b.set_xlim(blo - bpad, bhi + bpad)
+    ax_b.set_yticks(ys)
+    ax_b.set_yticklabels([str(h["name"]).split("_", 1)[0] for h in hyps], fontsize=8)
+    ax_b.set_ylim(-0.6, len(hyps) - 0.4)
+    ax_b.set_xlabel("Replication − original (percentage points)")
+    ax_b.set_title("Between studies (the test this figure is for)", fontsize=10)
     ys = list(range(len(rates)))[::-1]
     for y, r in zip(ys, rates, strict=True):
         for key, style, dy in studies:
             e = r[key]
             if e is None:
                 continue
-            _pair_point(
-                ax_r, y + dy, 100 * e["rate"], 100 * e["wilson_low"], 100 * e["wilson_high"],
-                style, rate_label(e["successes"], e["trials"]), 100.0,
-            )  # fmt: skip
+            _pair_point(ax_r, y + dy, 100 * e["rate"], 100 * e["wilson_low"],
+                        100 * e["wilson_high"], style)  # fmt: skip
+            _margin_text(ax_r, y + dy, rate_label(e["successes"], e["trials"]), fontsize=7,
+                         color=style["color"])  # fmt: skip
     ax_r.set_yticks(ys)
-    ax_r.set_yticklabels([r["label"] for r in rates], fontsize=8)
-    ax_r.set_xlim(0.0, 128.0)
+    ax_r.set_yticklabels([_factorial_label(r["setting"], r["label"]) for r in rates],
+                         fontsize=7.5)  # fmt: skip
+    _group_lines(ax_r, rates, ys)
+    ax_r.set_xlim(0.0, 100.0)
     ax_r.set_xticks([0, 25, 50, 75, 100])
     ax_r.set_ylim(-0.6, len(rates) - 0.4)
     ax_r.set_xlabel("Insertion success rate (%)")
     ax_r.set_title("Success per setting, both studies", fontsize=10)
-    for ax in (ax_d, ax_r):
-        ax.grid(axis="x", color="#dddddd", linewidth=0.8)
-        ax.set_axisbelow(True)
-        for side in ("top", "right"):
-            ax.spines[side].set_visible(False)
+    for ax in (ax_d, ax_b, ax_r):
+        _style_axis(ax)
     handles = [
         Line2D([], [], color=st["color"], marker=st["fmt"], mfc=st["mfc"], linestyle="-",
                label=st["label"])
         for _, st, _ in studies
     ]  # fmt: skip
-    fig.legend(handles=handles, loc="upper right", ncol=2, fontsize=8, frameon=False)
-    fig.suptitle("Original beside replication", fontsize=11, x=0.01, ha="left")
+    fig.legend(handles=handles, loc="upper right", ncol=2, fontsize=8, frameon=False,
+               bbox_to_anchor=(0.99, 1 - 0.62 / fig.get_figheight()))  # fmt: skip
     methods = sorted({f"{h['interval_method']}, {100 * h['confidence']:g}%" for h in hyps})
-    caption = ORIGINAL_CAPTION.format(methods="; ".join(methods) or "none",
+    units = []
+    if "trial" in drawn_units:
+        units.append("hollow diamond: every trial independent (MOVER from the four arms' "
+                     "Wilson intervals)")  # fmt: skip
+    if "run" in drawn_units:
+        units.append("filled diamond: the training run as the unit (MOVER from the Welch "
+                     "interval on run rates and the original's Newcombe interval)")  # fmt: skip
+    between = "; ".join(units) + f"; the protocol's declared unit: {declared}"
+    caption = ORIGINAL_CAPTION.format(methods="; ".join(methods) or "none", between=between,
                                       conf=100 * comp["confidence"])  # fmt: skip
-    fig.text(0.01, 0.01, caption, fontsize=7.5, wrap=True, ha="left", va="bottom")
-    fig.tight_layout(rect=(0, 0.1, 1, 0.95))
-    fig._mpreg_caption = caption
+    _head(fig, "The original study's published result beside this replication", context)
+    _caption(fig, caption, 230)
+    _layout(fig, 0.8, 0.7)
     return fig
 
 
@@ -278,6 +599,9 @@ def save_with_svg(fig, out_dir: str | Path, stem: str) -> tuple[list[Path], str]
     p = out_dir / f"{stem}.svg"
     p.write_bytes(text.encode("utf-8"))
     paths.append(p)
+    art = getattr(fig, "_mpreg_caption_artist", None)
+    if art is not None:  # the HTML report prints the caption once, as text under the figure
+        text = svg_text(fig)
     start = text.find("<svg")
     return paths, text[start:] if start >= 0 else text
 
@@ -297,12 +621,20 @@ def _metadata(ext: str) -> dict[str, Any] | None:
 
 
 def svg_text(fig) -> str:
-    """The figure as SVG markup (XML prolog and DOCTYPE stripped, for inlining in HTML)."""
+    """The figure as SVG markup for inlining in HTML (XML prolog and DOCTYPE stripped), without
+    its caption: the page prints the caption once, as text (the files keep it: see `save`)."""
     import matplotlib
 
     buf = io.StringIO()
-    with matplotlib.rc_context(_REPRODUCIBLE):
-        fig.savefig(buf, format="svg", metadata={"Date": None})
+    art = getattr(fig, "_mpreg_caption_artist", None)
+    if art is not None:
+        art.set_visible(False)
+    try:
+        with matplotlib.rc_context(_REPRODUCIBLE):
+            fig.savefig(buf, format="svg", metadata={"Date": None})
+    finally:
+        if art is not None:
+            art.set_visible(True)
     text = buf.getvalue()
     start = text.find("<svg")
     return text[start:] if start >= 0 else text
@@ -317,4 +649,4 @@ def figure_texts(fig) -> list[str]:
     """Every text string drawn on a figure (tick labels, annotations, titles, captions)."""
     from matplotlib.text import Text
 
-    return [t.get_text() for t in fig.findobj(Text) if t.get_text()]
+    return [t.get_text() for t in fig.findobj(Text) if t.get_text() and t.get_visible()]

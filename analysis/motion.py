@@ -114,6 +114,11 @@ def _assoc(values, success) -> dict[str, Any]:
         "n_failure": int(bad.size),
         "median_success": float(np.median(ok)) if ok.size else None,
         "median_failure": float(np.median(bad)) if bad.size else None,
+        # quartiles per outcome, for the figure that keeps successes and failures apart
+        "q1_success": float(np.quantile(ok, 0.25)) if ok.size else None,
+        "q3_success": float(np.quantile(ok, 0.75)) if ok.size else None,
+        "q1_failure": float(np.quantile(bad, 0.25)) if bad.size else None,
+        "q3_failure": float(np.quantile(bad, 0.75)) if bad.size else None,
         "u": None,
         "p_value": None,
         "rank_biserial": None,

@@ -119,6 +119,12 @@ def build(ds: Dataset, confidence: float = 0.95, mediation: bool = False) -> dic
             "factorial_interval": MOVER_METHOD,
         },
     }
+    if ds.ledger is not None:  # what the figures and the page's source line quote
+        from mpreg.analysis.figures import _basename
+        from mpreg.ledger.errors import display_url
+
+        doc["source"]["ledger_name"] = _basename(display_url(ds.ledger.url))
+        doc["source"]["ledger_head"] = ds.ledger.quoted_head()
     if doc["factorial"] is None:
         doc["notes"].append(
             "Factorial decomposition not computed: it needs all four component settings "
@@ -757,45 +763,121 @@ def scope_lines(doc: Mapping[str, Any]) -> list[str]:
     return describe(doc["scope"], ALL_TRIALS_HINT)
 
 
+def source_line(doc: Mapping[str, Any]) -> str:
+    """The source as a reader can use it: a ledger by its file's name and quoted head (a
+    reader has no file at the path it had on the machine that wrote the report)."""
+    src = doc["source"]
+    if src.get("ledger_name") is not None:
+        head = f", head {src['ledger_head']}" if src.get("ledger_head") else ""
+        return (f"the study's ledger ({src['ledger_name']}{head}; trial-level, corrections "
+                "applied)")  # fmt: skip
+    return str(src["description"])
+
+
+def verdict_lines(doc: Mapping[str, Any]) -> list[str]:
+    """The verdict, first on the page: per preregistered hypothesis, at the protocol's
+    declared unit, whether it is rejected and how it reads against the original."""
+    rep = doc.get("replication")
+    if not rep or not rep.get("hypotheses"):
+        return []
+    unit = rep.get("unit") or "trial"
+    unit_words = "training run" if unit == "run" else "trial"
+    lines = [f"At the protocol's declared unit ({unit_words}); the rule: {rep['rule']}."]
+    for h in rep["hypotheses"]:
+        r = h.get(unit) or h.get("trial") or {}
+        what = ("rejected: evidence of the preregistered difference" if r.get("rejects")
+                else "not rejected: no evidence of the preregistered difference")  # fmt: skip
+        line = (f"{h['name']} ({h['role']}; {h['treatment']} vs {h['control']}): {what}; "
+                f"against the original: {r.get('reading') or 'not read'}")  # fmt: skip
+        other = h.get("run") if unit != "run" else None
+        if other and other.get("reading"):
+            line += (f" (training run as the unit, not preregistered: "
+                     f"{'rejected' if other.get('rejects') else 'not rejected'}; "
+                     f"{other['reading']})")  # fmt: skip
+        lines.append(line + ".")
+    return lines
+
+
+FIGURE_AFTER = {
+    "fig2_success": "Success by setting",
+    "fig_original_vs_replication": "Original beside replication: preregistered differences",
+    "fig_conditions": "Success by setting and condition",
+    "fig_metrics": "Executed-motion metrics",
+}
+
+
+def _placed(doc: Mapping[str, Any], stems: Sequence[str]) -> dict[str, list[str]]:
+    """Section title -> the figures drawn after that section's table (a figure whose table
+    is absent follows the last table)."""
+    shown = [t for t, table in sections(doc) if table is not None]
+    out: dict[str, list[str]] = {}
+    for stem in stems:
+        title = FIGURE_AFTER.get(stem)
+        out.setdefault(title if title in shown else (shown[-1] if shown else ""), []).append(stem)
+    return out
+
+
 def markdown(doc: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
-    """The report as Markdown (figures referenced by file name)."""
-    parts = ["# mpreg report", "", f"Source: {doc['source']['description']}.", ""]
+    """The report as Markdown (the verdict first; each figure after its first table)."""
+    parts = ["# mpreg report", "", f"Source: {source_line(doc)}.", ""]
+    if verdict_lines(doc):
+        parts += ["## Verdict", ""] + [f"- {ln}" for ln in verdict_lines(doc)] + [""]
     if scope_lines(doc):
         parts += [f"- {ln}" for ln in scope_lines(doc)] + [""]
-    for f in figures:
-        parts += [f"![{f}]({f})", ""]
+    placed = _placed(doc, [f.rsplit(".", 1)[0] for f in figures])
+    by_stem = {f.rsplit(".", 1)[0]: f for f in figures}
+    for f in placed.get("", []):
+        parts += [f"![{by_stem[f]}]({by_stem[f]})", ""]
     for title, table in sections(doc):
         if table is None:
             continue
         parts += [f"## {title}", "", _md_table(*table), ""]
+        for f in placed.get(title, []):
+            parts += [f"![{by_stem[f]}]({by_stem[f]})", ""]
     for title, lines in _text_blocks(doc):
         parts += [f"## {title}", ""] + [f"- {ln}" for ln in lines] + [""]
     return "\n".join(parts)
 
 
-def html_report(doc: Mapping[str, Any], svgs: Sequence[tuple[str, str]] = ()) -> str:
-    """A self-contained HTML page: inline SVG figures, tables, methods and caveats."""
+def html_report(doc: Mapping[str, Any], svgs: Sequence[tuple[str, str]] = (),
+                stems: Sequence[str] = ()) -> str:  # fmt: skip
+    """A self-contained HTML page: the verdict first, then tables, each figure (inline SVG,
+    its caption once, as text) after its first table, then methods and caveats. ``stems``:
+    the figures' names, in ``svgs`` order (without them the figures follow the tables)."""
     e = html.escape
-    body = [f"<h1>mpreg report</h1><p>Source: {e(doc['source']['description'])}.</p>"]
+    body = [f"<h1>mpreg report</h1><p>Source: {e(source_line(doc))}.</p>"]
+    if verdict_lines(doc):
+        lis = "".join(f"<li>{e(ln)}</li>" for ln in verdict_lines(doc))
+        body.append(f"<section id='verdict'><h2>Verdict</h2><ul>{lis}</ul></section>")
     if scope_lines(doc):
         body.append("<ul>" + "".join(f"<li>{e(ln)}</li>" for ln in scope_lines(doc)) + "</ul>")
-    for caption, svg in svgs:
-        body.append(f"<figure>{svg}<figcaption>{e(caption)}</figcaption></figure>")
+    stems = list(stems) or [f"figure{i}" for i in range(len(svgs))]
+    figs = dict(zip(stems, svgs, strict=True))
+    placed = _placed(doc, stems)
+
+    def fig_html(stem: str) -> str:
+        caption, svg = figs[stem]
+        return f"<figure id='{e(stem)}'>{svg}<figcaption>{e(caption)}</figcaption></figure>"
+
+    body += [fig_html(s) for s in placed.get("", [])]
     for title, table in sections(doc):
         if table is None:
             continue
         cols, rows = table
         head = "".join(f"<th>{e(c)}</th>" for c in cols)
         trs = "".join("<tr>" + "".join(f"<td>{e(str(c))}</td>" for c in r) + "</tr>" for r in rows)
-        body.append(f"<h2>{e(title)}</h2><table><tr>{head}</tr>{trs}</table>")
+        body.append(f"<h2>{e(title)}</h2><div class='tw'><table><tr>{head}</tr>{trs}</table></div>")
+        body += [fig_html(s) for s in placed.get(title, [])]
     for title, lines in _text_blocks(doc):
         lis = "".join(f"<li>{e(ln)}</li>" for ln in lines)
         body.append(f"<h2>{e(title)}</h2><ul>{lis}</ul>")
     style = (
         "body{font-family:system-ui,sans-serif;max-width:60rem;margin:2rem auto;padding:0 1rem}"
         "table{border-collapse:collapse;margin:.5rem 0}td,th{border:1px solid #ccc;"
-        "padding:.2rem .5rem;text-align:left}figure{margin:1rem 0}figure svg{max-width:100%;"
-        "height:auto}figcaption{font-size:.9rem;color:#444}"
+        "padding:.2rem .5rem;text-align:left;overflow-wrap:anywhere}figure{margin:1rem 0}"
+        "figure svg{max-width:100%;height:auto}figcaption{font-size:.9rem;color:#444}"
+        ".tw{max-width:100%;overflow-x:auto}li,p{overflow-wrap:anywhere}"
+        "#verdict{border-left:4px solid #1f4e79;padding-left:.8rem}"
     )
     return (
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>mpreg report</title>"
@@ -845,32 +927,29 @@ def _original_rows(oc: Mapping[str, Any]) -> list[dict[str, Any]]:
 
 
 def build_figures(doc: Mapping[str, Any]) -> list[tuple[str, str, Any]]:
-    """(stem, caption, Figure) for every figure this document supports."""
+    """(stem, caption, Figure) for every figure this document supports; each says what it
+    is of (`figures.context_line`) and uses the design effect the report measures."""
     from mpreg.analysis import figures as F
 
     paper = doc["source"]["kind"] == "paper"
-    fig = F.fig2(doc["settings"], doc["confidence"], paper=paper)
+    ctx = F.context_line(doc)
+    icc, m_per_run = F.design_effects(doc)
+    runs = (doc.get("training_runs") or {}).get("runs") or []
+    fig = F.fig2(doc["settings"], doc["confidence"], paper=paper, context=ctx, runs=runs,
+                 icc=icc, m_per_run=m_per_run)  # fmt: skip
     out = [("fig2_success", fig._mpreg_caption, fig)]
-    if doc["conditions"] and len({r["condition"] for r in doc["conditions"]}) > 0:
-        out.append(
-            (
-                "fig_conditions",
-                "Success by setting within each condition; small per-condition samples.",
-                F.condition_figure(doc["conditions"], doc["confidence"]),
-            )
-        )
+    if doc["conditions"]:
+        setting_n = {r["setting"]: r["trials"] for r in doc["settings"]}
+        fig_c = F.condition_figure(doc["conditions"], doc["confidence"], ctx, icc, m_per_run,
+                                   setting_n)  # fmt: skip
+        out.append(("fig_conditions", fig_c._mpreg_caption, fig_c))
     oc = doc.get("original_comparison")
     if oc and (oc["hypotheses"] or oc["settings"]):
-        fig_o = F.original_figure(oc)
+        fig_o = F.original_figure(oc, doc.get("replication"), ctx)
         out.append(("fig_original_vs_replication", fig_o._mpreg_caption, fig_o))
     if doc["motion"]:
-        out.append(
-            (
-                "fig_metrics",
-                "Executed-motion metrics per setting: median and interquartile range.",
-                F.metrics_figure(doc["motion"]),
-            )
-        )
+        fig_m = F.metrics_figure(doc["motion"], ctx)
+        out.append(("fig_metrics", fig_m._mpreg_caption, fig_m))
     return out
 
 
@@ -890,7 +969,7 @@ def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
         F.close(fig)
     (out / "report.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.md").write_text(markdown(doc, [f"{s}.png" for s, _, _ in figs]))
-    (out / "report.html").write_text(html_report(doc, svgs))
+    (out / "report.html").write_text(html_report(doc, svgs, [s for s, _, _ in figs]))
     written += [out / "report.json", out / "report.md", out / "report.html"]
     tables = [("settings.csv", doc["settings"], SETTING_COLUMNS),
               ("pairwise.csv", doc["pairwise"], PAIR_COLUMNS)]  # fmt: skip

@@ -15,32 +15,31 @@ from mpreg.ledger.store import Ledger
 
 def test_fig2_paper_labels_axis_and_caption(tmp_path):
     doc = R.build(from_paper())
-    fig = F.fig2(doc["settings"], paper=True)
+    fig = F.fig2(doc["settings"], paper=True, context=F.context_line(doc))
     texts = F.figure_texts(fig)
     for label in ("87.5% (70/80)", "86.3% (69/80)", "82.5% (66/80)", "83.8% (67/80)"):
         assert label in texts
     assert texts.count("87.5% (70/80)") == 2
     ax = fig.axes[0]
-    assert ax.get_xlim() == (65.0, 100.0)
-    ticks = [t.get_text() for t in ax.get_yticklabels()]
+    assert ax.get_xlim() == (0.0, 100.0)  # one axis convention for every success rate
+    ticks = [t.get_text().split("\n")[0] for t in ax.get_yticklabels()]
     assert ticks == ["Full", "Jerk only", "Speed-curvature only", "Neither", "Generic smoothness"]
     # Table I order top to bottom: the first setting has the largest y.
     ys = [t.get_position()[1] for t in ax.get_yticklabels()]
     assert ys == sorted(ys, reverse=True)
     assert any("not a test" in t for t in texts)
+    assert any("published counts" in t and "n = 400 trials" in t for t in texts)
     paths = F.save(fig, tmp_path, "fig2")
     assert [p.suffix for p in paths] == [".png", ".pdf", ".svg"]
     assert all(p.stat().st_size > 1000 for p in paths)
     F.close(fig)
 
 
-def test_fig2_fitted_axis_for_other_data():
+def test_fig2_same_axis_for_other_data():
     rows = [R._with_interval({"setting": s, "successes": k, "trials": 40}, 0.95)
             for s, k in (("a", 10), ("b", 30))]  # fmt: skip
     fig = F.fig2(rows)
-    lo, hi = fig.axes[0].get_xlim()
-    assert lo <= 100 * rows[0]["wilson_low"] and hi >= 100 * rows[1]["wilson_high"]
-    assert (lo, hi) != (65.0, 100.0)
+    assert fig.axes[0].get_xlim() == (0.0, 100.0)
     assert "25.0% (10/40)" in F.figure_texts(fig)
     F.close(fig)
 
@@ -53,11 +52,12 @@ def test_condition_and_metrics_figures(ledger_path):
     assert set(figs) == {"fig2_success", "fig_conditions", "fig_metrics"}
     ctexts = F.figure_texts(figs["fig_conditions"])
     for cond in ("seen", "geometry", "pose", "lighting"):
-        assert cond in ctexts
+        assert f"condition: {cond}" in ctexts
     r0 = doc["conditions"][0]
     assert F.rate_label(r0["successes"], r0["trials"]) in ctexts
     mtexts = F.figure_texts(figs["fig_metrics"])
-    assert any(t.startswith("executed_jerk_rms") for t in mtexts)
+    assert "RMS jerk of the executed path (m/s³)" in mtexts
+    assert not any("executed_jerk_rms" in t for t in mtexts)  # no raw column names
     for fig in figs.values():
         F.close(fig)
 

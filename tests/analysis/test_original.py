@@ -149,11 +149,14 @@ def test_report_puts_the_original_beside_the_replication(replication, tmp_path):
     # the figure: every hypothesis, both studies' values, both panels
     figs = {stem: fig for stem, _, fig in R.build_figures(doc)}
     texts = F.figure_texts(figs["fig_original_vs_replication"])
-    for name in PAIRS:
-        assert any(t.startswith(name) for t in texts), name
-    assert "+5.0" in texts and "+40.0" in texts  # H1: the paper's and the replication's
+    for name in PAIRS:  # rows by hypothesis in words, not the protocol's identifiers
+        assert any(t.startswith(name.split("_", 1)[0] + " (") for t in texts), name
+        assert name not in texts
+    ax_d = figs["fig_original_vs_replication"].axes[0]
+    xs = {round(float(x), 6) for ln in ax_d.lines for x in ln.get_xdata()}
+    assert {5.0, 40.0} <= xs  # H1: the paper's and the replication's estimates
     assert "82.5% (66/80)" in texts and "50.0% (40/80)" in texts  # neither, both studies
-    assert "original" in texts and "replication" in texts
+    assert "original (published)" in texts and "replication" in texts
     for fig in figs.values():
         F.close(fig)
     written = {p.name for p in R.write(doc, tmp_path / "out")}

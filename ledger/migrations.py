@@ -167,7 +167,14 @@ def _v6_to_v7(conn: Connection) -> None:
 
 def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
     """An in-memory copy of a read-only SQLite ledger, migrated from ``found`` to the current
-    version, for reading it without writing the file (PostgreSQL: refused, clearly)."""
+    version, for reading it without writing the file (PostgreSQL: refused, clearly).
+
+    The copy is a named shared-cache in-memory database, so each pooled connection is its own
+    SQLite connection to it, as with a file: a read that holds one connection while it asks for
+    another (``trial_scope`` reading the protocols) gets a second one, not a second BEGIN on
+    the same one ("cannot start a transaction within a transaction", which a single shared
+    connection gave). The engine keeps one connection open for its lifetime, which keeps the
+    database alive while the pool closes and reopens the others."""
     if engine.dialect.name != "sqlite":
         raise LedgerError(
             f"ledger {display_url(url)} has schema version {found} (this mpreg: "
@@ -175,20 +182,32 @@ def migrated_copy(engine: Engine, url: str, found: int) -> Engine:
             "`mpreg ledger upgrade` (it verifies the ledger, then migrates it)"
         )
     import sqlite3
+    import uuid
 
     from sqlalchemy import create_engine, event
-    from sqlalchemy.pool import StaticPool
+    from sqlalchemy.pool import QueuePool
 
-    from mpreg.ledger.engine import _sqlite_begin, _sqlite_pragmas
+    from mpreg.ledger.engine import _sqlite_begin, _sqlite_pragmas, busy_timeout_s
 
-    memory = sqlite3.connect(":memory:", check_same_thread=False)
+    # every connection of this process that names it shares it (the uuid keeps two copies
+    # apart); a memdb database would refuse the WAL-mode header the backup copies
+    uri = f"file:mpreg-migrated-copy-{uuid.uuid4().hex}?mode=memory&cache=shared"
+    timeout = busy_timeout_s()
+
+    def connect() -> sqlite3.Connection:
+        return sqlite3.connect(uri, uri=True, timeout=timeout, check_same_thread=False)
+
+    keeper = connect()
     raw = engine.raw_connection()
     try:
-        raw.driver_connection.backup(memory)
+        raw.driver_connection.backup(keeper)
     finally:
         raw.close()
         engine.dispose()
-    copy = create_engine("sqlite://", creator=lambda: memory, poolclass=StaticPool)
+    copy = create_engine(
+        "sqlite://", creator=connect, poolclass=QueuePool, pool_size=1, max_overflow=4
+    )
+    copy.mpreg_keeper = keeper  # type: ignore[attr-defined]  # the copy lives while the engine does
     event.listen(copy, "connect", _sqlite_pragmas(False))
     event.listen(copy, "begin", _sqlite_begin)
     migrate(copy, found)

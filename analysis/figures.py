@@ -37,7 +37,7 @@ METRIC_LABELS: dict[str, str] = {
     "sc_r2": "R² of the speed-curvature fit",
     "peak_contact_force": "Peak wrist force during insertion (N)",
     "mean_contact_force": "Mean wrist force during insertion (N)",
-    "duration_s": "Trial duration (s): failures run to the time budget",
+    "duration_s": "Trial duration (s; a failure can run to the time budget)",
     "path_length": "Executed end-effector path length (m)",
 }
 TWO_THIRDS = -1.0 / 3.0
@@ -96,10 +96,11 @@ def context_line(doc: Mapping[str, Any]) -> str:
     runs = ((doc.get("training_runs") or {}).get("runs")) or []
     unit = f"n = {n} trials"
     if runs:
-        declared = (doc.get("run_level") or {}).get("unit") == "run"
-        unit += f" in {len(runs)} training runs" + (
-            "; unit of inference: the training run" if declared
-            else "; unit of inference (the protocol's): the trial")  # fmt: skip
+        unit += f" in {len(runs)} training runs"
+        if proto:
+            declared = (doc.get("run_level") or {}).get("unit") == "run"
+            unit += "; the protocol's unit of inference: " + (
+                "the training run" if declared else "the trial")  # fmt: skip
     parts.append(unit)
     return "; ".join(parts)
 
@@ -401,11 +402,15 @@ def metrics_figure(motion: Mapping[str, Any], context: str = ""):
                bbox_to_anchor=(0.99, 1 - 0.62 / fig.get_figheight()))  # fmt: skip
     caption = (
         "Points: median; bars: interquartile range (q1-q3), successes and failures of each "
-        "setting apart (a failed trial runs until the time budget, so pooling them would mix "
-        "outcome with motion). Metrics are recorded, not randomized: descriptive only. The "
-        "log dimensionless jerk is ln(T³ ∫|jerk|² dt / v_peak²) as sim/metrics.py computes "
-        "it (no minus sign): larger is jerkier, lower is smoother."
+        "setting apart (a failed trial can run to the time budget, so pooling them would mix "
+        "outcome with motion). Metrics are recorded, not randomized: descriptive only."
     )
+    if "log_dimensionless_jerk" in metrics:
+        caption += (" The log dimensionless jerk is ln(T³ ∫|jerk|² dt / v_peak²) as "
+                    "sim/metrics.py computes it (no minus sign): larger is jerkier, lower is "
+                    "smoother.")  # fmt: skip
+    if "sc_exponent" in metrics:
+        caption += " Dotted line: −1/3, the two-thirds law's speed-curvature exponent."
     _head(fig, "Executed motion per setting: successes and failures apart", context)
     _caption(fig, caption, 200)
     _layout(fig, 0.8, 0.55)

@@ -48,7 +48,10 @@ def test_every_figure_says_what_it_is_of(v3):
         text = " ".join(F.figure_texts(fig))
         assert "protocol v3.0.0" in text, stem
         assert f"head {count}:{digest[:12]}" in text, stem
-        assert "n = 960 trials in 15 training runs" in text, stem
+        assert (
+            "n = 960 trials in 15 training runs; the protocol's unit of inference: the trial"
+            in text
+        ), stem
 
 
 def test_fig2_runs_as_dots_and_a_design_effect_interval(v3):
@@ -106,7 +109,7 @@ def test_metrics_labels_sign_reference_line_and_outcomes_apart(v3):
     sc = panels["Speed-curvature exponent β (two-thirds law: −1/3)"]
     vlines = [ln for ln in sc.lines if len(set(ln.get_xdata())) == 1 and ln.get_linestyle() == ":"]
     assert [float(v.get_xdata()[0]) for v in vlines] == pytest.approx([-1 / 3])
-    dur = panels["Trial duration (s): failures run to the time budget"]
+    dur = panels["Trial duration (s; a failure can run to the time budget)"]
     assoc = {a["setting"]: a for a in doc["motion"]["association"] if a["metric"] == "duration_s"}
     labels = [t.get_text() for t in dur.get_yticklabels()]
     a = assoc["full"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 
+import pytest
 from replicate_synth import DEMOS, protocol_text
 
 from mpreg.analysis.conformance import VIOLATION, WARNING, is_placeholder_reason
@@ -351,20 +352,76 @@ def test_interruptions_from_slot_starts(study, make_study):
     assert devs and devs[0].severity == VIOLATION and "never logged" in devs[0].message
 
 
+def _append_as_older_mpreg(study, records: list[dict]) -> list[dict]:
+    """Append trials through the raw SQLite connection the way ``Ledger.append_trials`` wrote
+    them before e0d85e6 (which added the rehearsal-slot refusal and nothing else to it): each
+    record validated by ``validate_trial`` against the protocol's names, its checkpoint's id
+    looked up, chained on the head by ``trial_hash`` over ``HASHED_COLUMNS``, inserted in one
+    ``BEGIN IMMEDIATE`` transaction. Returns each trial's id and hash, as ``append_trials``."""
+    import sqlite3
+
+    from mpreg.ledger import schema as S
+    from mpreg.ledger.chain import GENESIS, trial_hash
+    from mpreg.ledger.clock import utcnow
+    from mpreg.ledger.records import Vocabulary, validate_trial
+    from mpreg.ledger.version import software_version
+
+    con = sqlite3.connect(study.path, isolation_level=None)
+    try:
+        con.execute("PRAGMA foreign_keys = ON")
+        con.execute("BEGIN IMMEDIATE")
+        settings, conditions = con.execute(
+            "SELECT settings_json, conditions_json FROM protocols ORDER BY id DESC LIMIT 1"
+        ).fetchone()
+        vocab = Vocabulary(tuple(json.loads(settings)), tuple(json.loads(conditions)))
+        head = con.execute("SELECT id, hash FROM trials ORDER BY id DESC LIMIT 1").fetchone()
+        next_id, prev = (head[0] + 1, head[1]) if head else (1, GENESIS)
+        columns = (*S.HASHED_COLUMNS, "prev_hash", "hash")
+        sql = f"INSERT INTO trials ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})"
+        now, added = utcnow(), []
+        for r in records:
+            rec = validate_trial(r, vocab, software_version())
+            (rec["checkpoint_id"],) = con.execute(
+                "SELECT id FROM checkpoints WHERE sha256 = ? AND setting = ?",
+                (rec.pop("_checkpoint_ref"), rec["setting"]),
+            ).fetchone()
+            rec["id"], rec["recorded_at"] = next_id, now
+            values = tuple(rec[c] for c in S.HASHED_COLUMNS)
+            h = trial_hash(prev, values)
+            con.execute(sql, (*values, prev, h))
+            added.append({"id": next_id, "hash": h, "slot_id": rec["slot_id"]})
+            next_id, prev = next_id + 1, h
+        con.execute("COMMIT")
+    finally:
+        con.close()
+    return added
+
+
 def test_slots_held_by_rehearsal_trials_are_not_interrupted_trials(make_study):
-    """A slot a rehearsal claimed, started and logged (``mpreg run --robot sim``, or every slot
-    of an ``mpreg rehearse`` scratch ledger) is reported as a rehearsal, not as a trial of the
-    study that was interrupted; a start with no trial at all still is one."""
+    """A slot a rehearsal claimed, started and logged is reported as a rehearsal, not as a trial
+    of the study that was interrupted; a start with no trial at all still is one. Since e0d85e6
+    the ledger refuses a rehearsal trial in a study slot (asserted here), so the legacy ledger
+    ``check`` must still judge (``mpreg run --robot sim`` logged such trials before) is built
+    by writing its rehearsal rows through the raw SQLite connection as the older mpreg's
+    ``append_trials`` wrote them (``_append_as_older_mpreg``), the hash chain intact: the
+    study's later trials chain on them through today's API and ``verify`` passes."""
     from mpreg.analysis.conformance import check
     from mpreg.ledger.claims import Claimant
+    from mpreg.ledger.records import InvalidRecordError
 
     st = make_study(protocol_text(**{"interruption.rule": "record"}))
     recs = st.records()
     for s in st.slots:  # each runner claims (and marks started) its slot before the rollout
         assert st.ledger.claim_slot(s["id"], Claimant.current())
     st.ledger.mark_started([st.slots[1]["id"]])  # a rehearsal killed, then rehearsed again
-    rehearsed = st.append([dict(r, runner="rehearsal") for r in recs[:2]])
+    legacy = [dict(r, runner="rehearsal") for r in recs[:2]]
+    with pytest.raises(InvalidRecordError, match="rehearsal trial cannot take a study slot"):
+        st.ledger.append_trials(legacy)  # today's API refuses to make such a ledger
+    assert st.ledger.count() == 0
+    rehearsed = _append_as_older_mpreg(st, legacy)
     st.append(recs[2:-1])  # the last slot's study trial was killed: never logged
+    assert st.ledger.verify().ok  # the legacy rows are chained like any other
+    assert [t["runner"] for t in st.ledger.trials()[:2]] == ["rehearsal", "rehearsal"]
     devs = check(st.ledger)
     interrupted = [d for d in devs if d.kind == "interruption"]
     last = st.slots[-1]["position"]

@@ -41,6 +41,7 @@ from mpreg.policy.frames import task_windows
 
 LAST = "last.pt"
 FINAL = "policy.pt"
+KEPT = "kept"  # evaluable checkpoints along a training (``keep_every``)
 
 
 @dataclass
@@ -266,6 +267,7 @@ def train(
     ledger_url: str | None = None,
     stop_after: int | None = None,
     deviations: list[str] | None = None,
+    keep_every: int | None = None,
 ) -> TrainResult:
     """Train one policy. ``demos_dir`` may also be an in-memory demonstration set.
 
@@ -274,6 +276,9 @@ def train(
     interruption would (for tests of resuming); no final checkpoint is written then.
     ``deviations`` (a locked protocol trained otherwise than it says) go into the meta and
     the registered config; without them the meta has no such key.
+    ``keep_every`` also keeps an evaluable checkpoint of the EMA weights every that many
+    iterations, ``out_dir/kept/policy-itNNNNNNN.pt`` (its meta's ``iterations`` is where it
+    was kept), for a cost-competence curve along one training (`bench/cost_competence.py`).
     """
     import torch
 
@@ -401,6 +406,11 @@ def train(
                     bar.update(task, loss=f"loss {rec['loss']:.4f}")
             if bar is not None:
                 bar.update(task, completed=done)
+            if keep_every and done % keep_every == 0 and done < cfg.iterations:
+                kept = run_meta(prep, cfg, setting, int(seed), weights, history)
+                kept["iterations"], kept["kept_of"] = done, int(cfg.iterations)
+                (out / KEPT).mkdir(exist_ok=True)
+                save_policy(out / KEPT / f"policy-it{done:07d}.pt", ema.model, kept)
             if done % cfg.checkpoint_every == 0 or done == end:
                 save_state(done)
     finally:

@@ -257,13 +257,13 @@ def _caption(fig, text: str, width: int = 160) -> None:
     fig._mpreg_caption_artist = art
 
 
-def _layout(fig, top_in: float, bottom_in: float) -> None:
+def _layout(fig, top_in: float, bottom_in: float, w_pad: float = 3.0) -> None:
     """tight_layout inside the band the title, context and caption leave (the suptitle is
     kept out of the layout: its band is top_in)."""
     h = fig.get_figheight()
     if fig._suptitle is not None:
         fig._suptitle.set_in_layout(False)
-    fig.tight_layout(rect=(0, bottom_in / h, 1, 1 - top_in / h))
+    fig.tight_layout(rect=(0, bottom_in / h, 1, 1 - top_in / h), w_pad=w_pad)
 
 
 def fig2(

@@ -604,11 +604,32 @@ def save_with_svg(fig, out_dir: str | Path, stem: str) -> tuple[list[Path], str]
     p = out_dir / f"{stem}.svg"
     p.write_bytes(text.encode("utf-8"))
     paths.append(p)
-    art = getattr(fig, "_mpreg_caption_artist", None)
-    if art is not None:  # the HTML report prints the caption once, as text under the figure
-        text = svg_text(fig)
+    if getattr(fig, "_mpreg_caption_artist", None) is not None:
+        # the HTML report prints the caption once, as text under the figure
+        cut = _without_group(text, CAPTION_GID)
+        text = cut if cut is not None else svg_text(fig)
     start = text.find("<svg")
     return paths, text[start:] if start >= 0 else text
+
+
+def _without_group(svg: str, gid: str) -> str | None:
+    """The SVG text without the ``<g id="gid">`` element (balanced on its nested groups), so
+    the page's inline copy needs no second render; None when it is not found as expected."""
+    start = svg.find(f'<g id="{gid}">')
+    if start < 0:
+        return None
+    depth, i = 0, start
+    for m in re.finditer(r"<g[\s>]|</g>", svg[start:]):
+        depth += -1 if m.group(0) == "</g>" else 1
+        if depth == 0:
+            i = start + m.end()
+            line = svg.rfind("\n", 0, start) + 1
+            if not svg[line:start].strip():  # the element's own lines, indentation and all
+                start = line
+                if svg.startswith("\n", i):
+                    i += 1
+            return svg[:start] + svg[i:]
+    return None
 
 
 # A fixed salt for the SVG element ids (random per process otherwise), so the same figure

@@ -163,3 +163,18 @@ def test_html_verdict_first_caption_once_figures_after_tables(v3, tmp_path):
     assert "sqlite://" not in page and str(tmp_path) not in page
     assert H.escape("the study's ledger (v3.db, head 960:") in page
     assert "sqlite://" not in (tmp_path / "report.md").read_text()
+
+
+def test_inline_svg_is_the_file_without_its_caption_group(tmp_path):
+    """The page's copy is the file's SVG minus the caption group only (balanced cut), and
+    the same as rendering the figure with its caption hidden."""
+    from mpreg.analysis.counts import from_paper
+
+    doc = R.build(from_paper())
+    fig = F.fig2(doc["settings"], paper=True, context=F.context_line(doc))
+    _, inline = F.save_with_svg(fig, tmp_path, "f")
+    whole = (tmp_path / "f.svg").read_text()
+    assert f'id="{F.CAPTION_GID}"' in whole and f'id="{F.CAPTION_GID}"' not in inline
+    assert inline.count("<g") == inline.count("</g>")
+    assert inline == F.svg_text(fig)
+    F.close(fig)

@@ -261,6 +261,7 @@ def _layout(fig, top_in: float, bottom_in: float, w_pad: float = 3.0) -> None:
     """tight_layout inside the band the title, context and caption leave (the suptitle is
     kept out of the layout: its band is top_in)."""
     h = fig.get_figheight()
+    fig._mpreg_caption_band_in = bottom_in  # what the page's inline copy crops (no caption)
     if fig._suptitle is not None:
         fig._suptitle.set_in_layout(False)
     fig.tight_layout(rect=(0, bottom_in / h, 1, 1 - top_in / h), w_pad=w_pad)
@@ -607,9 +608,22 @@ def save_with_svg(fig, out_dir: str | Path, stem: str) -> tuple[list[Path], str]
     if getattr(fig, "_mpreg_caption_artist", None) is not None:
         # the HTML report prints the caption once, as text under the figure
         cut = _without_group(text, CAPTION_GID)
-        text = cut if cut is not None else svg_text(fig)
+        text = _crop_bottom(cut, fig) if cut is not None else svg_text(fig)
     start = text.find("<svg")
     return paths, text[start:] if start >= 0 else text
+
+
+def _crop_bottom(svg: str, fig) -> str:
+    """The inline SVG less the caption's band at the bottom (its height and viewBox cut by
+    the band, in points), so the page shows no blank strip where the caption was drawn."""
+    band = getattr(fig, "_mpreg_caption_band_in", None)
+    m = re.search(r'height="([0-9.]+)pt" viewBox="0 0 ([0-9.]+) ([0-9.]+)"', svg)
+    if not band or m is None:
+        return svg
+    h = float(m.group(1))
+    new_h = max(1.0, h - 72.0 * band + 4.0)
+    repl = f'height="{new_h:.6g}pt" viewBox="0 0 {m.group(2)} {new_h:.6g}"'
+    return svg[: m.start()] + repl + svg[m.end() :]
 
 
 def _without_group(svg: str, gid: str) -> str | None:
@@ -662,6 +676,8 @@ def svg_text(fig) -> str:
         if art is not None:
             art.set_visible(True)
     text = buf.getvalue()
+    if art is not None:
+        text = _crop_bottom(text, fig)
     start = text.find("<svg")
     return text[start:] if start >= 0 else text
 

@@ -874,7 +874,7 @@ def html_report(doc: Mapping[str, Any], svgs: Sequence[tuple[str, str]] = (),
     style = (
         "body{font-family:system-ui,sans-serif;max-width:60rem;margin:2rem auto;padding:0 1rem}"
         "table{border-collapse:collapse;margin:.5rem 0}td,th{border:1px solid #ccc;"
-        "padding:.2rem .5rem;text-align:left;overflow-wrap:anywhere}figure{margin:1rem 0}"
+        "padding:.2rem .5rem;text-align:left;overflow-wrap:break-word}figure{margin:1rem 0}"
         "figure svg{max-width:100%;height:auto}figcaption{font-size:.9rem;color:#444}"
         ".tw{max-width:100%;overflow-x:auto}li,p{overflow-wrap:anywhere}"
         "#verdict{border-left:4px solid #1f4e79;padding-left:.8rem}"

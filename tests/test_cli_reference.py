@@ -1,4 +1,4 @@
-"""The README's CLI reference is the commands' own `--help` (regenerate it if this fails)."""
+"""docs/cli.md is the commands' own `--help` (regenerate it if this fails)."""
 
 from __future__ import annotations
 
@@ -6,19 +6,21 @@ from pathlib import Path
 
 from mpreg.cli.reference import END, START, render, splice
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "docs" / "cli.md"
+README = ROOT / "README.md"
 
 
-def test_readme_cli_reference_in_sync():
-    text = README.read_text()
+def test_cli_reference_in_sync():
+    text = REFERENCE.read_text()
     assert START in text and END in text
     assert splice(text, render()) == text, (
-        "README CLI reference is stale: run `python -m mpreg.cli.reference README.md`"
+        "docs/cli.md is stale: run `python -m mpreg.cli.reference docs/cli.md`"
     )
 
 
 def test_every_command_documented():
-    block = README.read_text().split(START, 1)[1].split(END, 1)[0]
+    block = REFERENCE.read_text().split(START, 1)[1].split(END, 1)[0]
     for cmd in (
         "mpreg ledger import",
         "mpreg report",
@@ -29,3 +31,13 @@ def test_every_command_documented():
         "mpreg quickstart",
     ):
         assert f"#### `{cmd}`" in block, cmd
+
+
+def test_readme_is_short_and_points_at_the_docs():
+    """The README stays a newcomer's page (<= 400 lines); the references live in docs/."""
+    text = README.read_text()
+    assert len(text.splitlines()) <= 400
+    assert START not in text
+    for doc in ("docs/README.md", "docs/cli.md", "docs/ledger.md", "docs/architecture.md"):
+        assert doc in text, doc
+        assert (ROOT / doc).is_file(), doc

@@ -18,6 +18,12 @@ analysed except the rehearsals, which are never study evidence and are left out 
 under every scope. The rule is one SQL ``CASE`` expression over the ``trials`` table, so the
 report's aggregates (SQL, any size) and the verdict's and check's trial lists (Python) sort
 trials by the same text.
+
+A trial in scope that an ``exclude`` correction removes is counted apart
+(``excluded_by_correction``): ``analysed`` is the trials in scope after exclusions, the sum of
+the report's and the verdict's per-setting ``trials``, so that recorded = analysed +
+excluded_by_correction + every left-out count. (The per-trial label stays ``'analysed'`` for
+such a trial: the label says which scope it is in; corrections are applied after it.)
 """
 
 from __future__ import annotations
@@ -80,10 +86,11 @@ class Scope:
 
     mode: str  # "protocol": the locked protocol's trials; "all": every trial but rehearsals
     recorded: int  # trials in the ledger
-    analysed: int  # trials in scope (before exclusions by correction)
+    analysed: int  # trials in scope after exclusions by correction
     left_out: dict[str, int] = field(default_factory=dict)  # reason -> trials (non-zero only)
     protocol: dict[str, Any] | None = None  # id, title, version, sha256 (mode "protocol")
     case_sql: str | None = None  # the CASE expression (None: every trial, rehearsals too)
+    excluded_by_correction: int = 0  # trials in scope that an exclude correction removes
 
     @property
     def where_sql(self) -> str | None:
@@ -97,6 +104,7 @@ class Scope:
             "protocol": self.protocol,
             "recorded": self.recorded,
             "analysed": self.analysed,
+            "excluded_by_correction": self.excluded_by_correction,
             "left_out": [
                 {"reason": k, "trials": self.left_out[k], "why": REASONS[k]}
                 for k in REASONS
@@ -116,27 +124,48 @@ def describe(scope: dict[str, Any], hint: str | None = None) -> list[str]:
     """Lines for a scope dict (as `Scope.to_dict` gives it), for Markdown, HTML and tables;
     ``hint`` (e.g. `ALL_TRIALS_HINT`) is added to the first line of a protocol scope."""
     p = scope.get("protocol")
+    excluded = int(scope.get("excluded_by_correction") or 0)
     if scope["trials"] == "protocol" and p:
         head = (
             f"Analysed: the {scope['analysed']} trials of locked protocol {p['id']} "
             f"({p['title']} v{p['version']}, sha256 {p['sha256'][:12]}) out of "
             f"{scope['recorded']} in the ledger"
         )
-        if not scope["left_out"]:
+        if not scope["left_out"] and not excluded:
             head += "; none left out"
         lines = [head + (f" ({hint})." if hint else ".")]
         if p.get("registration"):
             lines.append(f"Preregistered at {p['registration']}.")
-    elif scope["left_out"]:
+    elif scope["left_out"] or excluded:
+        but = " and ".join(
+            w
+            for w, n in (("rehearsals", scope["left_out"]), ("exclusions by correction", excluded))
+            if n
+        )
         lines = [
-            f"Analysed: every trial in the ledger except rehearsals ({scope['analysed']} of "
+            f"Analysed: every trial in the ledger except {but} ({scope['analysed']} of "
             f"{scope['recorded']})."
         ]
     else:
         lines = [f"Analysed: every trial in the ledger ({scope['recorded']})."]
     for r in scope["left_out"]:
         lines.append(f"Left out: {r['trials']} trial(s) {r['why']} ({r['reason']}).")
+    if excluded:
+        lines.append(
+            f"Excluded by correction: {excluded} trial(s) in scope, removed by an exclude "
+            "correction (listed under corrections)."
+        )
     return lines
+
+
+def _excluded_in_scope(conn: Any, case_sql: str) -> int:
+    """How many trials in scope (``case_sql`` labels them analysed) an exclude correction
+    removes: the same rule the report's cells and the verdict's counts apply."""
+    sql = (
+        "SELECT COUNT(*) FROM trials WHERE id IN (SELECT trial_id FROM corrections "
+        f"WHERE action = 'exclude') AND ({case_sql}) = '{ANALYSED}'"
+    )
+    return int(conn.exec_driver_sql(sql).scalar() or 0)
 
 
 def trial_scope(ledger: Any, protocol_id: int | None = None, all_trials: bool = False) -> Scope:
@@ -156,7 +185,9 @@ def trial_scope(ledger: Any, protocol_id: int | None = None, all_trials: bool = 
                 or 0
             )
             left = {"rehearsal": rehearsals} if rehearsals else {}
-            return Scope("all", recorded, recorded - rehearsals, left, None, ALL_CASE_SQL)
+            gone = _excluded_in_scope(conn, ALL_CASE_SQL)
+            in_scope = recorded - rehearsals
+            return Scope("all", recorded, in_scope - gone, left, None, ALL_CASE_SQL, gone)
         from mpreg.ledger.protocol import locked_protocol
 
         lp = locked_protocol(ledger, protocol_id)
@@ -168,11 +199,12 @@ def trial_scope(ledger: Any, protocol_id: int | None = None, all_trials: bool = 
                 f"SELECT {case} AS scope, COUNT(*) FROM trials GROUP BY 1"
             )
         }
-    analysed = counts.pop(ANALYSED, 0)
+        gone = _excluded_in_scope(conn, case)
+    analysed = counts.pop(ANALYSED, 0) - gone
     info = {"id": lp.id, "title": p.title, "version": p.version, "sha256": lp.sha256}
     if p.identity.registration:  # only when stated: reports of other protocols unchanged
         info["registration"] = p.identity.registration
-    return Scope("protocol", recorded, analysed, counts, info, case)
+    return Scope("protocol", recorded, analysed, counts, info, case, gone)
 
 
 def protocol_case_sql(ledger: Any, lp: Any) -> str:

@@ -117,6 +117,31 @@ def test_corrections_of_left_out_trials_are_not_counted(study):
     assert every["corrections"]["excluded"] == 1 and len(every["corrections"]["listed"]) == 1
 
 
+def test_an_excluded_trial_is_not_counted_as_analysed(study):
+    """Issue 22 (5d): a trial in scope that an exclude correction removes is counted apart,
+    so the scope's analysed count is the sum of the settings' trials (report and verdict)."""
+    ids = [r["id"] for r in study.append(study.records(COUNTS))]
+    _free_trial(study)  # left out (unattached): recorded, never analysed
+    study.ledger.correct(ids[0], "exclude", "hardware_fault: gripper slipped", "op")
+    doc = _report(study.url)
+    v = verdict(study.ledger, allow_deviations=True)
+    for out, rows in ((doc["scope"], doc["settings"]), (v["scope"], v["settings"])):
+        assert out["analysed"] == len(ids) - 1 == sum(r["trials"] for r in rows)
+        assert out["excluded_by_correction"] == 1
+        left = sum(r["trials"] for r in out["left_out"])
+        assert out["recorded"] == out["analysed"] + out["excluded_by_correction"] + left
+    assert doc["scope"] == v["scope"]
+    assert doc["corrections"]["excluded"] == 1
+    md = R.markdown(doc)
+    assert f"the {len(ids) - 1} trials of locked protocol {study.pid}" in md
+    assert "Excluded by correction: 1 trial(s) in scope" in md
+    assert "none left out" not in md
+    every = _report(study.url, all_trials=True)
+    assert every["scope"]["excluded_by_correction"] == 1
+    assert every["scope"]["analysed"] == len(ids) == sum(r["trials"] for r in every["settings"])
+    assert "except exclusions by correction" in R.markdown(every)
+
+
 def test_motion_metrics_follow_the_scope(study):
     recs = study.records(COUNTS)
     for r in recs:
@@ -143,6 +168,7 @@ def test_a_ledger_without_protocol_analyses_every_trial(tmp_path, make_trial):
         "protocol": None,
         "recorded": 3,
         "analysed": 3,
+        "excluded_by_correction": 0,
         "left_out": [],
     }
     assert "Analysed: every trial in the ledger (3)." in R.markdown(doc)
@@ -238,6 +264,7 @@ def test_rehearsal_trials_are_left_out_of_a_ledger_without_protocol(tmp_path, ma
         "protocol": None,
         "recorded": 4,
         "analysed": 3,
+        "excluded_by_correction": 0,  # the excluded rehearsal is not in scope
         "left_out": [{"reason": "rehearsal", "trials": 1, "why": REASONS["rehearsal"]}],
     }
     assert _totals(doc["settings"]) == {"full": (0, 3)}  # the rehearsal's success is not in

@@ -90,6 +90,24 @@ def _latest_policies(ledger: Ledger, protocol) -> dict[tuple[str, int], str | No
     return out
 
 
+def train_hint(protocol) -> str:
+    """The command that trains a locked protocol's missing checkpoints: ``train --locked``
+    (the protocol's preset, weights and budget), with ``--demos`` only when mpreg does not
+    ship the pinned demonstrations (or nothing is pinned), so that following it trains what
+    the protocol declares, never the default preset."""
+    from mpreg.sim.demos import shipped_for_sha
+
+    design = protocol.design
+    if design.demos_pinned and shipped_for_sha(design.demos_sha256) is not None:
+        return "mpreg train --locked --ledger URL"
+    if design.demos_pinned:
+        return (
+            "mpreg train --locked --demos DIR --ledger URL, DIR holding the pinned "
+            f"demonstrations {design.demos_sha256[:12]}..."
+        )
+    return "mpreg train --locked --demos DIR --ledger URL"
+
+
 def resolve_checkpoints(
     ledger: Ledger, protocol, cells: set[tuple[str, int]] | None = None
 ) -> dict[tuple[str, int], dict[str, Any]]:
@@ -111,7 +129,7 @@ def resolve_checkpoints(
             if not found:
                 raise MpregError(
                     f"no checkpoint for setting {s.name!r}, training seed {seed} in the ledger "
-                    f"(train it: mpreg train --setting {s.name} --seed {seed} --ledger URL)"
+                    f"(train it: {train_hint(protocol)})"
                 )
             ck = found[-1]
             if not _weights_match(dict(s.weights), ck["weights"]):

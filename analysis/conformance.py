@@ -8,8 +8,8 @@ it. The kinds (documented in ``docs/protocol.md``):
 chain, protocol_tampered, amendment, no_schedule, schedule_mismatch, missing_trials,
 extra_trials, outside_schedule, slot_mismatch, out_of_order, pre_lock, superseded,
 unattached, checkpoint_setting, checkpoint_weights, checkpoint_demos, checkpoint_config,
-demos_unpinned, training_runs, criteria, condition_magnitudes, observation, interruption,
-inert_condition, correction_reason, exclusion, relabel, rehearsal.
+demos_unpinned, training_runs, training_mode, criteria, condition_magnitudes, observation,
+interruption, inert_condition, correction_reason, exclusion, relabel, rehearsal.
 
 A trial is *attached* to the protocol when its ``protocol_id`` is the protocol's or its
 ``slot_id`` is one of the protocol's slots; only attached trials are analysed.
@@ -699,6 +699,51 @@ def _check_training_runs(out: _Collector, ctx: _Context) -> None:
             )  # fmt: skip
 
 
+def _protocol_checkpoints(ctx: _Context) -> dict[int, list[int]]:
+    """The protocol's registered checkpoints -> their attached trials: those its trials ran,
+    and those `train --locked` would keep for one of its (setting, training seed) runs."""
+    runs = {(s.name, seed): dict(s.weights) for s in ctx.p.settings
+            for seed in ctx.p.design.training_seeds}  # fmt: skip
+    found = {cid: list(tids) for cid, tids in ctx.used.items()}
+    for cid, ck in ctx.checkpoints.items():
+        w = runs.get((ck["setting"], ck.get("training_seed")))
+        got = ck.get("weights") or {}
+        if (
+            w is not None
+            and not ck.get("external")
+            and all(k in got and _close(got[k], v) for k, v in w.items())
+        ):
+            found.setdefault(cid, [])
+    return found
+
+
+def _check_training_mode(out: _Collector, ctx: _Context) -> None:
+    """training_mode: each of the protocol's registered checkpoints was trained in its declared
+    mode (solo unless ``design.training_mode`` says ensemble; violation), and a training
+    deviation recorded in a checkpoint (``train --locked --deviation``) is shown (warning)."""
+    design = ctx.p.design
+    for cid, tids in sorted(_protocol_checkpoints(ctx).items()):
+        cfg = ctx.checkpoints[cid].get("config")
+        if not isinstance(cfg, dict):
+            continue  # no config recorded: checkpoint_config says so
+        mode = cfg.get("training_mode")
+        kind = mode.get("kind", "solo") if isinstance(mode, dict) else "solo"
+        size = int(mode.get("size") or 1) if isinstance(mode, dict) else 1
+        got = "solo" if kind == "solo" else f"{kind} {size}"
+        if kind != design.mode or (kind == "ensemble" and size > int(design.ensemble_size or 1)):
+            want = "solo" if design.mode == "solo" else f"ensemble of up to {design.ensemble_size}"
+            declared = "" if design.training_mode else " (design.training_mode not declared)"
+            out.add(
+                "training_mode", VIOLATION,
+                f"{ctx.label(cid)}: trained {got}, the protocol trains {want}{declared}", tids,
+            )  # fmt: skip
+        for reason in cfg.get("deviations") or ():
+            out.add(
+                "training_mode", WARNING,
+                f"{ctx.label(cid)}: trained with a recorded deviation: {reason}", tids,
+            )  # fmt: skip
+
+
 def _check_inert_condition(out: _Collector, ctx: _Context) -> None:
     """inert_condition: image-only conditions under state observations (declared: a warning;
     a state policy under an image protocol: a violation)."""
@@ -805,6 +850,7 @@ CHECKS: tuple[Callable[[_Collector, _Context], None], ...] = (
     _check_demos_unpinned,
     _check_checkpoint_config,
     _check_training_runs,
+    _check_training_mode,
     _check_inert_condition,
     _check_correction_reason,
     _check_exclusion,

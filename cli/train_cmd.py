@@ -40,14 +40,15 @@ def train_command(
         int, typer.Option("--workers", min=1, help="With --locked: trainings in parallel.")
     ] = 1,
     ensemble: Annotated[
-        int,
+        int | None,
         typer.Option(
             "--ensemble",
             min=1,
             help="With --locked: train up to K runs with the same loss terms as one batched "
-            "computation (each still its own run; recorded as ensemble K in each checkpoint).",
+            "computation (each still its own run; recorded as ensemble K in each checkpoint). "
+            "Default: the protocol's design.training_mode; another needs --deviation.",
         ),
-    ] = 1,
+    ] = None,
     executor: Annotated[
         str,
         typer.Option(
@@ -80,7 +81,7 @@ def train_command(
         typer.Option(
             "--deviation",
             help="With --locked: the reason for training otherwise than the protocol says "
-            "(--iterations or --preset); recorded in each checkpoint.",
+            "(--iterations, --preset or --ensemble); recorded in each checkpoint.",
         ),
     ] = None,
     preset: Annotated[
@@ -157,7 +158,7 @@ def train_command(
         note(training_progress(ledger, len(ids)))
         sys.stdout.write("".join(f"{i}\n" for i in ids))
         return
-    locked_only = {"--ensemble": ensemble != 1, "--executor": executor != "process",
+    locked_only = {"--ensemble": ensemble not in (None, 1), "--executor": executor != "process",
                    "--ray-address": ray_address is not None, "--reclaim": reclaim,
                    "--deviation": deviation is not None, "--workers": workers != 1}  # fmt: skip
     given = [name for name, on in locked_only.items() if on]

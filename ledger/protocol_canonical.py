@@ -65,6 +65,7 @@ def protocol_dict(p: Protocol) -> dict[str, Any]:
             "demos_sha256": p.design.demos_sha256,
             "observation": p.design.observation,
             "policy_preset": p.design.policy_preset,
+            **p.design.declared_mode(),  # optional, only when set: shipped hashes unchanged
         },
         "criteria": {
             "success": {

@@ -111,10 +111,28 @@ class Design:
     demos_sha256: str  # 64 hex digits, or "any" (unpinned: only for smoke runs)
     observation: str
     policy_preset: str
+    # optional: how the runs are trained ("solo" | "ensemble"); None = not declared (solo).
+    # Listed in the canonical text only when set, so protocols without it hash as before.
+    training_mode: str | None = None
+    ensemble_size: int | None = None  # with training_mode "ensemble": up to K runs per batch
 
     @property
     def demos_pinned(self) -> bool:
         return self.demos_sha256 != ANY_DEMOS
+
+    @property
+    def mode(self) -> str:
+        """The declared training mode, "solo" when the protocol does not declare one."""
+        return self.training_mode or "solo"
+
+    def declared_mode(self) -> dict[str, Any]:
+        """The optional training-mode keys that are set (for the canonical text)."""
+        out: dict[str, Any] = {}
+        if self.training_mode is not None:
+            out["training_mode"] = self.training_mode
+        if self.ensemble_size is not None:
+            out["ensemble_size"] = self.ensemble_size
+        return out
 
 
 @dataclass(frozen=True)

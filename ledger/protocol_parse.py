@@ -370,6 +370,7 @@ def _conditions(root: _Table) -> tuple[Condition, ...]:
 SCHEDULE_SLOTS_MAX = 1_000_000
 TRAINING_RUNS_MAX = 10_000
 DEMONSTRATIONS_MAX = 1_000_000
+TRAINING_MODES = ("solo", "ensemble")
 
 
 def _design(root: _Table) -> Design:
@@ -391,6 +392,18 @@ def _design(root: _Table) -> Design:
     demos_hash = des_t.str("demos_sha256", ANY_DEMOS).strip().lower() or ANY_DEMOS
     if demos_hash != ANY_DEMOS and not _HEX64.match(demos_hash):
         raise _err(des_t.key("demos_sha256"), 'must be 64 hex digits or "any"')
+    # optional (absent: solo, and absent from the canonical text as before it existed)
+    has_mode = des_t.has("training_mode")
+    mode = des_t.str("training_mode", choices=TRAINING_MODES) if has_mode else None
+    size = (
+        des_t.int("ensemble_size", minimum=2, maximum=TRAINING_RUNS_MAX)
+        if des_t.has("ensemble_size")
+        else None
+    )
+    if mode == "ensemble" and size is None:
+        raise _err(des_t.key("ensemble_size"), 'missing (required with training_mode = "ensemble")')
+    if size is not None and mode != "ensemble":
+        raise _err(des_t.key("ensemble_size"), 'only applies with training_mode = "ensemble"')
     design = Design(
         trials_per_cell=des_t.int("trials_per_cell", minimum=1, maximum=SCHEDULE_SLOTS_MAX),
         training_runs_per_setting=runs,
@@ -399,6 +412,8 @@ def _design(root: _Table) -> Design:
         demos_sha256=demos_hash,
         observation=des_t.str("observation", choices=OBSERVATIONS),
         policy_preset=des_t.str("policy_preset"),
+        training_mode=mode,
+        ensemble_size=size,
     )
     des_t.done()
     return design

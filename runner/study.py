@@ -50,6 +50,31 @@ def run_training_job(job: TrainingJob) -> list[Any]:
     return train_ensemble(job.cfg, job.demos, members, progress=job.progress, deviations=dev)
 
 
+def mode_name(size: int) -> str:
+    """A training mode as the protocol and the messages name it: solo, or ensemble K."""
+    return "solo" if size <= 1 else f"ensemble {size}"
+
+
+def locked_ensemble(
+    protocol: Any, ensemble: int | None, deviation: str | None, deviations: list[str]
+) -> int:
+    """The ensemble size to train a locked protocol with: its declared ``design.training_mode``
+    (solo when it declares none) unless ``ensemble`` asks for another, which is refused
+    without ``deviation`` and otherwise appended to ``deviations`` (recorded per checkpoint)."""
+    design = protocol.design
+    declared = int(design.ensemble_size or 1) if design.mode == "ensemble" else 1
+    if ensemble is None or ensemble == declared:
+        return declared
+    if not deviation:
+        raise MpregError(
+            f"the locked protocol trains {mode_name(declared)}, not {mode_name(ensemble)}: "
+            "drop --ensemble, or give --deviation REASON (recorded in each checkpoint; "
+            "replicate check reports it)"
+        )
+    deviations.append(f"{mode_name(ensemble)} instead of {mode_name(declared)}: {deviation}")
+    return ensemble
+
+
 def locked_config(
     protocol: Any,
     demos_dir: str | Path | None,
@@ -120,7 +145,7 @@ def train_protocol(
     progress: bool = True,
     on_done: Callable[[str, int, Any], None] | None = None,
     workers: int = 1,
-    ensemble: int = 1,
+    ensemble: int | None = None,
     executor: str = "process",
     ray_address: str | None = None,
     num_cpus: float = 1,
@@ -137,9 +162,11 @@ def train_protocol(
     Each run is claimed first (`ledger.training_claims`), so several trainers on one ledger
     share the work and train each run once; runs another live trainer holds are left to it.
     ``ensemble`` > 1 trains up to that many runs with the same loss terms as one batched
-    computation (`policy.ensemble`). ``executor``: ``process`` (a pool of ``workers``,
-    serial when 1), ``serial`` or ``ray`` (Ray tasks with ``num_cpus``/``num_gpus`` each, on
-    a local Ray instance or the cluster at ``ray_address``). Returns the registered ids in
+    computation (`policy.ensemble`); None: the protocol's ``design.training_mode`` (solo when
+    undeclared), and another is refused unless ``deviation`` (then recorded). ``executor``:
+    ``process`` (a pool of ``workers``, serial when 1), ``serial`` or ``ray`` (Ray tasks with
+    ``num_cpus``/``num_gpus`` each, on a local Ray instance or the cluster at
+    ``ray_address``). Returns the registered ids in
     protocol order (settings, then runs), leaving out runs others still hold.
     ``demos_dir`` None: the shipped copy of the protocol's pinned demonstrations (data/demos/).
     """
@@ -149,13 +176,14 @@ def train_protocol(
     from mpreg.ledger.training_claims import claim_training
     from mpreg.policy.train import register
 
-    if ensemble < 1:
+    if ensemble is not None and ensemble < 1:
         raise MpregError("--ensemble must be at least 1")
     with Ledger.open(ledger_url) as lg:
         locked = locked_protocol(lg)
     protocol = locked.protocol
     cfg, deviations, demos_dir = locked_config(protocol, demos_dir, preset_name, iterations,
                                                device, deviation)  # fmt: skip
+    ensemble = locked_ensemble(protocol, ensemble, deviation, deviations)
     me = claimant or Claimant.current()
     runs = [(s.name, protocol.training_seed(run), dict(s.weights))
             for run in range(protocol.design.training_runs_per_setting)

@@ -133,7 +133,9 @@ def test_killed_trainer_loses_nothing_and_the_next_resumes_it(ledger_url, demos,
 
 
 def test_ensembles_claim_each_member(ledger_url, demos, tmp_path):
-    pid = _locked(ledger_url, **TWO_RUNS)
+    # the protocol declares the mode trained (design.training_mode): --ensemble 2 agrees
+    mode = 'policy_preset = "smoke"\ntraining_mode = "ensemble"\nensemble_size = 2'
+    pid = _locked(ledger_url, **TWO_RUNS, **{'policy_preset = "smoke"': mode})
     ids = train_protocol(ledger_url, demos, tmp_path / "ck", iterations=3, deviation="test",
                          ensemble=2, progress=False)  # fmt: skip
     assert len(ids) == 10

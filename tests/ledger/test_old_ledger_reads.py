@@ -18,7 +18,7 @@ from mpreg.cli.main import app
 from mpreg.ledger.store import Ledger
 
 FIXTURES = Path(__file__).parent / "fixtures"
-OLD = (1, 2, 3, 4, 5)
+OLD = (1, 2, 3, 4, 5, 6)
 
 # the fixtures' locked protocol text is "old protocol text\n" (make_old_ledger.py), not TOML:
 # the commands that need the protocol's content refuse it, on an upgraded copy just the same

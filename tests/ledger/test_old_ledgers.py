@@ -23,7 +23,7 @@ from mpreg.ledger.errors import OutdatedLedgerError, UnverifiedLedgerError
 from mpreg.ledger.store import Ledger
 
 FIXTURES = Path(__file__).parent / "fixtures"
-OLD = (1, 2, 3, 4, 5)
+OLD = (1, 2, 3, 4, 5, 6)
 
 
 def _copy(tmp_path: Path, version: int) -> tuple[str, Path]:

@@ -45,6 +45,8 @@ class Dataset:
     ledger: Any = None  # the open Ledger (for trial-level metrics), ledger input only
     metric_counts: dict[str, int] = field(default_factory=dict)  # non-null values per metric
     scope: Any = None  # ledger input: the analysed trials (`mpreg.analysis.scope.Scope`)
+    # the ledger as the report names it (masked URL); an archive's copy names its original
+    ledger_display: str | None = None
 
 
 # ---------------------------------------------------------------- validation

@@ -123,7 +123,8 @@ def build(ds: Dataset, confidence: float = 0.95, mediation: bool = False) -> dic
         from mpreg.analysis.figures import _basename
         from mpreg.ledger.errors import display_url
 
-        doc["source"]["ledger_name"] = _basename(display_url(ds.ledger.url))
+        shown = ds.ledger_display or display_url(ds.ledger.url)
+        doc["source"]["ledger_name"] = _basename(shown)
         doc["source"]["ledger_head"] = ds.ledger.quoted_head()
     if doc["factorial"] is None:
         doc["notes"].append(

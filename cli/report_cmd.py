@@ -116,6 +116,7 @@ def register(app: App) -> None:
                 stack.close()
                 raise
             ds.source = ds.source.replace(display_url(arc.url), arc.source, 1)
+            ds.ledger_display = arc.source
         else:
             ds = C.from_ledger(ledger, all_trials=all_trials)
         n = sum(int(r["trials"]) for r in ds.settings)

@@ -117,7 +117,7 @@ def compare(
     cells: Sequence[Mapping[str, Any]], pair: Mapping[str, Any], confidence: float = 0.95
 ) -> dict[str, Any]:
     """CR2 log odds ratio (treatment vs control) for one preregistered pair."""
-    from scipy.stats import t as t_dist
+    from mpreg.analysis.intervals import t_log_odds
 
     tname, cname = str(pair["treatment"]), str(pair["control"])
     alt = str(pair.get("alternative") or "two-sided")
@@ -154,23 +154,6 @@ def compare(
     V = cr2_vcov(X, k, n, mu, g)[0]
     est, se = float(beta[0, 1]), float(math.sqrt(V[1, 1]))
     df = runs_t + runs_c - 2
-    q = float(t_dist.ppf(0.5 + confidence / 2, df))
-    tstat = est / se
-    p = {"larger": t_dist.sf(tstat, df), "smaller": t_dist.cdf(tstat, df)}.get(
-        alt, 2 * t_dist.sf(abs(tstat), df)
-    )
-    out.update(
-        {
-            "estimated": True,
-            "log_odds_ratio": est,
-            "se": se,
-            "low": est - q * se,
-            "high": est + q * se,
-            "odds_ratio": math.exp(est),
-            "t": tstat,
-            "df": df,
-            "p_value": float(p),
-            "runs": runs_t + runs_c,
-        }
-    )
+    out.update(t_log_odds(est, se, df, confidence, alt))
+    out["runs"] = runs_t + runs_c
     return out

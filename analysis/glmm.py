@@ -189,7 +189,7 @@ def glmm(
 
     ``cells`` are run x condition counts (setting, condition, checkpoint_id, successes,
     trials; corrections applied); settings without trials are left out."""
-    from scipy.stats import t as t_dist
+    from mpreg.analysis.intervals import t_log_odds
 
     present = [s for s in settings if any(c["setting"] == s and c["trials"] for c in cells)]
     conds = [x for x in conditions if any(c["condition"] == x and c["trials"] for c in cells)]
@@ -225,7 +225,6 @@ def glmm(
             "conditions": conds,
         }
     )
-    q = float(t_dist.ppf(0.5 + confidence / 2, df))
     for pair in pairs:
         tname, cname = str(pair["treatment"]), str(pair["control"])
         alt = str(pair.get("alternative") or "two-sided")
@@ -244,22 +243,6 @@ def glmm(
         c[present.index(tname)], c[present.index(cname)] = 1.0, -1.0
         est = float(c @ f["beta"])
         se = float(math.sqrt(c @ f["cov"] @ c))
-        tstat = est / se
-        p = {"larger": t_dist.sf(tstat, df), "smaller": t_dist.cdf(tstat, df)}.get(
-            alt, 2 * t_dist.sf(abs(tstat), df)
-        )
-        row.update(
-            {
-                "estimated": True,
-                "log_odds_ratio": est,
-                "se": se,
-                "low": est - q * se,
-                "high": est + q * se,
-                "odds_ratio": math.exp(est),
-                "t": tstat,
-                "df": df,
-                "p_value": float(p),
-            }
-        )
+        row.update(t_log_odds(est, se, df, confidence, alt))
         out["comparisons"].append(row)
     return out

@@ -92,3 +92,29 @@ def score_test_p(k1: int, n1: int, k2: int, n2: int) -> float:
         res = test_proportions_2indep(k1, n1, k2, n2, method="score", compare="diff")
     p = float(res.pvalue)
     return 1.0 if math.isnan(p) else min(1.0, max(0.0, p))
+
+
+def t_log_odds(est: float, se: float, df: float, confidence: float, alt: str) -> dict:
+    """A log odds ratio read on a t(df) reference: interval, odds ratio, t and the p of ``alt``.
+
+    ``alt`` is "larger", "smaller" or two-sided (anything else); one shape for the run-level
+    models (CR2 and the GLMM), so their rows read alike.
+    """
+    from scipy.stats import t as t_dist
+
+    q = float(t_dist.ppf(0.5 + confidence / 2, df))
+    tstat = est / se
+    p = {"larger": t_dist.sf(tstat, df), "smaller": t_dist.cdf(tstat, df)}.get(
+        alt, 2 * t_dist.sf(abs(tstat), df)
+    )
+    return {
+        "estimated": True,
+        "log_odds_ratio": est,
+        "se": se,
+        "low": est - q * se,
+        "high": est + q * se,
+        "odds_ratio": math.exp(est),
+        "t": tstat,
+        "df": df,
+        "p_value": float(p),
+    }

@@ -56,6 +56,7 @@ from mpreg.policy.train import (
     register,
     run_key,
     run_meta,
+    training_bar,
 )
 
 
@@ -424,30 +425,8 @@ def _clip_per_member(stacked: Sequence[Any], max_norm: float) -> None:
 
 
 def _progress_bar(progress: bool, members: Sequence[Member], total: int, start: int) -> Any:
-    """A stderr progress bar for the ensemble (None without ``progress``)."""
+    """The ensemble's stderr progress bar, as a solo training's (None without ``progress``)."""
     if not progress:
         return None, None
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
     label = ", ".join(f"{m.setting} seed {m.seed}" for m in members)
-    bar = Progress(
-        TextColumn(f"train ensemble of {len(members)} ({label})"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[loss]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-        transient=False,
-    )
-    task = bar.add_task("train", total=total, completed=start, loss="")
-    bar.start()
-    return bar, task
+    return training_bar(f"train ensemble of {len(members)} ({label})", total, start)

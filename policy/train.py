@@ -256,6 +256,34 @@ def run_meta(
     }
 
 
+def training_bar(label: str, total: int, start: int) -> tuple[Any, Any]:
+    """The stderr progress bar of a training (solo or ensemble); plain lines when not a TTY."""
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from mpreg.runner.console_progress import progress_bar  # plain lines in a log
+
+    bar = progress_bar(
+        TextColumn(label),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[loss]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=False,
+    )
+    task = bar.add_task("train", total=total, completed=start, loss="")
+    bar.start()
+    return bar, task
+
+
 def train(
     cfg: TrainConfig,
     demos_dir: str | Path | DemoSet,
@@ -347,31 +375,9 @@ def train(
     n = len(win.obs)
     end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
 
-    bar = None
+    bar = task = None
     if progress:
-        from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        from mpreg.runner.console_progress import progress_bar  # plain lines in a log
-
-        bar = progress_bar(
-            TextColumn(f"train {setting} seed {seed}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[loss]}"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=Console(stderr=True),
-            transient=False,
-        )
-        task = bar.add_task("train", total=cfg.iterations, completed=start, loss="")
-        bar.start()
+        bar, task = training_bar(f"train {setting} seed {seed}", cfg.iterations, start)
 
     t0 = time.perf_counter()
     acc: dict[str, float] = {}

@@ -19,23 +19,31 @@ _ENVS: dict[str, Any] = {}
 _VERIFIED: set[tuple[str, str, int, int]] = set()  # (path, sha256, mtime_ns, size)
 
 
-def load_verified_policy(path: str, sha256: str, setting: str) -> Any:
-    """Load a checkpoint after checking its file hash and setting against the ledger's."""
-    from mpreg.policy.checkpoint import checkpoint_sha256, load_policy
+def _verify_checkpoint_file(path: str, sha256: str, cache: str) -> None:
+    """Check a checkpoint file's hash against the ledger's, once per file state (re-hashed
+    whenever its mtime or size changed; a changed file drops the ``cache`` entry built from it)."""
+    from mpreg.policy.checkpoint import checkpoint_sha256
 
     try:
         st = os.stat(path)
     except FileNotFoundError:
         raise MpregError(f"checkpoint file not found: {path}") from None
     key = (path, sha256, st.st_mtime_ns, st.st_size)
-    if key not in _VERIFIED:  # re-hash whenever the file changed since it was verified
+    if key not in _VERIFIED:
         actual = checkpoint_sha256(path)
         if actual != sha256:
             raise MpregError(
                 f"checkpoint {path} has sha256 {actual[:12]}, the ledger expects {sha256[:12]}"
             )
         _VERIFIED.add(key)
-        _POLICIES.pop(path, None)
+        _POLICIES.pop(cache, None)
+
+
+def load_verified_policy(path: str, sha256: str, setting: str) -> Any:
+    """Load a checkpoint after checking its file hash and setting against the ledger's."""
+    from mpreg.policy.checkpoint import load_policy
+
+    _verify_checkpoint_file(path, sha256, path)
     if path not in _POLICIES:
         policy = load_policy(path)
         if policy.meta.get("setting") != setting:
@@ -50,23 +58,10 @@ def load_verified_policy(path: str, sha256: str, setting: str) -> Any:
 def load_verified_foreign(factory: str, path: str, sha256: str) -> Any:
     """Build a foreign policy (``runner.policy_api``) from its checkpoint file after checking
     the file's hash against the ledger's (cached per factory and file, re-hashed on change)."""
-    from mpreg.policy.checkpoint import checkpoint_sha256
     from mpreg.runner.policy_api import build_policy
 
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise MpregError(f"checkpoint file not found: {path}") from None
-    key = (path, sha256, st.st_mtime_ns, st.st_size)
     cache = f"{factory}|{path}"
-    if key not in _VERIFIED:
-        actual = checkpoint_sha256(path)
-        if actual != sha256:
-            raise MpregError(
-                f"checkpoint {path} has sha256 {actual[:12]}, the ledger expects {sha256[:12]}"
-            )
-        _VERIFIED.add(key)
-        _POLICIES.pop(cache, None)
+    _verify_checkpoint_file(path, sha256, cache)
     if cache not in _POLICIES:
         _POLICIES[cache] = build_policy(factory, path)
     return _POLICIES[cache]

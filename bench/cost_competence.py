@@ -72,6 +72,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--seed0", type=int, default=CURVE_SEED0)
     ap.add_argument("--conditions", default="", help="comma-separated (default: all)")
     ap.add_argument("--compare-ensemble", action="store_true")
+    ap.add_argument(
+        "--log",
+        default=None,
+        help="JSON-lines file of measured points: those in it are reused, new ones appended "
+        "(an interrupted curve resumes without rolling anything out twice)",
+    )
     a = ap.parse_args(argv)
 
     import torch
@@ -90,9 +96,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
     out = Path(a.out) / a.preset
     lines: list[dict] = []
 
-    def emit(row: dict) -> None:
+    done: dict[tuple[int, int], dict] = {}
+    if a.log and Path(a.log).exists():
+        for line in Path(a.log).read_text().splitlines():
+            row = json.loads(line)
+            if "seed" in row and row.get("env_seed0") == a.seed0:
+                done[(row["seed"], row["iterations"])] = row
+
+    def emit(row: dict, log: bool = True) -> None:
         lines.append(row)
         print(json.dumps(row), flush=True)
+        if a.log and log:
+            with open(a.log, "a") as f:
+                f.write(json.dumps(row) + "\n")
 
     curve: dict[int, list[int]] = {}
     solo_final: dict[int, dict[str, list[int]]] = {}
@@ -102,11 +118,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
         kept = sorted((out / f"seed{seed}" / KEPT).glob("policy-it*.pt"))
         for path in [*kept, res.checkpoint]:
             its = cfg.iterations if path == res.checkpoint else int(path.stem.split("it")[1])
-            success = _evaluate(path, a)
+            if (seed, its) in done:
+                success = done[(seed, its)]["success"]
+                emit(done[(seed, its)], log=False)
+            else:
+                success = _evaluate(path, a)
+                emit({"seed": seed, "iterations": its, "env_seed0": a.seed0,
+                      "success": success, "total": _total(success),
+                      "checkpoint": str(path)})  # fmt: skip
             if path == res.checkpoint:
                 solo_final[seed] = success
-            emit({"seed": seed, "iterations": its, "env_seed0": a.seed0, "success": success,
-                  "total": _total(success), "checkpoint": str(path)})  # fmt: skip
             tot = curve.setdefault(its, [0, 0])
             tot[0] += _total(success)[0]
             tot[1] += _total(success)[1]
@@ -115,7 +136,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for its in sorted(curve):
         k, n = curve[its]
         emit({"iterations": its, "pooled_over_seeds": [k, n, *(round(x, 3)
-              for x in wilson(k, n))]})  # fmt: skip
+              for x in wilson(k, n))]}, log=False)  # fmt: skip
     if a.compare_ensemble:
         members = [Member("neither", s, out / f"ensemble-seed{s}", weights) for s in a.seeds]
         ens = train_ensemble(cfg, demos, members, progress=False)

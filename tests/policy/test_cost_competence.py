@@ -66,3 +66,24 @@ def test_curve_and_ensemble_comparison_at_smoke_size(tmp_path, capsys):
     assert set(cmp["run_rates"]) == {"solo", "ensemble"}
     meta = read_checkpoint(tmp_path / "smoke" / "ensemble-seed1" / "policy.pt")["meta"]
     assert meta["training_mode"] == {"kind": "ensemble", "size": 2, "member": 1}
+
+
+def test_an_interrupted_curve_resumes_from_its_log_without_rolling_out_twice(tmp_path, capsys):
+    mod = _script()
+    shipped = data_path("demos")
+    demos = next(p.parent for p in sorted(Path(shipped).glob("*/manifest.json")))
+    log = tmp_path / "curve.jsonl"
+    argv = [
+        "--preset", "smoke", "--iterations", "4", "--keep-every", "2", "--seeds", "0",
+        "--n", "1", "--conditions", "seen", "--protocol",
+        str(data_path("protocols", "smoke.toml")), "--demos", str(demos), "--out",
+        str(tmp_path), "--log", str(log),
+    ]  # fmt: skip
+    first = mod.main(argv)
+    logged = log.read_text()
+    assert [json.loads(x) for x in logged.splitlines()] == [r for r in first if "seed" in r]
+    calls = []
+    mod._evaluate = lambda path, a: calls.append(path)  # any rollout now would be recorded
+    second = mod.main(argv)
+    assert calls == [] and second == first and log.read_text() == logged
+    capsys.readouterr()

@@ -954,14 +954,15 @@ def build_figures(doc: Mapping[str, Any]) -> list[tuple[str, str, Any]]:
     return out
 
 
-def write(doc: Mapping[str, Any], out_dir: str | Path) -> list[Path]:
-    """Write report.md, report.html, report.json, the CSV tables and the figures."""
+def write(doc: Mapping[str, Any], out_dir: str | Path, figures: bool = True) -> list[Path]:
+    """Write report.md, report.html, report.json, the CSV tables and (unless ``figures`` is
+    False: the golden tests' fast path) the figures, which the pages then leave out."""
     from mpreg.analysis import figures as F
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    figs = build_figures(doc)
+    figs = build_figures(doc) if figures else []
     svgs = []
     for stem, caption, fig in figs:
         paths, svg = F.save_with_svg(fig, out, stem)

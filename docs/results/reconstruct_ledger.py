@@ -15,12 +15,16 @@ locked protocol again, so that `mpreg report` and `mpreg replicate verdict` can 
    each stamped with its quoted registration time;
 4. append each CSV trial to its slot, matched by (setting, condition, trial seed, training
    run of its checkpoint), in the schedule's order, with the run parameters the runner stores
-   (`protocol.run_params`); outcomes, metrics and times come from the CSV unchanged.
+   (`protocol.run_params`); outcomes, metrics and times come from the CSV unchanged, and the
+   trials' recorded time (one batch) is the latest ``ended_at`` in the CSV.
 
-It is not the original ledger: the chains are new and their heads differ from those quoted in
-ledger_head.txt / ledger_heads.txt (lock and registration times are today's, trial ids follow
-the schedule order). The analysis reads only outcomes, settings, conditions and checkpoints,
-which the CSV carries exactly. Usage (from the repository root):
+The ledger's clock is pinned for every write (the ledger's creation and the schedule: the lock
+time), so the same trials.csv always gives the same ledger and the same heads (the golden
+tests, tests/analysis/test_golden_report.py, rebuild it and compare today's outputs with the
+committed ones). It is not the original ledger: the chains are new and their heads differ
+from those quoted in ledger_head.txt / ledger_heads.txt (trial ids follow the schedule order,
+the recorded times are derived as above). The analysis reads only outcomes, settings,
+conditions and checkpoints, which the CSV carries exactly. Usage (from the repository root):
 
     .venv/bin/python docs/results/reconstruct_ledger.py OUT.db
 """
@@ -42,9 +46,7 @@ def reconstruct(
     """Write the reconstructed ledger at ``db_path`` (must not exist); returns its URL."""
     from mpreg.ledger.csvio import read_trial_csv
     from mpreg.ledger.errors import MpregError
-    from mpreg.ledger.protocol import load_protocol, lock, protocol_sha256
-    from mpreg.ledger.schedule import store_schedule
-    from mpreg.ledger.store import Ledger
+    from mpreg.ledger.protocol import load_protocol, protocol_sha256
 
     db_path = Path(db_path)
     if db_path.exists():
@@ -59,24 +61,40 @@ def reconstruct(
 
     from unittest import mock
 
+    clock = [status["protocol"]["locked_at"]]  # what the ledger's clock reads, pinned
+    with mock.patch("mpreg.ledger.store.utcnow", lambda: clock[0]):
+        return _write(db_path, protocol, runs, rows, clock)
+
+
+def _write(
+    db_path: Path,
+    protocol: Any,
+    runs: list[dict[str, Any]],
+    rows: list[dict[str, Any]],
+    clock: list[str],
+) -> str:
+    """Write the ledger under the pinned clock (``clock[0]`` is what ``utcnow`` returns)."""
+    from mpreg.ledger.errors import MpregError
+    from mpreg.ledger.protocol import lock
+    from mpreg.ledger.schedule import store_schedule
+    from mpreg.ledger.store import Ledger
+
     url = f"sqlite:///{db_path}"
     ledger = Ledger.init(url)
     try:
-        with mock.patch("mpreg.ledger.store.utcnow", lambda: status["protocol"]["locked_at"]):
-            locked = lock(ledger, protocol)
+        locked = lock(ledger, protocol)
         slots = store_schedule(ledger, locked.id, protocol)
         run_of: dict[str, int] = {}
         for r in sorted(runs, key=lambda r: r["checkpoint_id"]):
             s = protocol.setting(r["setting"])
-            stamp = r["registered_at"]
-            with mock.patch("mpreg.ledger.store.utcnow", lambda stamp=stamp: stamp):
-                ledger.register_checkpoint(
-                    r["sha256"], r["setting"], training_seed=int(r["training_seed"]),
-                    demos_sha256=protocol.design.demos_sha256, weights=dict(s.weights),
-                    config={"preset": protocol.design.policy_preset,
-                            "policy": {"obs_mode": protocol.design.observation},
-                            "reconstructed": "docs/results/reconstruct_ledger.py"},
-                )  # fmt: skip
+            clock[0] = r["registered_at"]
+            ledger.register_checkpoint(
+                r["sha256"], r["setting"], training_seed=int(r["training_seed"]),
+                demos_sha256=protocol.design.demos_sha256, weights=dict(s.weights),
+                config={"preset": protocol.design.policy_preset,
+                        "policy": {"obs_mode": protocol.design.observation},
+                        "reconstructed": "docs/results/reconstruct_ledger.py"},
+            )  # fmt: skip
             run_of[r["sha256"]] = int(r["training_run"])
         by_key: dict[tuple[str, str, int, int], dict[str, Any]] = {}
         for row in rows:
@@ -97,6 +115,7 @@ def reconstruct(
             )
         if by_key:
             raise MpregError(f"{len(by_key)} trials in trials.csv match no slot")
+        clock[0] = max(row["ended_at"] for row in rows)
         ledger.append_trials(records)
     except BaseException:
         ledger.engine.dispose()

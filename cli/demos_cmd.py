@@ -20,6 +20,14 @@ def record(
     condition: Annotated[str, typer.Option("--condition", help="Condition class.")] = "seen",
     obs_mode: Annotated[str, typer.Option("--obs-mode", help="state or image.")] = "state",
     image_size: Annotated[int, typer.Option("--image-size", help="Image side (px).")] = 96,
+    disturbance: Annotated[
+        float | None,
+        typer.Option(
+            "--disturbance",
+            help="Record the recovery demonstrator with DART-style disturbances of the "
+            "executed motion at this level (labels stay its commands; docs/sim.md).",
+        ),
+    ] = None,
     quiet: QuietOpt = False,
     progress: Annotated[  # the old spelling, kept working but not shown
         bool | None, typer.Option("--progress/--no-progress", hidden=True)
@@ -39,10 +47,11 @@ def record(
         obs_mode=obs_mode,
         image_size=image_size,
         progress=(not quiet) if progress is None else progress,
+        disturbance=disturbance,
     )
     tries = len(ds.attempts)
     note(f"wrote {len(ds)} episodes ({tries} attempts) to {out}")
-    shipped = shipped_for_recipe(n, seed, condition, obs_mode, image_size)
+    shipped = shipped_for_recipe(n, seed, condition, obs_mode, image_size, disturbance)
     if shipped is not None:
         cmp = compare_demos(ds, load_demos(shipped.path))
         note(f"compared with the shipped data/demos/{shipped.name} ({shipped.sha256[:12]}...): "

@@ -84,17 +84,32 @@ def record_demos(
     image_size: int = 96,
     progress: bool = False,
     env_overrides: dict[str, Any] | None = None,
+    disturbance: float | None = None,
 ) -> DemoDataset:
     """Record ``n`` successful scripted demonstrations into ``out_dir``.
 
     Attempt ``k`` uses episode seed ``seed * 100_000 + k``; failed attempts are not written
-    but are listed in ``meta["attempts"]``.
+    but are listed in ``meta["attempts"]``. ``disturbance`` = None records the scripted
+    teleoperator (`sim/scripted.py`, the shipped ``seen-n15-seed0`` recipe); a level >= 0
+    records the recovery demonstrator under DART-style disturbances of the executed motion at
+    that level (`sim/scripted_recovery.py`): the labels stay the demonstrator's commands.
     """
     from mpreg.sim.env import EnvConfig, InsertionEnv
     from mpreg.sim.scripted import ScriptedDemonstrator, run_episode
+    from mpreg.sim.scripted_recovery import (
+        Disturbance,
+        RecoveryDemonstrator,
+        run_disturbed_episode,
+    )
 
     if n < 1:
         raise MpregError("n must be >= 1")
+    spec = None
+    if disturbance is not None:
+        try:
+            spec = Disturbance(float(disturbance))
+        except ValueError as exc:
+            raise MpregError(str(exc)) from None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if any(out.glob(EPISODE_GLOB)) or (out / "meta.json").exists():
@@ -121,17 +136,24 @@ def record_demos(
                 raise MpregError(f"only {len(episodes)} successes in {k} attempts")
             ep_seed = seed * 100_000 + k
             k += 1
-            demo = ScriptedDemonstrator(ep_seed, policy_hz=cfg.policy_hz)
-            outcome, states, actions, images = run_episode(env, ep_seed, demo, record=True)
-            attempts.append(
-                {
-                    "seed": ep_seed,
-                    "success": outcome.success,
-                    "abort_reason": outcome.abort_reason,
-                    "phase_reached": outcome.phase_reached,
-                    "steps": len(actions),
-                }
-            )
+            if spec is None:
+                demo = ScriptedDemonstrator(ep_seed, policy_hz=cfg.policy_hz)
+                outcome, states, actions, images = run_episode(env, ep_seed, demo, record=True)
+            else:
+                demo = RecoveryDemonstrator(ep_seed, policy_hz=cfg.policy_hz)
+                outcome, states, actions, images = run_disturbed_episode(
+                    env, ep_seed, spec, demo, record=True
+                )
+            attempt = {
+                "seed": ep_seed,
+                "success": outcome.success,
+                "abort_reason": outcome.abort_reason,
+                "phase_reached": outcome.phase_reached,
+                "steps": len(actions),
+            }
+            if spec is not None:
+                attempt["recoveries"] = demo.recoveries
+            attempts.append(attempt)
             if not outcome.success:
                 continue
             arrays = {
@@ -169,6 +191,10 @@ def record_demos(
         "software": _software_version(),
         "dataset_sha256": sha,
     }
+    if spec is not None:
+        meta["demonstrator"] = "recovery"
+        meta["disturbance"] = asdict(spec)
+        meta["episode_recoveries"] = [a["recoveries"] for a in attempts if a["success"]]
     (out / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
     return DemoDataset(episodes=episodes, meta=meta, sha256=sha, path=out, attempts=attempts)
 
@@ -267,12 +293,19 @@ def shipped_for_sha(sha256: str) -> ShippedDemos | None:
 
 
 def shipped_for_recipe(
-    n: int, seed: int, condition: str = "seen", obs_mode: str = "state", image_size: int = 96
+    n: int,
+    seed: int,
+    condition: str = "seen",
+    obs_mode: str = "state",
+    image_size: int = 96,
+    disturbance: float | None = None,
 ) -> ShippedDemos | None:
-    """The shipped dataset recorded with these `record_demos` arguments, if any."""
+    """The shipped dataset recorded with these `record_demos` arguments, if any (a recipe
+    without ``disturbance`` is the undisturbed scripted teleoperator)."""
     want = {"n": n, "seed": seed, "condition": condition, "obs_mode": obs_mode}
     if obs_mode == "image":
         want["image_size"] = image_size
+    want["disturbance"] = None if disturbance is None else float(disturbance)
     for s in shipped_demos():
         if all(s.recipe.get(k) == v for k, v in want.items()):
             return s
@@ -410,6 +443,8 @@ def write_manifest(
     args += f" --obs-mode {recipe['obs_mode']}"
     if recipe["obs_mode"] == "image":
         args += f" --image-size {recipe['image_size']}"
+    if recipe.get("disturbance") is not None:
+        args += f" --disturbance {recipe['disturbance']:g}"
     man = {
         "format": SHIPPED_FORMAT,
         "name": name,

@@ -27,6 +27,7 @@ GOLDEN = Path(__file__).parent / "golden"
 
 SHIPPED_SHA256 = {
     "paper-replication.toml": "09b29ca26073be7b5dace24b1641199d69acccef31f64dbf0c8ac1987b5fd727",
+    "recovery-cpu.toml": "c3fb26566a6e821d3461c7e79d9ae2ec8efce4d284ff48f8d932e454b59a0c45",
     "sim-replication-cpu.toml": "bb5089162e5513c162d5d23cb9ad0deccd7ed200f0a1f28f22dbecf12187e4cb",
     "sim-replication-v3.toml": "6649d7a2b70249d343fae6af29f8d782f587463edad23e1d7042b3e3b60e3bc5",
     "smoke.toml": "3b3c8401411dff809619f837315b13d6058e610509634fab713122f25bf360cf",

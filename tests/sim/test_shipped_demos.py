@@ -40,7 +40,7 @@ V3_PIN = "96469f6c0a66c35442c87a91a5abd6e6f3daf1643b98a790229e5ec7fa70bf87"
 
 @pytest.fixture(scope="module")
 def shipped():
-    (s,) = shipped_demos()
+    (s,) = [s for s in shipped_demos() if s.name == "seen-n15-seed0"]
     return s
 
 
@@ -69,6 +69,7 @@ def test_shipped_dataset_is_what_its_manifest_says(shipped):
     assert man["command"].startswith("mpreg demos record --n 15 --seed 0")
     assert shipped_for_sha(shipped.sha256) == shipped
     assert shipped_for_recipe(15, 0) == shipped and shipped_for_recipe(14, 0) is None
+    assert shipped_for_recipe(15, 0, disturbance=1.0).name == "seen-recovery-n15-seed0"
 
 
 def test_recording_reproduces_the_shipped_dataset(shipped, recorded):

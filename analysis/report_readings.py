@@ -14,7 +14,7 @@ Table = tuple[list[str], list[list[str]]]
 
 
 def _p(p: float | None, digits: int = 3) -> str:
-    from mpreg.analysis.report import pval
+    from mpreg.analysis.report_tables import pval
 
     return pval(p, digits)
 

@@ -33,99 +33,119 @@ class ExecutorKind(str, Enum):
     ray = "ray"
 
 
+RunnerOpt = Annotated[RunnerKind, typer.Option("--runner", help="sim (MuJoCo) or real.")]
+WorkersOpt = Annotated[int, typer.Option(help="Sim worker processes (default: cores).")]
+ExecutorOpt = Annotated[ExecutorKind, typer.Option(help="Where sim trials run.")]
+RayAddressOpt = Annotated[
+    str | None, typer.Option(help="Ray cluster address (default: start a local one).")
+]
+LimitOpt = Annotated[int | None, typer.Option(help="Run at most this many slots.")]
+ReclaimOpt = Annotated[
+    bool,
+    typer.Option(
+        help="Take over slots claimed by runners on other hosts, stating that those "
+        "runners are gone (claims from this host are checked by process id)."
+    ),
+]
+SettingOpt = Annotated[str | None, typer.Option(help="Ad-hoc sweep: setting.")]
+ConditionOpt = Annotated[str | None, typer.Option(help="Ad-hoc sweep: condition.")]
+TrialsOpt = Annotated[int | None, typer.Option(help="Ad-hoc sweep: number of trials.")]
+CheckpointOpt = Annotated[
+    str | None, typer.Option(help="Ad-hoc sweep: checkpoint id, sha256 or file.")
+]
+SeedOpt = Annotated[int, typer.Option(help="Ad-hoc sweep: first trial seed.")]
+ManualOpt = Annotated[
+    bool, typer.Option(help="Real robot: log outcomes only (robot driven by other means).")
+]
+RobotHostOpt = Annotated[
+    str,
+    typer.Option(
+        "--robot-host",
+        "--robot",
+        help="AUBO controller address; `sim` (or sim://...) rehearses the real path "
+        "against the AUBO simulator (trials logged as runner `rehearsal`).",
+    ),
+]
+SimPacedOpt = Annotated[
+    bool, typer.Option(help="Simulator: hold the servo stream to wall-clock time.")
+]
+SimErrorOpt = Annotated[
+    float, typer.Option(help="Simulator: error of the measured socket positions (mm).")
+]
+SimInteractiveOpt = Annotated[
+    bool, typer.Option(help="Simulator: a person answers the prompts (not the script).")
+]
+CalibrationOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Real robot: calibration JSON (socket poses, gripper, camera); "
+        "default $MPREG_AUBO_CALIBRATION."
+    ),
+]
+OperatorOpt = Annotated[str | None, typer.Option(help="Who runs the trials (real robot).")]
+PolicyOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--policy",
+        help="A foreign policy factory, MODULE:FACTORY or FILE.py:FACTORY "
+        "(mpreg.runner.policy_api): run the locked schedule with the slots whose checkpoint "
+        "was registered for it under it; with --checkpoint FILE and --setting, register "
+        "that file first.",
+    ),
+]
+TrainingRunOpt = Annotated[
+    int, typer.Option(help="--policy --checkpoint: the training run the file is (0-based).")
+]
+DemosShaOpt = Annotated[
+    str | None,
+    typer.Option(help="--policy --checkpoint: sha256 of the demonstrations it was trained on."),
+]
+UnblindOpt = Annotated[
+    bool,
+    typer.Option(
+        "--unblind",
+        help="A blinded study: show successes per blinding code (progress and summary). "
+        "An interim look per arm: each trial this run logs records it in its note.",
+    ),
+]
+RecordVideoOpt = Annotated[
+    int,
+    typer.Option(
+        help="Film the first N trials this run logs (sim): each is replayed after the run "
+        "(`mpreg replay`), so what is logged is the same as without it."
+    ),
+]
+VideoDirOpt = Annotated[
+    str | None,
+    typer.Option(help="--record-video: where (default: videos/ beside a SQLite ledger)."),
+]
+
+
 def run(
-    runner: Annotated[RunnerKind, typer.Option("--runner", help="sim (MuJoCo) or real.")] = (
-        RunnerKind.sim
-    ),
-    workers: Annotated[int, typer.Option(help="Sim worker processes (default: cores).")] = 0,
-    executor: Annotated[ExecutorKind, typer.Option(help="Where sim trials run.")] = (
-        ExecutorKind.process
-    ),
-    ray_address: Annotated[
-        str | None, typer.Option(help="Ray cluster address (default: start a local one).")
-    ] = None,
-    limit: Annotated[int | None, typer.Option(help="Run at most this many slots.")] = None,
-    reclaim: Annotated[
-        bool,
-        typer.Option(
-            help="Take over slots claimed by runners on other hosts, stating that those "
-            "runners are gone (claims from this host are checked by process id)."
-        ),
-    ] = False,
-    setting: Annotated[str | None, typer.Option(help="Ad-hoc sweep: setting.")] = None,
-    condition: Annotated[str | None, typer.Option(help="Ad-hoc sweep: condition.")] = None,
-    trials: Annotated[int | None, typer.Option(help="Ad-hoc sweep: number of trials.")] = None,
-    checkpoint: Annotated[
-        str | None, typer.Option(help="Ad-hoc sweep: checkpoint id, sha256 or file.")
-    ] = None,
-    seed: Annotated[int, typer.Option(help="Ad-hoc sweep: first trial seed.")] = 0,
-    manual: Annotated[
-        bool, typer.Option(help="Real robot: log outcomes only (robot driven by other means).")
-    ] = False,
-    robot_host: Annotated[
-        str,
-        typer.Option(
-            "--robot-host",
-            "--robot",
-            help="AUBO controller address; `sim` (or sim://...) rehearses the real path "
-            "against the AUBO simulator (trials logged as runner `rehearsal`).",
-        ),
-    ] = "127.0.0.1",
-    sim_paced: Annotated[
-        bool, typer.Option(help="Simulator: hold the servo stream to wall-clock time.")
-    ] = False,
-    sim_calibration_error_mm: Annotated[
-        float, typer.Option(help="Simulator: error of the measured socket positions (mm).")
-    ] = 0.0,
-    sim_interactive: Annotated[
-        bool, typer.Option(help="Simulator: a person answers the prompts (not the script).")
-    ] = False,
-    calibration: Annotated[
-        str | None,
-        typer.Option(
-            help="Real robot: calibration JSON (socket poses, gripper, camera); "
-            "default $MPREG_AUBO_CALIBRATION."
-        ),
-    ] = None,
-    operator: Annotated[str | None, typer.Option(help="Who runs the trials (real robot).")] = (
-        None
-    ),
-    policy: Annotated[
-        str | None,
-        typer.Option(
-            "--policy",
-            help="A foreign policy factory, MODULE:FACTORY or FILE.py:FACTORY "
-            "(mpreg.runner.policy_api): run the locked schedule with the slots whose checkpoint "
-            "was registered for it under it; with --checkpoint FILE and --setting, register "
-            "that file first.",
-        ),
-    ] = None,
-    training_run: Annotated[
-        int, typer.Option(help="--policy --checkpoint: the training run the file is (0-based).")
-    ] = 0,
-    demos_sha256: Annotated[
-        str | None,
-        typer.Option(help="--policy --checkpoint: sha256 of the demonstrations it was trained on."),
-    ] = None,
-    unblind: Annotated[
-        bool,
-        typer.Option(
-            "--unblind",
-            help="A blinded study: show successes per blinding code (progress and summary). "
-            "An interim look per arm: each trial this run logs records it in its note.",
-        ),
-    ] = False,
-    record_video: Annotated[
-        int,
-        typer.Option(
-            help="Film the first N trials this run logs (sim): each is replayed after the run "
-            "(`mpreg replay`), so what is logged is the same as without it."
-        ),
-    ] = 0,
-    video_dir: Annotated[
-        str | None,
-        typer.Option(help="--record-video: where (default: videos/ beside a SQLite ledger)."),
-    ] = None,
+    runner: RunnerOpt = RunnerKind.sim,
+    workers: WorkersOpt = 0,
+    executor: ExecutorOpt = ExecutorKind.process,
+    ray_address: RayAddressOpt = None,
+    limit: LimitOpt = None,
+    reclaim: ReclaimOpt = False,
+    setting: SettingOpt = None,
+    condition: ConditionOpt = None,
+    trials: TrialsOpt = None,
+    checkpoint: CheckpointOpt = None,
+    seed: SeedOpt = 0,
+    manual: ManualOpt = False,
+    robot_host: RobotHostOpt = "127.0.0.1",
+    sim_paced: SimPacedOpt = False,
+    sim_calibration_error_mm: SimErrorOpt = 0.0,
+    sim_interactive: SimInteractiveOpt = False,
+    calibration: CalibrationOpt = None,
+    operator: OperatorOpt = None,
+    policy: PolicyOpt = None,
+    training_run: TrainingRunOpt = 0,
+    demos_sha256: DemosShaOpt = None,
+    unblind: UnblindOpt = False,
+    record_video: RecordVideoOpt = 0,
+    video_dir: VideoDirOpt = None,
     quiet: QuietOpt = False,
     fmt: FormatOpt = Format.json,
     ledger: LedgerOpt = DEFAULT_LEDGER,
@@ -134,96 +154,32 @@ def run(
     if record_video < 0 or (record_video and runner is not RunnerKind.sim):
         raise fail("--record-video takes a number of trials, 0 or more, and films sim trials")
     from mpreg.ledger.store import Ledger
-    from mpreg.runner.plan import plan_adhoc, plan_schedule
     from mpreg.runner.progress import RichProgress
-    from mpreg.runner.session import SessionInterrupted, run_plan, stop_notice, unblinding_note
+    from mpreg.runner.session import SessionInterrupted, run_plan, stop_notice
 
-    adhoc = [setting, condition, trials, checkpoint]
     with Ledger.open(ledger) as lg:
         if policy is not None:
             plan = _plan_foreign(lg, policy, checkpoint, setting, condition, trials, runner,
                                  training_run, demos_sha256, limit, reclaim)  # fmt: skip
-        elif any(v is not None for v in adhoc):
-            if any(v is None for v in adhoc):
-                raise fail(
-                    "an ad-hoc sweep needs --setting, --condition, --trials and --checkpoint"
-                )
-            plan = plan_adhoc(lg, setting, condition, trials, checkpoint, seed=seed)
         else:
-            plan = plan_schedule(lg, limit=limit, reclaim=reclaim)
-        if plan.other_policy:
-            note(
-                f"left out {plan.other_policy} pending slot(s) whose checkpoint runs under "
-                + ("another foreign policy" if policy else "a foreign policy (--policy)")
-            )
-        if not plan.specs and not plan.interrupted:
-            if plan.other_policy and not plan.held:
-                note(
-                    "nothing to run: "
-                    + (
-                        "no pending slot runs under this policy"
-                        if policy
-                        else "every pending slot runs under a foreign policy"
-                    )
-                )
-            elif plan.held:
-                note(f"nothing to run: {plan.held} pending slot(s) are held by other runners")
-            else:
-                note("nothing to run: every scheduled slot is logged")
+            plan = _plan(lg, setting, condition, trials, checkpoint, seed, limit, reclaim)
+        if _nothing_to_run(plan, policy):
             _emit_summary(fmt, {"logged": 0, "held": plan.held, "head": lg.quoted_head()})
             return
         if record_video and plan.blinded and not unblind:
             raise fail("--record-video on a blinded study shows outcomes per arm: add --unblind")
-        label = runner.value  # the trials' runner value ("rehearsal" against the simulator)
         if runner is RunnerKind.sim:
-            from mpreg.runner.executors import make_executor
-            from mpreg.runner.sim_trial import run_sim_trial
-
-            n = workers or os.cpu_count() or 1
-            ex = make_executor(executor.value, min(n, len(plan.specs) or 1), ray_address)
-            fn = run_sim_trial
+            label, ex, fn = _sim_trials(plan, workers, executor, ray_address)
         else:
-            from mpreg.runner.executors import SerialExecutor
-            from mpreg.runner.real import make_real_trial_fn
-            from mpreg.runner.sim_aubo import is_sim_host
-
-            ex = SerialExecutor()
-            if is_sim_host(robot_host):
-                from mpreg.runner.rehearsal import REHEARSAL, cli_trial_fn
-
-                label = REHEARSAL
-                if any(s.slot_id is not None for s in plan.specs) and not lg.is_rehearsal_ledger():
-                    raise fail(
-                        "a rehearsal against the simulator cannot take this study's slots (they "
-                        "would never get their real trial): `mpreg rehearse` runs them in a "
-                        "scratch ledger"
-                    )
-                fn = cli_trial_fn(lg, plan, manual, calibration, operator, sim_paced,
-                                  sim_calibration_error_mm, sim_interactive)  # fmt: skip
-            else:
-                fn = make_real_trial_fn(
-                    robot_host,
-                    manual=manual,
-                    blinded=plan.blinded,
-                    calibration=calibration,
-                    operator=operator,
-                )
-            # refuse a bad checkpoint or a missing calibration before any slot is marked
-            fn.preflight(plan.specs)
+            label, ex, fn = _real_trials(
+                lg, plan, robot_host, manual, calibration, operator,
+                sim_paced, sim_calibration_error_mm, sim_interactive,
+            )  # fmt: skip
             quiet = True  # the operator's prompts share stderr with the progress bar
         note(f"running {len(plan.specs)} trials ({label}, {type(ex).__name__})")
         # a blinded study shows no outcome per arm unless asked, and then says so in the ledger
         show_outcomes = not plan.blinded or unblind
-        trial_note = None
-        if plan.blinded and unblind:
-            from mpreg.ledger.claims import Claimant
-            from mpreg.ledger.clock import utcnow
-
-            trial_note = unblinding_note(plan.claimant or Claimant.current(), utcnow())
-            note("unblinded: successes per blinding code are shown; each trial logged now "
-                 "records that in its note")  # fmt: skip
-        elif plan.blinded:
-            note("blinded study: no outcomes are shown while it runs (--unblind to look)")
+        trial_note = _blinding_note(plan, unblind)
         progress = RichProgress(enabled=not quiet, show_outcomes=show_outcomes)
         try:
             summary = run_plan(lg, plan, ex, fn, progress, runner=label, trial_note=trial_note)
@@ -233,16 +189,7 @@ def run(
             close = getattr(fn, "close", None)
             if close is not None:
                 close()
-        films = None
-        if record_video:
-            from mpreg.runner.replay import default_video_dir, film_trials
-
-            where = video_dir or default_video_dir(ledger)
-            films = film_trials(lg, summary.trial_ids[:record_video], where, unblind=unblind)
-            for f in films:
-                note(f"video of trial {f['trial_id']}: {f['video']}" + (
-                    "" if f["reproduced"] else " -- replay NOT reproduced: "
-                    + "; ".join(f["differences"])))  # fmt: skip
+        films = _film(lg, ledger, summary, record_video, video_dir, unblind)
         head = lg.quoted_head()
     _emit_summary(fmt, {
         "logged": summary.logged,
@@ -260,6 +207,142 @@ def run(
     if stopped is not None:
         note(f"{stopped[1]}; rerun to continue")
         sys.exit(stopped[0])
+
+
+def _plan(
+    lg: Any,
+    setting: str | None,
+    condition: str | None,
+    trials: int | None,
+    checkpoint: str | None,
+    seed: int,
+    limit: int | None,
+    reclaim: bool,
+) -> Any:
+    """An ad-hoc sweep when any of its four options is given (then all four), else the
+    locked schedule's pending slots."""
+    from mpreg.runner.plan import plan_adhoc, plan_schedule
+
+    adhoc = [setting, condition, trials, checkpoint]
+    if any(v is not None for v in adhoc):
+        if any(v is None for v in adhoc):
+            raise fail("an ad-hoc sweep needs --setting, --condition, --trials and --checkpoint")
+        return plan_adhoc(lg, setting, condition, trials, checkpoint, seed=seed)
+    return plan_schedule(lg, limit=limit, reclaim=reclaim)
+
+
+def _nothing_to_run(plan: Any, policy: str | None) -> bool:
+    """Say what the plan leaves out and, when nothing is left to run, why; True then."""
+    if plan.other_policy:
+        note(
+            f"left out {plan.other_policy} pending slot(s) whose checkpoint runs under "
+            + ("another foreign policy" if policy else "a foreign policy (--policy)")
+        )
+    if plan.specs or plan.interrupted:
+        return False
+    if plan.other_policy and not plan.held:
+        note(
+            "nothing to run: "
+            + (
+                "no pending slot runs under this policy"
+                if policy
+                else "every pending slot runs under a foreign policy"
+            )
+        )
+    elif plan.held:
+        note(f"nothing to run: {plan.held} pending slot(s) are held by other runners")
+    else:
+        note("nothing to run: every scheduled slot is logged")
+    return True
+
+
+def _sim_trials(
+    plan: Any, workers: int, executor: ExecutorKind, ray_address: str | None
+) -> tuple[str, Any, Any]:
+    """(runner label, executor, trial function) for sim trials."""
+    from mpreg.runner.executors import make_executor
+    from mpreg.runner.sim_trial import run_sim_trial
+
+    n = workers or os.cpu_count() or 1
+    ex = make_executor(executor.value, min(n, len(plan.specs) or 1), ray_address)
+    return RunnerKind.sim.value, ex, run_sim_trial
+
+
+def _real_trials(
+    lg: Any,
+    plan: Any,
+    robot_host: str,
+    manual: bool,
+    calibration: str | None,
+    operator: str | None,
+    sim_paced: bool,
+    sim_calibration_error_mm: float,
+    sim_interactive: bool,
+) -> tuple[str, Any, Any]:
+    """(runner label, executor, trial function) for the real robot, or its rehearsal against
+    the AUBO simulator; a bad checkpoint or a missing calibration is refused here, before
+    any slot is marked."""
+    from mpreg.runner.executors import SerialExecutor
+    from mpreg.runner.real import make_real_trial_fn
+    from mpreg.runner.sim_aubo import is_sim_host
+
+    label = RunnerKind.real.value
+    if is_sim_host(robot_host):
+        from mpreg.runner.rehearsal import REHEARSAL, cli_trial_fn
+
+        label = REHEARSAL
+        if any(s.slot_id is not None for s in plan.specs) and not lg.is_rehearsal_ledger():
+            raise fail(
+                "a rehearsal against the simulator cannot take this study's slots (they "
+                "would never get their real trial): `mpreg rehearse` runs them in a "
+                "scratch ledger"
+            )
+        fn = cli_trial_fn(lg, plan, manual, calibration, operator, sim_paced,
+                          sim_calibration_error_mm, sim_interactive)  # fmt: skip
+    else:
+        fn = make_real_trial_fn(
+            robot_host,
+            manual=manual,
+            blinded=plan.blinded,
+            calibration=calibration,
+            operator=operator,
+        )
+    fn.preflight(plan.specs)
+    return label, SerialExecutor(), fn
+
+
+def _blinding_note(plan: Any, unblind: bool) -> str | None:
+    """The note every trial of an unblinded look at a blinded study carries (None otherwise),
+    and the line saying how outcomes are shown."""
+    if plan.blinded and unblind:
+        from mpreg.ledger.claims import Claimant
+        from mpreg.ledger.clock import utcnow
+        from mpreg.runner.session import unblinding_note
+
+        trial_note = unblinding_note(plan.claimant or Claimant.current(), utcnow())
+        note("unblinded: successes per blinding code are shown; each trial logged now "
+             "records that in its note")  # fmt: skip
+        return trial_note
+    if plan.blinded:
+        note("blinded study: no outcomes are shown while it runs (--unblind to look)")
+    return None
+
+
+def _film(
+    lg: Any, ledger: str, summary: Any, record_video: int, video_dir: str | None, unblind: bool
+) -> list[dict[str, Any]] | None:
+    """`--record-video N`: replay and film the first N trials this run logged (None: not asked)."""
+    if not record_video:
+        return None
+    from mpreg.runner.replay import default_video_dir, film_trials
+
+    where = video_dir or default_video_dir(ledger)
+    films = film_trials(lg, summary.trial_ids[:record_video], where, unblind=unblind)
+    for f in films:
+        note(f"video of trial {f['trial_id']}: {f['video']}" + (
+            "" if f["reproduced"] else " -- replay NOT reproduced: "
+            + "; ".join(f["differences"])))  # fmt: skip
+    return films
 
 
 def _plan_foreign(

@@ -11,123 +11,140 @@ import typer
 from mpreg.cli.common import App, ledger_url, note
 from mpreg.ledger.defaults import LEDGER_ENV
 
+DemosOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--demos",
+        help="Demonstration dataset directory (with --locked, default: the shipped copy of "
+        "the protocol's pinned dataset).",
+    ),
+]
+SettingOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--setting", help="Table I setting: full, jerk_only, curvature_only, neither, generic."
+    ),
+]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Training seed.")]
+LockedOpt = Annotated[
+    bool,
+    typer.Option(
+        "--locked",
+        help="Train every setting x training seed of the ledger's locked protocol, with "
+        "its weights and preset, and register each (needs --ledger).",
+    ),
+]
+WorkersOpt = Annotated[
+    int, typer.Option("--workers", min=1, help="With --locked: trainings in parallel.")
+]
+EnsembleOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--ensemble",
+        min=1,
+        help="With --locked: train up to K runs with the same loss terms as one batched "
+        "computation (each still its own run; recorded as ensemble K in each checkpoint). "
+        "Default: the protocol's design.training_mode; another needs --deviation.",
+    ),
+]
+ExecutorOpt = Annotated[
+    str,
+    typer.Option(
+        "--executor",
+        help="With --locked: where trainings run: process (a pool of --workers), serial, "
+        "or ray (Ray tasks; local Ray unless --ray-address).",
+    ),
+]
+RayAddressOpt = Annotated[
+    str | None,
+    typer.Option("--ray-address", help="With --executor ray: the cluster to join."),
+]
+NumCpusOpt = Annotated[
+    float,
+    typer.Option("--num-cpus", min=0.01, help="With --executor ray: CPUs per training task."),
+]
+NumGpusOpt = Annotated[
+    float,
+    typer.Option("--num-gpus", min=0, help="With --executor ray: GPUs per training task."),
+]
+ReclaimOpt = Annotated[
+    bool,
+    typer.Option(
+        "--reclaim",
+        help="With --locked: claim trainings held by trainers on other hosts (they are gone).",
+    ),
+]
+DeviationOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--deviation",
+        help="With --locked: the reason for training otherwise than the protocol says "
+        "(--iterations, --preset or --ensemble); recorded in each checkpoint.",
+    ),
+]
+PresetOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--preset",
+        help="smoke, cpu, cpu-object, cpu-image or paper (docs/policy.md; default cpu; "
+        "with --locked, the protocol's).",
+    ),
+]
+OutOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--out",
+        help="Output directory (default runs/<preset>/<setting>/seed<K>); "
+        "an interrupted run there is resumed.",
+    ),
+]
+RegisterLedgerOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--ledger",
+        envvar=LEDGER_ENV,
+        help="Register the checkpoint in this ledger URL or SQLite file (none given: not "
+        "registered).",
+        callback=ledger_url,
+    ),
+]
+IterationsOpt = Annotated[
+    int | None,
+    typer.Option("--iterations", min=1, help="Override the preset's iteration count."),
+]
+DeviceOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--device",
+        help="Override the preset's device (cpu, cuda); with --locked, recorded in each "
+        "checkpoint as a deviation.",
+    ),
+]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
+
 
 def train_command(
-    demos: Annotated[
-        Path | None,
-        typer.Option(
-            "--demos",
-            help="Demonstration dataset directory (with --locked, default: the shipped copy of "
-            "the protocol's pinned dataset).",
-        ),
-    ] = None,
-    setting: Annotated[
-        str | None,
-        typer.Option(
-            "--setting", help="Table I setting: full, jerk_only, curvature_only, neither, generic."
-        ),
-    ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Training seed.")] = None,
-    locked: Annotated[
-        bool,
-        typer.Option(
-            "--locked",
-            help="Train every setting x training seed of the ledger's locked protocol, with "
-            "its weights and preset, and register each (needs --ledger).",
-        ),
-    ] = False,
-    workers: Annotated[
-        int, typer.Option("--workers", min=1, help="With --locked: trainings in parallel.")
-    ] = 1,
-    ensemble: Annotated[
-        int | None,
-        typer.Option(
-            "--ensemble",
-            min=1,
-            help="With --locked: train up to K runs with the same loss terms as one batched "
-            "computation (each still its own run; recorded as ensemble K in each checkpoint). "
-            "Default: the protocol's design.training_mode; another needs --deviation.",
-        ),
-    ] = None,
-    executor: Annotated[
-        str,
-        typer.Option(
-            "--executor",
-            help="With --locked: where trainings run: process (a pool of --workers), serial, "
-            "or ray (Ray tasks; local Ray unless --ray-address).",
-        ),
-    ] = "process",
-    ray_address: Annotated[
-        str | None,
-        typer.Option("--ray-address", help="With --executor ray: the cluster to join."),
-    ] = None,
-    num_cpus: Annotated[
-        float,
-        typer.Option("--num-cpus", min=0.01, help="With --executor ray: CPUs per training task."),
-    ] = 1.0,
-    num_gpus: Annotated[
-        float,
-        typer.Option("--num-gpus", min=0, help="With --executor ray: GPUs per training task."),
-    ] = 0.0,
-    reclaim: Annotated[
-        bool,
-        typer.Option(
-            "--reclaim",
-            help="With --locked: claim trainings held by trainers on other hosts (they are gone).",
-        ),
-    ] = False,
-    deviation: Annotated[
-        str | None,
-        typer.Option(
-            "--deviation",
-            help="With --locked: the reason for training otherwise than the protocol says "
-            "(--iterations, --preset or --ensemble); recorded in each checkpoint.",
-        ),
-    ] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(
-            "--preset",
-            help="smoke, cpu, cpu-object, cpu-image or paper (docs/policy.md; default cpu; "
-            "with --locked, the protocol's).",
-        ),
-    ] = None,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            "--out",
-            help="Output directory (default runs/<preset>/<setting>/seed<K>); "
-            "an interrupted run there is resumed.",
-        ),
-    ] = None,
-    ledger: Annotated[
-        str | None,
-        typer.Option(
-            "--ledger",
-            envvar=LEDGER_ENV,
-            help="Register the checkpoint in this ledger URL or SQLite file (none given: not "
-            "registered).",
-            callback=ledger_url,
-        ),
-    ] = None,
-    iterations: Annotated[
-        int | None,
-        typer.Option("--iterations", min=1, help="Override the preset's iteration count."),
-    ] = None,
-    device: Annotated[
-        str | None,
-        typer.Option(
-            "--device",
-            help="Override the preset's device (cpu, cuda); with --locked, recorded in each "
-            "checkpoint as a deviation.",
-        ),
-    ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    demos: DemosOpt = None,
+    setting: SettingOpt = None,
+    seed: SeedOpt = None,
+    locked: LockedOpt = False,
+    workers: WorkersOpt = 1,
+    ensemble: EnsembleOpt = None,
+    executor: ExecutorOpt = "process",
+    ray_address: RayAddressOpt = None,
+    num_cpus: NumCpusOpt = 1.0,
+    num_gpus: NumGpusOpt = 0.0,
+    reclaim: ReclaimOpt = False,
+    deviation: DeviationOpt = None,
+    preset: PresetOpt = None,
+    out: OutOpt = None,
+    ledger: RegisterLedgerOpt = None,
+    iterations: IterationsOpt = None,
+    device: DeviceOpt = None,
+    quiet: QuietOpt = False,
 ) -> None:
     """Train a diffusion policy; prints the checkpoint path and its sha256 on stdout."""
-    from mpreg.ledger.errors import MpregError, display_url
-    from mpreg.policy.config import check_setting
-    from mpreg.policy.config import preset as get_preset
+    from mpreg.ledger.errors import MpregError
 
     if demos is not None and not demos.exists():
         raise MpregError(f"demonstrations directory not found: {demos}")
@@ -164,6 +181,25 @@ def train_command(
     given = [name for name, on in locked_only.items() if on]
     if given:
         raise MpregError(f"{', '.join(given)} only apply with --locked")
+    _train_one(demos, setting, seed, preset, out, ledger, iterations, device, quiet)
+
+
+def _train_one(
+    demos: Path | None,
+    setting: str | None,
+    seed: int | None,
+    preset: str | None,
+    out: Path | None,
+    ledger: str | None,
+    iterations: int | None,
+    device: str | None,
+    quiet: bool,
+) -> None:
+    """`mpreg train --setting S --seed K`: one solo training, registered when a ledger is given."""
+    from mpreg.ledger.errors import MpregError, display_url
+    from mpreg.policy.config import check_setting
+    from mpreg.policy.config import preset as get_preset
+
     if setting is None or seed is None:
         raise MpregError("give --setting and --seed (or --locked to train a locked protocol)")
     if demos is None:
@@ -189,4 +225,5 @@ def train_command(
 
 
 def register(app: App) -> None:
+    """Attach `mpreg train` to the root app."""
     app.command("train")(train_command)

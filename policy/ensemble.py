@@ -36,28 +36,31 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 from mpreg.ledger.errors import MpregError
-from mpreg.policy.checkpoint import atomic_save, save_policy
+from mpreg.policy.checkpoint import save_policy
 from mpreg.policy.config import LossWeights, TrainConfig, check_setting, setting_weights
 from mpreg.policy.data import DemoSet
 from mpreg.policy.train import (
     FINAL,
     LAST,
+    LossWindow,
     Prepared,
     TrainResult,
     _lr_lambda,
-    _read_state,
+    draw_batch,
     prepare,
     register,
+    resume_state,
     run_key,
     run_meta,
     training_bar,
 )
+from mpreg.policy.train_state import TrainingState
 
 
 @dataclass(frozen=True)
@@ -77,34 +80,6 @@ class Member:
 def training_mode(size: int, member: int) -> dict[str, Any]:
     """How a member was trained, as its checkpoint and ledger row record it."""
     return {"kind": "ensemble", "size": int(size), "member": int(member)}
-
-
-@dataclass
-class _State:
-    """One member's complete training state, in the solo ``last.pt`` layout."""
-
-    key: dict[str, Any]
-    iteration: int
-    model: dict[str, Any]
-    ema: dict[str, Any]
-    ema_step: int
-    optimizer: dict[str, Any]
-    scheduler: dict[str, Any]
-    generator: Any
-    history: list[dict[str, float]] = field(default_factory=list)
-
-    def to_file(self) -> dict[str, Any]:
-        return {
-            "run_key": self.key,
-            "iteration": self.iteration,
-            "model": self.model,
-            "ema": self.ema,
-            "ema_step": self.ema_step,
-            "optimizer": self.optimizer,
-            "scheduler": self.scheduler,
-            "generator": self.generator,
-            "history": self.history,
-        }
 
 
 def check_members(members: Sequence[Member]) -> list[LossWeights]:
@@ -154,25 +129,14 @@ def train_ensemble(
     weights = check_members(members)
     prep = prepare(cfg, demos_dir)
     k = len(members)
-    states: list[_State] = []
+    states: list[TrainingState] = []
     for i, (m, w) in enumerate(zip(members, weights, strict=True)):
         key = {**run_key(prep, cfg, m.setting, m.seed, w), "mode": training_mode(k, i)}
         out = Path(m.out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        last = out / LAST
-        if last.exists():
-            st = _read_state(last)
-            if st["run_key"] != key:
-                raise MpregError(
-                    f"{out} holds a checkpoint of a different training run "
-                    "(setting/seed/weights/config/demos or training mode differ); "
-                    "use another --out"
-                )
-            states.append(_State(st["run_key"], int(st["iteration"]), st["model"], st["ema"],
-                                 int(st["ema_step"]), st["optimizer"], st["scheduler"],
-                                 st["generator"], list(st["history"])))  # fmt: skip
-        else:
-            states.append(_fresh_state(prep, cfg, m.seed, key, DiffusionPolicy))
+        st = resume_state(out / LAST, key, out,
+                          "setting/seed/weights/config/demos or training mode")  # fmt: skip
+        states.append(st or _fresh_state(prep, cfg, m.seed, key, DiffusionPolicy))
     starts = [s.iteration for s in states]
     end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
     t0 = time.perf_counter()
@@ -214,7 +178,7 @@ def _module(prep: Prepared, cfg: TrainConfig, cls: Any) -> Any:
 
 
 def _fresh_state(prep: Prepared, cfg: TrainConfig, seed: int, key: dict[str, Any], cls: Any
-                 ) -> _State:  # fmt: skip
+                 ) -> TrainingState:  # fmt: skip
     """A member's state at iteration 0: exactly the solo run's initialisation."""
     import torch
 
@@ -226,8 +190,8 @@ def _fresh_state(prep: Prepared, cfg: TrainConfig, seed: int, key: dict[str, Any
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.warmup_steps, cfg.iterations))
     gen = torch.Generator().manual_seed(int(seed))
     sd = {n: v.detach().clone() for n, v in model.state_dict().items()}
-    return _State(key, 0, sd, {n: v.clone() for n, v in sd.items()}, 0, opt.state_dict(),
-                  sched.state_dict(), gen.get_state(), [])  # fmt: skip
+    return TrainingState(key, 0, sd, {n: v.clone() for n, v in sd.items()}, 0, opt.state_dict(),
+                         sched.state_dict(), gen.get_state(), [])  # fmt: skip
 
 
 def _loss_module(model: Any) -> Any:
@@ -245,26 +209,42 @@ def _loss_module(model: Any) -> Any:
     return LossModule(model)
 
 
-def _run(
-    prep: Prepared,
-    cfg: TrainConfig,
-    members: Sequence[Member],
-    weights: Sequence[LossWeights],
-    states: list[_State],
-    start: int,
-    end: int,
-    progress: bool,
-) -> None:
-    """Train ``members`` (all at iteration ``start``) to ``end`` as one vmapped computation,
-    updating ``states`` in place and writing each member's ``last.pt`` on schedule."""
+@dataclass
+class _Stacked:
+    """The live training objects of members at one iteration, stacked for one vmapped step."""
+
+    base: Any  # a network of the architecture (its buffers are every member's)
+    params: dict[str, Any]  # name -> (K, ...) leaf tensor requiring grad
+    names: list[str]
+    ema: dict[str, Any]  # name -> (K, ...) EMA weights
+    ema_buffers: dict[str, Any]
+    opt: Any  # one AdamW over the stacked tensors (elementwise the members' own)
+    sched: Any
+    gens: list[Any]  # each member's generator
+    decay: SimpleNamespace  # the solo EMA's warm-up rule (`_EMA.decay` reads these fields)
+
+    def to_states(self, states: list[TrainingState], done: int) -> None:
+        """Each member's slice, at iteration ``done``, into its state (solo layout)."""
+        base, names, params, ema = self.base, self.names, self.params, self.ema
+        for i, st in enumerate(states):
+            st.iteration = done
+            st.model = _member_dict(base, {n: params[n][i] for n in names})
+            mine = {n: ema[n][i].detach().clone() for n in names}
+            st.ema = {n: mine[n] if n in mine else self.ema_buffers[n] for n in base.state_dict()}
+            st.ema_step = self.decay.step
+            st.optimizer = _member_optimizer(self.opt.state_dict(), i)
+            st.scheduler = self.sched.state_dict()
+            st.generator = self.gens[i].get_state()
+
+
+def _stack(prep: Prepared, cfg: TrainConfig, states: list[TrainingState]) -> _Stacked:
+    """The members' states as stacked parameters, EMA, optimiser, schedule and generators."""
     import torch
-    from torch.func import functional_call, stack_module_state, vmap
+    from torch.func import stack_module_state
 
-    from mpreg.policy.model import Batch, DiffusionPolicy, LossInputs
-    from mpreg.policy.train import _EMA
+    from mpreg.policy.model import DiffusionPolicy
 
-    k, device = len(members), cfg.device
-    active = weights[0].active()
+    device = cfg.device
     models = []
     for st in states:
         m = _module(prep, cfg, DiffusionPolicy)
@@ -273,11 +253,8 @@ def _run(
     base = models[0]
     params, _ = stack_module_state(models)  # leaf tensors (K, ...), requiring grad
     names = list(params)
-    buffers = {"m." + n: b for n, b in base.named_buffers()}  # the same for every member
-    wrapper = _loss_module(base)
     ema = {n: torch.stack([st.ema[n] for st in states]).to(device) for n in names}
     ema_buffers = {n: states[0].ema[n] for n, _ in base.named_buffers() if n in states[0].ema}
-    ema_step = states[0].ema_step
     opt = torch.optim.AdamW(
         [params[n] for n in names], lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay
     )
@@ -290,11 +267,19 @@ def _run(
         g = torch.Generator()
         g.set_state(st.generator)
         gens.append(g)
-    scale = {
-        t: torch.tensor([float(getattr(w, t)) for w in weights], device=device) for t in active
-    }
-    # the solo EMA's warm-up rule (`_EMA.decay` reads step, power, max_decay)
-    decay = SimpleNamespace(power=cfg.ema_power, max_decay=cfg.ema_max_decay, step=ema_step)
+    decay = SimpleNamespace(power=cfg.ema_power, max_decay=cfg.ema_max_decay,
+                            step=states[0].ema_step)  # fmt: skip
+    return _Stacked(base, params, names, ema, ema_buffers, opt, sched, gens, decay)
+
+
+def _batched_loss(stk: _Stacked, active: tuple[str, ...]) -> tuple[Any, list[str]]:
+    """The members' deterministic losses as one vmapped function, and the input fields."""
+    from torch.func import functional_call, vmap
+
+    from mpreg.policy.model import LossInputs
+
+    buffers = {"m." + n: b for n, b in stk.base.named_buffers()}  # the same for every member
+    wrapper = _loss_module(stk.base)
     fields = [f.name for f in dataclasses.fields(LossInputs)]
 
     def member_loss(p: dict[str, Any], x: dict[str, Any], sc: dict[str, Any]) -> Any:
@@ -302,75 +287,71 @@ def _run(
         inputs = LossInputs(**{f: x.get(f) for f in fields})
         return functional_call(wrapper, (full, buffers), (inputs, active, sc))
 
-    batched = vmap(member_loss, in_dims=(0, 0, 0))
+    return vmap(member_loss, in_dims=(0, 0, 0)), fields
 
-    win, images = prep.nw.windows, prep.images
-    obs_all, act_all, p0_all = prep.nw.obs, prep.nw.action, prep.nw.p0
-    in_frame, n = bool(cfg.policy.task_frame), len(win.obs)
-    accs: list[dict[str, float]] = [{} for _ in range(k)]
-    acc_n = 0
 
+def _run(
+    prep: Prepared,
+    cfg: TrainConfig,
+    members: Sequence[Member],
+    weights: Sequence[LossWeights],
+    states: list[TrainingState],
+    start: int,
+    end: int,
+    progress: bool,
+) -> None:
+    """Train ``members`` (all at iteration ``start``) to ``end`` as one vmapped computation,
+    updating ``states`` in place and writing each member's ``last.pt`` on schedule."""
+    import torch
+
+    from mpreg.policy.train import _EMA
+
+    k, device = len(members), cfg.device
+    active = weights[0].active()
+    stk = _stack(prep, cfg, states)
+    params, names, base = stk.params, stk.names, stk.base
+    scale = {
+        t: torch.tensor([float(getattr(w, t)) for w in weights], device=device) for t in active
+    }
+    batched, fields = _batched_loss(stk, active)
+    windows = [LossWindow(st.history) for st in states]
     bar, task = _progress_bar(progress, members, cfg.iterations, start)
-
-    def save(done: int) -> None:
-        for i, st in enumerate(states):
-            st.iteration = done
-            st.model = _member_dict(base, {n: params[n][i] for n in names})
-            mine = {n: ema[n][i].detach().clone() for n in names}
-            st.ema = {n: mine[n] if n in mine else ema_buffers[n] for n in base.state_dict()}
-            st.ema_step = decay.step
-            st.optimizer = _member_optimizer(opt.state_dict(), i)
-            st.scheduler = sched.state_dict()
-            st.generator = gens[i].get_state()
-            atomic_save(st.to_file(), Path(members[i].out_dir) / LAST)
-
     base.train()
     try:
         for it in range(start, end):
-            xs = []
-            for i in range(k):
-                idx = torch.randint(0, n, (cfg.batch_size,), generator=gens[i])
-                img = None
-                if images is not None:
-                    fi = win.frame_index[idx.numpy()]
-                    img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
-                batch = Batch(obs_all[idx], act_all[idx], p0_all[idx], img, in_frame)
-                xs.append(base.loss_inputs(batch, active, gens[i]))
+            xs = [base.loss_inputs(draw_batch(prep, cfg, stk.gens[i]), active, stk.gens[i])
+                  for i in range(k)]  # fmt: skip
             x = {f: torch.stack([getattr(v, f) for v in xs]) for f in fields
                  if getattr(xs[0], f) is not None}  # fmt: skip
             total, terms = batched(params, x, scale)
-            opt.zero_grad(set_to_none=True)
+            stk.opt.zero_grad(set_to_none=True)
             total.sum().backward()
             if cfg.grad_clip > 0:
                 _clip_per_member([params[nm] for nm in names], cfg.grad_clip)
-            opt.step()
-            sched.step()
-            d = _EMA.decay(decay)  # type: ignore[arg-type]
+            stk.opt.step()
+            stk.sched.step()
+            d = _EMA.decay(stk.decay)  # type: ignore[arg-type]
             with torch.no_grad():
                 for nm in names:
-                    ema[nm].mul_(d).add_(params[nm].detach(), alpha=1.0 - d)
-            decay.step += 1
+                    stk.ema[nm].mul_(d).add_(params[nm].detach(), alpha=1.0 - d)
+            stk.decay.step += 1
             tot = total.detach().cpu()
             vals = {t: v.detach().cpu() for t, v in terms.items()}
             for i in range(k):
-                acc = accs[i]
-                for t, v in vals.items():
-                    acc[t] = acc.get(t, 0.0) + float(v[i])
-                acc["loss"] = acc.get("loss", 0.0) + float(tot[i])
-            acc_n += 1
+                windows[i].add({**{t: float(v[i]) for t, v in vals.items()}, "loss": float(tot[i])})
             done = it + 1
             if done % cfg.log_every == 0 or done == cfg.iterations:
-                for i in range(k):
-                    rec = {"iteration": done, **{t: v / acc_n for t, v in accs[i].items()}}
-                    states[i].history.append(rec)
-                accs, acc_n = [{} for _ in range(k)], 0
+                for w in windows:
+                    w.close(done)
                 if bar is not None:
                     mean = sum(s.history[-1]["loss"] for s in states) / k
                     bar.update(task, loss=f"mean loss {mean:.4f}")
             if bar is not None:
                 bar.update(task, completed=done)
             if done % cfg.checkpoint_every == 0 or done == end:
-                save(done)
+                stk.to_states(states, done)
+                for m, st in zip(members, states, strict=True):
+                    st.save(Path(m.out_dir) / LAST)
     finally:
         if bar is not None:
             bar.stop()

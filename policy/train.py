@@ -4,8 +4,9 @@
   ``torch.manual_seed(seed)`` and every random draw of training (batch indices, timesteps,
   noise, crops, SE(3) transforms) comes from one ``torch.Generator`` seeded with ``seed``,
   whose state is saved with the training state.
-* Periodic checkpoints: ``out_dir/last.pt`` (model, EMA, optimiser, LR schedule, generator,
-  loss history) every ``checkpoint_every`` iterations, written atomically. A later call with
+* Periodic checkpoints: ``out_dir/last.pt`` (``policy.train_state.TrainingState``: model,
+  EMA, optimiser, LR schedule, generator, loss history) every ``checkpoint_every``
+  iterations, written atomically. A later call with
   the same run (setting, seed, weights, config, demonstrations) resumes from it; a different
   run in the same ``out_dir`` is refused.
 * The result is ``out_dir/policy.pt`` (see `mpreg.policy.checkpoint`), optionally
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from mpreg.ledger.errors import MpregError
-from mpreg.policy.checkpoint import atomic_save, load_plain, save_policy, software_version
+from mpreg.policy.checkpoint import save_policy, software_version
 from mpreg.policy.config import LossWeights, TrainConfig, check_setting, setting_weights
 from mpreg.policy.data import (
     ACTION_MIN_HALF_RANGE,
@@ -38,8 +39,9 @@ from mpreg.policy.data import (
     state_layout,
 )
 from mpreg.policy.frames import task_windows
+from mpreg.policy.train_state import LAST, TrainingState
 
-LAST = "last.pt"
+__all__ = ["LAST", "TrainResult", "TrainingState", "prepare", "register", "train"]
 FINAL = "policy.pt"
 KEPT = "kept"  # evaluable checkpoints along a training (``keep_every``)
 
@@ -87,33 +89,6 @@ def _lr_lambda(warmup: int, total: int):
         return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
     return f
-
-
-# What `last.pt` holds: tensors, dicts, lists, numbers and strings only (the generator's
-# state is a uint8 tensor), so it loads with ``weights_only=True``.
-_STATE_KEYS = (
-    "run_key",
-    "iteration",
-    "model",
-    "ema",
-    "ema_step",
-    "optimizer",
-    "scheduler",
-    "generator",
-    "history",
-)
-
-
-def _read_state(path: Path) -> dict[str, Any]:
-    """The training state in ``path``, loaded as plain data (nothing in the file is run)."""
-    st = load_plain(path, "training state")
-    missing = [k for k in _STATE_KEYS if not isinstance(st, dict) or k not in st]
-    if missing:
-        raise MpregError(
-            f"{path} is not an mpreg training state (missing {', '.join(missing)}); "
-            "delete it to start over or use another --out"
-        )
-    return st
 
 
 def _as_demo_set(demos: Any) -> DemoSet:
@@ -284,6 +259,115 @@ def training_bar(label: str, total: int, start: int) -> tuple[Any, Any]:
     return bar, task
 
 
+@dataclass
+class _Solo:
+    """A solo training's live objects; its ``TrainingState`` is taken from and put back in them."""
+
+    model: Any
+    ema: _EMA
+    opt: Any
+    sched: Any
+    gen: Any
+
+    @classmethod
+    def build(cls, prep: Prepared, cfg: TrainConfig, seed: int) -> _Solo:
+        """The network (initialised after ``torch.manual_seed(seed)``), EMA, AdamW, LR
+        schedule and the run's generator, at iteration 0."""
+        import torch
+
+        from mpreg.policy.model import DiffusionPolicy
+
+        torch.manual_seed(seed)
+        model = DiffusionPolicy(cfg.policy, cfg.reg, prep.layout, prep.state_norm,
+                                prep.action_norm).to(cfg.device)  # fmt: skip
+        ema = _EMA(model, cfg.ema_power, cfg.ema_max_decay)
+        opt = torch.optim.AdamW(
+            model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay
+        )
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.warmup_steps, cfg.iterations))
+        gen = torch.Generator().manual_seed(int(seed))
+        return cls(model, ema, opt, sched, gen)
+
+    def restore(self, st: TrainingState) -> None:
+        """Continue from a saved state."""
+        self.model.load_state_dict(st.model)
+        self.ema.model.load_state_dict(st.ema)
+        self.ema.step = st.ema_step
+        self.opt.load_state_dict(st.optimizer)
+        self.sched.load_state_dict(st.scheduler)
+        self.gen.set_state(st.generator)
+
+    def state(self, key: dict[str, Any], iteration: int, history: list) -> TrainingState:
+        """The state to save at ``iteration``."""
+        return TrainingState(key, iteration, self.model.state_dict(),
+                             self.ema.model.state_dict(), self.ema.step, self.opt.state_dict(),
+                             self.sched.state_dict(), self.gen.get_state(), history)  # fmt: skip
+
+    def step(self, prep: Prepared, cfg: TrainConfig, weights: LossWeights) -> dict[str, float]:
+        """One optimiser step on a batch drawn from the run's generator; the loss terms."""
+        import torch
+
+        loss, terms = self.model.compute_loss(draw_batch(prep, cfg, self.gen), weights, self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        self.opt.step()
+        self.sched.step()
+        self.ema.update(self.model)
+        terms["loss"] = float(loss.detach())
+        return terms
+
+
+def draw_batch(prep: Prepared, cfg: TrainConfig, gen: Any) -> Any:
+    """A training batch: ``cfg.batch_size`` windows drawn with ``gen`` (and their frames)."""
+    import torch
+
+    from mpreg.policy.model import Batch
+
+    win, images = prep.nw.windows, prep.images
+    idx = torch.randint(0, len(win.obs), (cfg.batch_size,), generator=gen)
+    img = None
+    if images is not None:
+        fi = win.frame_index[idx.numpy()]
+        img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
+    return Batch(prep.nw.obs[idx], prep.nw.action[idx], prep.nw.p0[idx], img,
+                 bool(cfg.policy.task_frame))  # fmt: skip
+
+
+def resume_state(last: Path, key: dict[str, Any], out: Path, what: str) -> TrainingState | None:
+    """The run's saved state in ``last`` (None: none yet); another run's is refused."""
+    if not last.exists():
+        return None
+    st = TrainingState.read(last)
+    if st.run_key != key:
+        raise MpregError(
+            f"{out} holds a checkpoint of a different training run ({what} differ); "
+            "use another --out"
+        )
+    return st
+
+
+class LossWindow:
+    """The loss terms averaged over each logging window, appended to a run's history."""
+
+    def __init__(self, history: list[dict[str, float]]) -> None:
+        self.history, self.acc, self.n = history, {}, 0
+
+    def add(self, terms: dict[str, float]) -> None:
+        """Accumulate one step's terms."""
+        for k, v in terms.items():
+            self.acc[k] = self.acc.get(k, 0.0) + v
+        self.n += 1
+
+    def close(self, done: int) -> dict[str, float]:
+        """End the window at iteration ``done``: its means, appended to the history."""
+        rec = {"iteration": done, **{k: v / self.n for k, v in self.acc.items()}}
+        self.history.append(rec)
+        self.acc, self.n = {}, 0
+        return rec
+
+
 def train(
     cfg: TrainConfig,
     demos_dir: str | Path | DemoSet,
@@ -308,106 +392,38 @@ def train(
     iterations, ``out_dir/kept/policy-itNNNNNNN.pt`` (its meta's ``iterations`` is where it
     was kept), for a cost-competence curve along one training (`bench/cost_competence.py`).
     """
-    import torch
-
-    from mpreg.policy.model import Batch, DiffusionPolicy
-
     check_setting(setting)
     if weights is None:
         weights = setting_weights(setting)
     if not isinstance(weights, LossWeights):
         raise MpregError("weights must be a LossWeights")
     prep = prepare(cfg, demos_dir)
-    pcfg, device = cfg.policy, cfg.device
-    layout, win = prep.layout, prep.nw.windows
-    state_norm, action_norm, images = prep.state_norm, prep.action_norm, prep.images
-    in_frame = bool(pcfg.task_frame)
-    obs_all, act_all, p0_all = prep.nw.obs, prep.nw.action, prep.nw.p0
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     key = run_key(prep, cfg, setting, int(seed), weights)
-
-    torch.manual_seed(seed)
-    model = DiffusionPolicy(pcfg, cfg.reg, layout, state_norm, action_norm).to(device)
-    ema = _EMA(model, cfg.ema_power, cfg.ema_max_decay)
-    opt = torch.optim.AdamW(
-        model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay
-    )
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.warmup_steps, cfg.iterations))
-    gen = torch.Generator().manual_seed(int(seed))
+    solo = _Solo.build(prep, cfg, seed)
     history: list[dict[str, float]] = []
     start = 0
-
     last = out / LAST
-    if last.exists():
-        st = _read_state(last)
-        if st["run_key"] != key:
-            raise MpregError(
-                f"{out} holds a checkpoint of a different training run "
-                f"(setting/seed/weights/config/demos differ); use another --out"
-            )
-        model.load_state_dict(st["model"])
-        ema.model.load_state_dict(st["ema"])
-        ema.step = st["ema_step"]
-        opt.load_state_dict(st["optimizer"])
-        sched.load_state_dict(st["scheduler"])
-        gen.set_state(st["generator"])
-        history = list(st["history"])
-        start = int(st["iteration"])
+    st = resume_state(last, key, out, "setting/seed/weights/config/demos")
+    if st is not None:
+        solo.restore(st)
+        history, start = st.history, st.iteration
 
-    def save_state(iteration: int) -> None:
-        atomic_save(
-            {
-                "run_key": key,
-                "iteration": iteration,
-                "model": model.state_dict(),
-                "ema": ema.model.state_dict(),
-                "ema_step": ema.step,
-                "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
-                "generator": gen.get_state(),
-                "history": history,
-            },
-            last,
-        )
-
-    n = len(win.obs)
     end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
-
     bar = task = None
     if progress:
         bar, task = training_bar(f"train {setting} seed {seed}", cfg.iterations, start)
 
     t0 = time.perf_counter()
-    acc: dict[str, float] = {}
-    acc_n = 0
-    model.train()
+    window = LossWindow(history)
+    solo.model.train()
     try:
         for it in range(start, end):
-            idx = torch.randint(0, n, (cfg.batch_size,), generator=gen)
-            img = None
-            if images is not None:
-                fi = win.frame_index[idx.numpy()]
-                img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
-            batch = Batch(obs_all[idx], act_all[idx], p0_all[idx], img, in_frame)
-            loss, terms = model.compute_loss(batch, weights, gen)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            sched.step()
-            ema.update(model)
-            terms["loss"] = float(loss.detach())
-            for k, v in terms.items():
-                acc[k] = acc.get(k, 0.0) + v
-            acc_n += 1
+            window.add(solo.step(prep, cfg, weights))
             done = it + 1
             if done % cfg.log_every == 0 or done == cfg.iterations:
-                rec = {"iteration": done, **{k: v / acc_n for k, v in acc.items()}}
-                history.append(rec)
-                acc, acc_n = {}, 0
+                rec = window.close(done)
                 if bar is not None:
                     bar.update(task, loss=f"loss {rec['loss']:.4f}")
             if bar is not None:
@@ -416,9 +432,9 @@ def train(
                 kept = run_meta(prep, cfg, setting, int(seed), weights, history)
                 kept["iterations"], kept["kept_of"] = done, int(cfg.iterations)
                 (out / KEPT).mkdir(exist_ok=True)
-                save_policy(out / KEPT / f"policy-it{done:07d}.pt", ema.model, kept)
+                save_policy(out / KEPT / f"policy-it{done:07d}.pt", solo.ema.model, kept)
             if done % cfg.checkpoint_every == 0 or done == end:
-                save_state(done)
+                solo.state(key, done, history).save(last)
     finally:
         if bar is not None:
             bar.stop()
@@ -431,7 +447,7 @@ def train(
         return TrainResult(last, "", end, history, start, seconds, meta)
 
     final = out / FINAL
-    sha = save_policy(final, ema.model, meta)
+    sha = save_policy(final, solo.ema.model, meta)
     result = TrainResult(final, sha, cfg.iterations, history, start, seconds, meta)
     if ledger_url:
         register(result, ledger_url)

@@ -134,6 +134,11 @@ class PolicyConfig:
     # of the state object with this name prefix (e.g. "source_": the strip's source socket);
     # "" = the robot's base frame.
     task_frame: str = ""
+    # Contact features (sim/contact.py): scales (N, m, m) of tanh(feature / scale) for the
+    # approach-axis wrist force, the pin depth below the target rim and the pin's lateral
+    # distance from the bore axis, appended to the state encoder's input; empty = none.
+    # Left out of to_dict() when empty, so configs and checkpoints from before are unchanged.
+    contact_scales: tuple[float, ...] = ()
     # image encoder (ResNet-18 with GroupNorm and spatial softmax)
     image_size: tuple[int, int] = (96, 96)  # expected input (H, W)
     image_crop: tuple[int, int] = (84, 84)
@@ -157,6 +162,11 @@ class PolicyConfig:
         self.relative_scales_m = tuple(float(x) for x in self.relative_scales_m)
         if any(x <= 0 for x in self.relative_scales_m):
             raise MpregError("relative_scales_m must be positive length scales (m)")
+        self.contact_scales = tuple(float(x) for x in self.contact_scales)
+        if self.contact_scales and (
+            len(self.contact_scales) != 3 or any(not x > 0 for x in self.contact_scales)
+        ):
+            raise MpregError("contact_scales must be three positive scales (N, m, m) or empty")
         self.image_size = tuple(self.image_size)
         self.image_crop = tuple(self.image_crop)
         self.image_channels = tuple(self.image_channels)
@@ -221,8 +231,10 @@ class TrainConfig:
             raise MpregError("batch_size must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        return _lists(d)
+        d = _lists(asdict(self))
+        if not d["policy"]["contact_scales"]:  # options added later: absent when off
+            del d["policy"]["contact_scales"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
@@ -378,6 +390,15 @@ PRESETS["cpu-object"] = _variant(
     PRESETS["cpu"],
     policy={"task_frame": "source_", "ddim_clipped_eps": False},
     iterations=24000,
+)
+
+
+# cpu-object with contact features (sim/contact.py, issue 23 item 2): tanh(F / 1 N) of the
+# approach-axis wrist force (a pin resting on the strip presses with ~1 N under the soft
+# gains), tanh(depth / 3 mm) of the pin tip below the target rim and tanh(lateral / 2 mm) of
+# its distance from the bore axis: the regime where "beside the bore" and "entering it" differ.
+PRESETS["cpu-object-contact"] = _variant(
+    PRESETS["cpu-object"], policy={"contact_scales": [1.0, 0.003, 0.002]}
 )
 
 

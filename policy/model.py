@@ -68,6 +68,18 @@ class DiffusionPolicy(nn.Module):
             persistent=False,
         )
         s_dim += len(pairs) * 3 * len(cfg.relative_scales_m)
+        self.contact_names: list[str] | None = None
+        if cfg.contact_scales:  # sim/contact.py: approach force, pin depth, pin lateral
+            from mpreg.sim.contact import contact_indices
+
+            contact_indices(layout.names)  # refuses a state without the entries, in one line
+            self.contact_names = list(layout.names)
+            s_dim += len(cfg.contact_scales)
+        self.register_buffer(
+            "contact_scales",
+            torch.tensor(list(cfg.contact_scales), dtype=torch.float32),
+            persistent=False,
+        )
         self.register_buffer("s_centre", torch.tensor(state_norm.centre, dtype=torch.float32))
         self.register_buffer("s_half", torch.tensor(state_norm.half_range, dtype=torch.float32))
         self.register_buffer("a_centre", torch.tensor(action_norm.centre, dtype=torch.float32))
@@ -148,11 +160,17 @@ class DiffusionPolicy(nn.Module):
         they follow the SE(3) consistency transform automatically.
         """
         x = self.norm_state(obs)
-        if self.pair_a.numel() == 0 or self.rel_scales.numel() == 0:
-            return x
-        d = obs[..., self.pair_b] - obs[..., self.pair_a]  # (B, To, P, 3)
-        rel = torch.tanh(d.unsqueeze(-1) / self.rel_scales)  # (B, To, P, 3, K)
-        return torch.cat([x, rel.flatten(start_dim=2)], dim=-1)
+        parts = [x]
+        if self.pair_a.numel() and self.rel_scales.numel():
+            d = obs[..., self.pair_b] - obs[..., self.pair_a]  # (B, To, P, 3)
+            rel = torch.tanh(d.unsqueeze(-1) / self.rel_scales)  # (B, To, P, 3, K)
+            parts.append(rel.flatten(start_dim=2))
+        if self.contact_names is not None:  # contact features (sim/contact.py), squashed
+            from mpreg.sim.contact import contact_features
+
+            c = torch.stack(contact_features(obs, self.contact_names), dim=-1)
+            parts.append(torch.tanh(c / self.contact_scales))
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
     def encode(self, obs: Tensor, images: Tensor | None = None) -> Tensor:
         """Global condition: per observation step [state MLP feature, image feature], flattened.

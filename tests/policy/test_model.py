@@ -81,7 +81,14 @@ def test_settings_enable_exactly_their_terms():
 
 
 def test_presets_are_data_and_round_trip():
-    assert set(PRESETS) == {"smoke", "cpu", "cpu-object", "cpu-image", "paper"}
+    assert set(PRESETS) == {
+        "smoke",
+        "cpu",
+        "cpu-object",
+        "cpu-object-contact",
+        "cpu-image",
+        "paper",
+    }
     for name in PRESETS:
         cfg = preset(name)
         assert TrainConfig.from_dict(cfg.to_dict()) == cfg
@@ -89,6 +96,10 @@ def test_presets_are_data_and_round_trip():
     assert 100_000 <= preset("paper").iterations <= 200_000
     assert preset("cpu").policy.obs_mode == "state"
     assert preset("cpu-object").policy.task_frame == "source_"
+    contact = preset("cpu-object-contact")  # cpu-object + contact features, nothing else
+    assert contact.policy.contact_scales and contact.replace(
+        policy={"contact_scales": []}
+    ).to_dict() == preset("cpu-object").to_dict() | {"preset": "cpu-object-contact"}
     assert preset("cpu-image").policy.obs_mode == "image"
     assert preset("cpu-image").policy.image_trunk == "small"
     assert preset("smoke", iterations=7).iterations == 7

@@ -26,6 +26,13 @@ memory (``ru_maxrss`` of each child) is printed for both.
 
 Target: report <= 2 x (raw + startup). The ratio with the import floor included is also
 printed, since the statistics libraries' import alone exceeds a 10^6-row GROUP BY.
+
+``--v3`` instead times `mpreg report --out DIR` (every table and figure) on study v3's
+reconstructed ledger (docs/results/reconstruct_ledger.py) in CPU seconds (user + system of the
+child), this code against ``--baseline-src DIR`` or ``--baseline-rev REV`` (that commit's files,
+exported with `git archive` into a temporary folder), the runs interleaved (this, baseline,
+this, ...) so that the machine's load falls on both; it prints each run and the ratio of the
+medians. ``--format json`` (no figures) is timed beside it. Target: <= 5 s CPU.
 """
 
 from __future__ import annotations
@@ -132,6 +139,72 @@ def best(cmd: list[str], repeat: int, env: dict | None = None, limit_gb: float =
     return min(times)
 
 
+def cpu_run(cmd: list[str], env: dict | None = None, cwd: Path | None = None) -> dict:
+    """One run of ``cmd``: wall seconds, CPU seconds (user + system) and peak RSS (MB)."""
+    import os
+
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, env=env, cwd=cwd)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"{cmd[:4]}... exited {os.waitstatus_to_exitcode(status)}")
+    return {"wall_s": round(wall, 3), "cpu_s": round(usage.ru_utime + usage.ru_stime, 3),
+            "user_s": round(usage.ru_utime, 3), "peak_rss_mb": usage.ru_maxrss // 1024}  # fmt: skip
+
+
+def exported_rev(rev: str) -> Path:
+    """A temporary folder holding commit ``rev``'s files (`git archive`), for ``baseline_env``."""
+    root = Path(__file__).resolve().parents[1]
+    dest = Path(tempfile.mkdtemp(prefix="mpreg-rev-"))
+    archive = subprocess.run(["git", "-C", str(root), "archive", rev], check=True,
+                             capture_output=True).stdout  # fmt: skip
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    return dest
+
+
+def bench_v3(args: argparse.Namespace) -> dict:
+    """`mpreg report --out` on study v3, CPU seconds, this code vs the baseline, interleaved."""
+    from statistics import median
+
+    root = Path(__file__).resolve().parents[1]
+    tmp = Path(tempfile.mkdtemp(prefix="mpreg-bench-v3-"))
+    db = tmp / "v3.db"
+    subprocess.run([sys.executable, str(root / "docs/results/reconstruct_ledger.py"), str(db)],
+                   check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+    src = args.baseline_src
+    if src is None and args.baseline_rev:
+        src = exported_rev(args.baseline_rev)
+    mpreg = [sys.executable, "-c", "from mpreg.cli.main import main; main()"]
+    url = f"sqlite:///{db}"
+    codes = {"this": None} if src is None else {"this": None, "baseline": baseline_env(src)}
+    runs: dict[str, list[dict]] = {f"{k}_{m}": [] for k in codes for m in ("out", "json")}
+    for i in range(args.repeat):
+        for key, env in codes.items():
+            out = tmp / f"{key}-{i}"
+            runs[f"{key}_out"].append(cpu_run([*mpreg, "report", "-q", "--ledger", url,
+                                               "--out", str(out)], env))  # fmt: skip
+            runs[f"{key}_json"].append(cpu_run([*mpreg, "report", "-q", "--format", "json",
+                                                "--ledger", url], env))  # fmt: skip
+    med = {k: median(r["cpu_s"] for r in v) for k, v in runs.items()}
+    result: dict = {"ledger": "study v3, reconstructed (960 trials, 15 runs)",
+                    "baseline": None if src is None else str(args.baseline_rev or src),
+                    "runs": runs, "median_cpu_s": med, "target_cpu_s": 5.0}  # fmt: skip
+    if src is not None:
+        result["ratio_out_this_vs_baseline"] = round(med["this_out"] / med["baseline_out"], 3)
+        result["ratio_json_this_vs_baseline"] = round(med["this_json"] / med["baseline_json"], 3)
+    same = all((tmp / "this-0" / f.name).read_bytes() == f.read_bytes()
+               for f in sorted((tmp / "this-0").iterdir()))  # fmt: skip
+    result["files_equal_across_runs"] = same and all(
+        (tmp / f"this-{i}" / f.name).read_bytes() == f.read_bytes()
+        for i in range(1, args.repeat) for f in sorted((tmp / "this-0").iterdir())
+    )  # fmt: skip
+    shutil.rmtree(tmp)
+    if src is not None and args.baseline_src is None:
+        shutil.rmtree(src)
+    return result
+
+
 def baseline_env(src: Path) -> dict:
     """An environment whose ``mpreg`` is the checkout at ``src`` (another commit's code):
     a temporary package dir with links to its rooms, first on PYTHONPATH."""
@@ -177,7 +250,20 @@ def main() -> None:
         "commit before a change), capped at --baseline-limit-gb of address space",
     )
     ap.add_argument("--baseline-limit-gb", type=float, default=8.0)
+    ap.add_argument(
+        "--baseline-rev",
+        default=None,
+        help="with --v3: time this commit's code (git archive) beside this code",
+    )
+    ap.add_argument(
+        "--v3",
+        action="store_true",
+        help="time `mpreg report --out` on study v3 (CPU s), not the big ledger",
+    )
     args = ap.parse_args()
+    if args.v3:
+        print(json.dumps(bench_v3(args), indent=2))
+        return
 
     tmp = None
     if args.db is None:

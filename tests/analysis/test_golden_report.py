@@ -1,5 +1,5 @@
 """Golden pins: study v3's reconstructed ledger gives, byte for byte, the report, tables,
-verdict and check output committed in docs/results (what the code wrote when they were
+verdict, check and power output committed in docs/results (what the code wrote when they were
 regenerated; refactors must leave every byte as it is).
 
 The expectation is the committed files, never something this test writes itself. The ledger
@@ -107,15 +107,31 @@ def test_report_pages_are_the_committed_ones(v3_doc, tmp_path):
     assert (tmp_path / "report.html").read_text(encoding="utf-8") == figures.sub("", html)
 
 
-def test_verdict_and_check_are_the_committed_ones(v3_cwd):
-    """`replicate verdict` (JSON, and the table at 160 columns) and `replicate check` print
-    what docs/results holds."""
+def test_verdict_check_power_are_the_committed_ones(v3_cwd):
+    """`replicate verdict` (JSON, and the table at 160 columns), `replicate check` and
+    `replicate power` (as regenerate_from_reconstruction.sh runs it) print what docs/results
+    holds."""
+    v3 = str(RESULTS.parents[1] / "data" / "protocols" / "sim-replication-v3.toml")
     runner = CliRunner()
     got = {}
     for name, args, env in (
         ("verdict.json", ["verdict", "--format", "json"], {}),
         ("verdict.txt", ["verdict"], {"COLUMNS": "160"}),
         ("check.json", ["check", "--format", "json"], {}),
+        (
+            "power.json",
+            [
+                "power",
+                "--protocol",
+                v3,
+                "--icc-from-ledger",
+                "--simulate",
+                "4000",
+                "--format",
+                "json",
+            ],
+            {},
+        ),
     ):
         r = runner.invoke(app, ["replicate", *args, "--ledger", URL], env=env)
         assert r.exit_code == 0, r.output

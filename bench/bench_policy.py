@@ -172,6 +172,7 @@ def main() -> None:
     ap.add_argument("--paper-iters", type=int, default=3)
     ap.add_argument("--skip-paper", action="store_true")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
+    ap.add_argument("--presets", nargs="+", default=None, help="which (cpu is always timed)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     res: dict[str, object] = {
@@ -183,6 +184,8 @@ def main() -> None:
     if args.device.startswith("cuda"):
         res["gpu"] = torch.cuda.get_device_name(0)
     presets = ["smoke", "cpu", "cpu-object", "cpu-image"] + ([] if args.skip_paper else ["paper"])
+    if args.presets:  # the ratios are to cpu, so it is timed beside them
+        presets = ["cpu"] + [p for p in args.presets if p != "cpu"]
     iters = {n: (args.paper_iters if n == "paper" else args.train_iters) for n in presets}
     for name in presets:
         n_lat = 5 if name == "paper" and args.device == "cpu" else 30

@@ -9,11 +9,19 @@ under the protocol's criteria and magnitudes. Prints one JSON line per
 seed (training seconds, iterations/s, success per class with Wilson 95 % intervals) and a
 pooled line; docs/policy.md quotes these lines. ``--override key=value`` changes top-level
 TrainConfig fields (``iterations=24000``) for ablations.
+
+Issue 23 (`bench/competence_recovery.sh`): ``--demos`` may name a shipped dataset
+(``seen-recovery-n15-seed0``); ``--jsonl FILE`` appends each seed's line to FILE and skips a
+(tag, seed, env seeds, n, conditions) already there, so an interrupted measurement resumes
+(training resumes from its ``last.pt``); ``--summarize FILE`` prints, per tag, the pooled
+success per class over seeds with Wilson 95 %, every seed's pooled rate, the worst seed and
+the between-seed spread (Pearson χ² across seeds, scipy).
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import sys
@@ -35,6 +43,83 @@ def _pairs(items: list[str]) -> dict:
     return out
 
 
+def _key(row: dict) -> tuple:
+    """What identifies one measurement in a JSONL file (for resuming)."""
+    return (row["tag"], row["seed"], row["env_seed0"], row["n"], tuple(sorted(row["success"])))
+
+
+def _done(path: Path) -> set[tuple]:
+    """Keys of the measurements already in ``path`` (none when it does not exist)."""
+    if not path.is_file():
+        return set()
+    rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    return {_key(r) for r in rows if "seed" in r and "n" in r}
+
+
+def _append(path: Path, row: dict) -> None:
+    """Append one JSON line under an exclusive lock (two seeds may run side by side)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def summarize(path: Path) -> list[dict]:
+    """Per tag: pooled success per class over seeds (Wilson 95 %), per-seed pooled rates, the
+    worst seed and the between-seed spread (Pearson χ² of seeds x success, scipy)."""
+    from scipy.stats import chi2_contingency
+
+    from mpreg.analysis.intervals import wilson
+
+    rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    out = []
+    for tag in sorted({r["tag"] for r in rows if "seed" in r}):
+        mine = [r for r in rows if r.get("tag") == tag and "seed" in r]
+        classes: dict[str, list[int]] = {}
+        seeds = []
+        for r in sorted(mine, key=lambda r: r["seed"]):
+            k = sum(v[0] for v in r["success"].values())
+            n = sum(v[1] for v in r["success"].values())
+            seeds.append({"seed": r["seed"], "k": k, "n": n, "rate": round(k / n, 3)})
+            for c, v in r["success"].items():
+                acc = classes.setdefault(c, [0, 0])
+                acc[0], acc[1] = acc[0] + v[0], acc[1] + v[1]
+        tot = [sum(s["k"] for s in seeds), sum(s["n"] for s in seeds)]
+        row = {
+            "tag": tag,
+            "seeds": len(seeds),
+            "per_class": {
+                c: [k, n, *(round(x, 3) for x in wilson(k, n))] for c, (k, n) in classes.items()
+            },
+            "pooled": [*tot, *(round(x, 3) for x in wilson(*tot))],
+            "per_seed": seeds,
+            "worst_seed_rate": min(s["rate"] for s in seeds),
+            "spread": round(max(s["rate"] for s in seeds) - min(s["rate"] for s in seeds), 3),
+            "its_per_s": [r["its_per_s"] for r in sorted(mine, key=lambda r: r["seed"])],
+        }
+        table = [[s["k"], s["n"] - s["k"]] for s in seeds]
+        if len(seeds) > 1 and all(sum(col) > 0 for col in zip(*table, strict=True)):
+            chi2, p, dof, _ = chi2_contingency(table, correction=False)
+            row["between_seeds_chi2"] = [round(float(chi2), 2), int(dof), float(f"{p:.3g}")]
+        out.append(row)
+    return out
+
+
+def _demos_dir(name: str) -> Path:
+    """A path, or the name of a dataset mpreg ships (``data/demos/NAME``)."""
+    p = Path(name)
+    if p.exists():
+        return p
+    from mpreg.sim.demos import shipped_demos
+
+    for s in shipped_demos():
+        if s.name == name:
+            return s.path
+    return p
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu")
@@ -51,7 +136,13 @@ def main() -> None:
     ap.add_argument("--conditions", default="", help="comma-separated (default: all)")
     ap.add_argument("--inference", action="append", default=[], help="key=value at rollout")
     ap.add_argument("--tag", default="")
+    ap.add_argument("--jsonl", default="", help="append lines here; skip measurements in it")
+    ap.add_argument("--summarize", default="", help="summarize a JSONL file and exit")
     a = ap.parse_args()
+    if a.summarize:
+        for row in summarize(Path(a.summarize)):
+            print(json.dumps(row), flush=True)
+        return
 
     import torch
 
@@ -62,7 +153,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     proto = load_protocol(Path(a.protocol))
-    demos = Path(a.demos)
+    demos = _demos_dir(a.demos)
     image = preset(a.preset).policy.obs_mode == "image"
     if not any(demos.glob("*.npz")):
         from mpreg.sim.demos import record_demos
@@ -81,13 +172,18 @@ def main() -> None:
     cfg = preset(a.preset, **over)
     tag = a.tag or a.preset
     pooled: dict[str, list[int]] = {}
+    jsonl = Path(a.jsonl) if a.jsonl else None
+    conds = [c for c in a.conditions.split(",") if c] or list(proto.condition_names)
     for seed in a.seeds:
+        key = (tag, seed, a.seed0, a.n, tuple(sorted(conds)))
+        if jsonl is not None and key in _done(jsonl):
+            print(f"competence: {tag} seed {seed} already in {jsonl}", file=sys.stderr)
+            continue
         out = Path(a.out) / tag / f"seed{seed}"
         t0 = time.perf_counter()
         res = train(cfg, demos, out, "neither", seed, weights, progress=False)
         # (a finished run directory returns at once: train() resumes from last.pt at the end)
         secs = res.seconds
-        conds = [c for c in a.conditions.split(",") if c] or None
         inf = _pairs(a.inference)
         evals = evaluate_checkpoint(
             res.checkpoint, a.protocol, conds, a.n, a.seed0, workers=a.workers, inference=inf
@@ -101,6 +197,10 @@ def main() -> None:
             "weights": weights.to_dict(),
             "iterations": res.iterations,
             "env_seed0": a.seed0,
+            "n": a.n,
+            "demos": str(a.demos),
+            "demos_sha256": res.meta.get("demos_sha256"),
+            "protocol": a.protocol,
             "train_seconds": round(secs, 1),
             "its_per_s": round((res.iterations - res.resumed_from) / max(secs, 1e-9), 2),
             "resumed_from": res.resumed_from,
@@ -117,6 +217,10 @@ def main() -> None:
             k[0] += r.successes
             k[1] += r.n
         print(json.dumps(row), flush=True)
+        if jsonl is not None:
+            _append(jsonl, row)
+    if not pooled:
+        return
     from mpreg.analysis.intervals import wilson
 
     tot = [sum(v[0] for v in pooled.values()), sum(v[1] for v in pooled.values())]

@@ -82,6 +82,8 @@ def info(
         "steps_min": min(lengths),
         "steps_max": max(lengths),
         "attempts": len(ds.attempts),
+        "demonstrator": ds.meta.get("demonstrator", "scripted"),
+        "disturbance_level": (ds.meta.get("disturbance") or {}).get("level"),
         "software": ds.meta.get("software"),
     }
     fields = [{"field": k, "value": v} for k, v in doc.items()]

@@ -9,6 +9,7 @@ reproduces the shipped `seen-recovery-n15-seed0` bytes.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict
 
 import numpy as np
@@ -139,6 +140,12 @@ def test_demos_record_with_disturbance_reproduces_the_shipped_bytes(shipped, rec
         assert cmp.status in (BIT_IDENTICAL, WITHIN_TOLERANCE), cmp.line()
     assert stdout.strip() == ds.sha256
     assert f"compared with the shipped data/demos/{NAME}" in stderr
+    from mpreg.cli.main import app
+
+    info = CliRunner().invoke(app, ["demos", "info", str(shipped.path), "-f", "json"])
+    doc = json.loads(info.stdout)
+    assert doc["demonstrator"] == "recovery" and doc["disturbance_level"] == 1.0
+    assert doc["dataset_sha256"] == shipped.sha256
 
 
 def test_every_demonstration_succeeds_under_the_unchanged_criteria(shipped, recorded):

@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Issue 23's measurement (docs/policy.md, "Competence, second attempt"): `neither` weights of
+# data/protocols/recovery-cpu.toml (λ_BC = 0.1, λ_eqv = 0; the criteria and magnitudes of
+# sim-replication-cpu.toml, sim/conditions.py unchanged), >= 3 training seeds per
+# configuration, 40 rollouts per condition class on env seeds 2 400 000 + i (fixed before any
+# measurement, used for nothing else; the pilot used 2 200 000 + i), for:
+#   recovery          cpu-object          on data/demos/seen-recovery-n15-seed0  (item 1)
+#   contact           cpu-object-contact  on data/demos/seen-n15-seed0           (item 2 alone)
+#   recovery-contact  cpu-object-contact  on data/demos/seen-recovery-n15-seed0  (both)
+#   baseline          cpu-object          on data/demos/seen-n15-seed0 (CONFIGS=... to add it:
+#                     the issue-12 figure, 253/480, was measured on other env seeds)
+# Resumable: each (configuration, seed) is one JSON line in $OUT/competence_recovery.jsonl and
+# is skipped when already there; an interrupted training resumes from its last.pt. The summary
+# (pooled per class with Wilson 95 %, per-seed rates, worst seed, between-seed chi-square) is
+# written to $OUT/competence_recovery_summary.jsonl, then the training cost of the presets side
+# by side (bench_policy.py, one process, interleaved rounds).
+# Usage: bash bench/competence_recovery.sh   (from the repository root)
+# Cost on this 2-core machine (two jobs side by side, one thread each): one 24 000-iteration
+# training is 14 core-minutes idle (29 it/s), 25-40 under load, plus about 5 min of rollouts
+# (160) per checkpoint: 9 measurements are about 2.5-4 h with JOBS=2 on an idle machine.
+set -euo pipefail
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-runs/competence}
+SEEDS=${SEEDS:-"0 1 2"}
+CONFIGS=${CONFIGS:-"recovery contact recovery-contact"}
+JOBS=${JOBS:-2}
+N=${N:-40}
+SEED0=${SEED0:-2400000}
+PROTOCOL=${PROTOCOL:-data/protocols/recovery-cpu.toml}
+mkdir -p "$OUT"
+export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl} PY OUT N SEED0 PROTOCOL
+jobs_list() {
+  for cfg in $CONFIGS; do
+    case $cfg in
+      recovery) echo "recovery cpu-object seen-recovery-n15-seed0" ;;
+      contact) echo "contact cpu-object-contact seen-n15-seed0" ;;
+      recovery-contact) echo "recovery-contact cpu-object-contact seen-recovery-n15-seed0" ;;
+      baseline) echo "baseline cpu-object seen-n15-seed0" ;;
+      *) echo "competence_recovery: unknown configuration $cfg" >&2; exit 2 ;;
+    esac
+  done
+}
+one() {  # tag preset demos seed
+  "$PY" bench/competence.py --tag "$1" --preset "$2" --demos "$3" --seeds "$4" --n "$N" \
+    --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
+    --jsonl "$OUT/competence_recovery.jsonl" > /dev/null
+}
+export -f one
+for seed in $SEEDS; do jobs_list | sed "s/\$/ $seed/"; done \
+  | xargs -P "$JOBS" -L 1 bash -c 'one "$@"' _
+"$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" \
+  | tee "$OUT/competence_recovery_summary.jsonl"
+"$PY" bench/bench_policy.py --presets cpu cpu-object cpu-object-contact --train-iters 100 \
+  --rounds 3 \
+  > "$OUT/bench_policy_recovery.json"

@@ -8,7 +8,7 @@ import contextlib
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -26,6 +26,53 @@ class ReportFormat(str, Enum):
     json = "json"
 
 
+AllTrialsOpt = Annotated[
+    bool,
+    typer.Option(
+        "--all-trials",
+        help="With a ledger that has a locked protocol: analyse every trial, not only "
+        "the protocol's (the default; what is left out is reported). Rehearsals (the "
+        "real-robot path on the AUBO simulator) are never analysed.",
+    ),
+]
+CountsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--counts",
+        help="Counts CSV: setting,successes,trials[,condition].",
+        dir_okay=False,
+    ),
+]
+PaperOpt = Annotated[
+    bool, typer.Option("--paper", help="Use the seed paper's published counts (Fig. 2).")
+]
+OutOpt = Annotated[
+    Path | None,
+    typer.Option("--out", help="Write report.md/.html/.json, CSV tables and figures here."),
+]
+ReportFormatOpt = Annotated[
+    ReportFormat, typer.Option("--format", "-f", help="Output format on stdout.")
+]
+ConfidenceOpt = Annotated[float, typer.Option("--confidence", help="Two-sided confidence level.")]
+ArchiveOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--archive",
+        help="Read a ledger archive (`ledger export --archive`), read-only; the report "
+        "names the ledger it was exported from.",
+        dir_okay=False,
+    ),
+]
+MediationOpt = Annotated[
+    bool,
+    typer.Option(
+        "--mediation",
+        help="Also fit the executed-motion mediation models (slow; off by default: "
+        "their sequential-ignorability assumption fails by construction).",
+    ),
+]
+
+
 def register(app: App) -> None:
     """Add the `report` command to the app."""
 
@@ -40,99 +87,80 @@ def register(app: App) -> None:
                 callback=ledger_url,
             ),
         ] = None,
-        all_trials: Annotated[
-            bool,
-            typer.Option(
-                "--all-trials",
-                help="With a ledger that has a locked protocol: analyse every trial, not only "
-                "the protocol's (the default; what is left out is reported). Rehearsals (the "
-                "real-robot path on the AUBO simulator) are never analysed.",
-            ),
-        ] = False,
-        counts: Annotated[
-            Path | None,
-            typer.Option(
-                "--counts",
-                help="Counts CSV: setting,successes,trials[,condition].",
-                dir_okay=False,
-            ),
-        ] = None,
-        paper: Annotated[
-            bool, typer.Option("--paper", help="Use the seed paper's published counts (Fig. 2).")
-        ] = False,
-        out: Annotated[
-            Path | None,
-            typer.Option("--out", help="Write report.md/.html/.json, CSV tables and figures here."),
-        ] = None,
-        fmt: Annotated[
-            ReportFormat, typer.Option("--format", "-f", help="Output format on stdout.")
-        ] = ReportFormat.table,
-        confidence: Annotated[
-            float, typer.Option("--confidence", help="Two-sided confidence level.")
-        ] = 0.95,
-        archive: Annotated[
-            Path | None,
-            typer.Option(
-                "--archive",
-                help="Read a ledger archive (`ledger export --archive`), read-only; the report "
-                "names the ledger it was exported from.",
-                dir_okay=False,
-            ),
-        ] = None,
+        all_trials: AllTrialsOpt = False,
+        counts: CountsOpt = None,
+        paper: PaperOpt = False,
+        out: OutOpt = None,
+        fmt: ReportFormatOpt = ReportFormat.table,
+        confidence: ConfidenceOpt = 0.95,
+        archive: ArchiveOpt = None,
         quiet: QuietOpt = False,
-        mediation: Annotated[
-            bool,
-            typer.Option(
-                "--mediation",
-                help="Also fit the executed-motion mediation models (slow; off by default: "
-                "their sequential-ignorability assumption fails by construction).",
-            ),
-        ] = False,
+        mediation: MediationOpt = False,
     ) -> None:
         """Analyse success counts: Wilson intervals, 2 x 2 decomposition, pairwise, Fig. 2."""
-        if sum((ledger is not None, counts is not None, paper, archive is not None)) > 1:
-            raise MpregError("give one input: --ledger, --archive, --counts or --paper")
-        if all_trials and (counts is not None or paper):
-            raise MpregError("--all-trials applies to ledger input only")
-        from mpreg.analysis import counts as C
-        from mpreg.analysis import report as R
-        from mpreg.analysis.intervals import check_confidence
+        run_report(ledger, all_trials, counts, paper, out, fmt, confidence, archive, quiet,
+                   mediation)  # fmt: skip
 
-        confidence = check_confidence(confidence)
-        stack = contextlib.ExitStack()
-        stage = Stages("report", enabled=not quiet)
-        if paper:
-            ds = C.from_paper()
-        elif counts is not None:
-            ds = C.from_counts_csv(counts)
-        elif archive is not None:  # a private copy; named as the ledger it was exported from
-            from mpreg.ledger.archive import opened_archive
-            from mpreg.ledger.errors import display_url
 
-            arc = stack.enter_context(opened_archive(archive))
-            try:
-                ds = C.from_ledger(arc.url, all_trials=all_trials)
-            except BaseException:
-                stack.close()
-                raise
-            ds.source = ds.source.replace(display_url(arc.url), arc.source, 1)
-            ds.ledger_display = arc.source
-        else:
-            ds = C.from_ledger(ledger, all_trials=all_trials)
-        n = sum(int(r["trials"]) for r in ds.settings)
-        stage(f"read {n} trials in {len(ds.settings)} settings; analysing")
-        try:
-            doc = R.build(ds, confidence, mediation=mediation)
-        finally:
-            if ds.ledger is not None:
-                ds.ledger.close()
-            stack.close()
-        if out is not None:
-            stage(f"writing tables and figures to {out}")
-            written = R.write(doc, out)
-            note(f"wrote {len(written)} files to {out}")
-        stage("done")
-        _emit(doc, fmt)
+def run_report(
+    ledger: str | None, all_trials: bool, counts: Path | None, paper: bool, out: Path | None,
+    fmt: ReportFormat, confidence: float, archive: Path | None, quiet: bool, mediation: bool,
+) -> None:  # fmt: skip
+    """`mpreg report`: read one input, build the report, write its files, print it."""
+    if sum((ledger is not None, counts is not None, paper, archive is not None)) > 1:
+        raise MpregError("give one input: --ledger, --archive, --counts or --paper")
+    if all_trials and (counts is not None or paper):
+        raise MpregError("--all-trials applies to ledger input only")
+    from mpreg.analysis import report as R
+    from mpreg.analysis.intervals import check_confidence
+
+    confidence = check_confidence(confidence)
+    stack = contextlib.ExitStack()
+    stage = Stages("report", enabled=not quiet)
+    ds = _dataset(ledger, all_trials, counts, paper, archive, stack)
+    n = sum(int(r["trials"]) for r in ds.settings)
+    stage(f"read {n} trials in {len(ds.settings)} settings; analysing")
+    try:
+        doc = R.build(ds, confidence, mediation=mediation)
+    finally:
+        if ds.ledger is not None:
+            ds.ledger.close()
+        stack.close()
+    if out is not None:
+        stage(f"writing tables and figures to {out}")
+        written = R.write(doc, out)
+        note(f"wrote {len(written)} files to {out}")
+    stage("done")
+    _emit(doc, fmt)
+
+
+def _dataset(
+    ledger: str | None, all_trials: bool, counts: Path | None, paper: bool,
+    archive: Path | None, stack: contextlib.ExitStack,
+) -> Any:  # fmt: skip
+    """The report's input as a ``counts.Dataset``: the paper's counts, a counts CSV, an
+    archive's private copy (named as the ledger it was exported from; the copy's cleanup
+    joins ``stack``) or a ledger."""
+    from mpreg.analysis import counts as C
+
+    if paper:
+        return C.from_paper()
+    if counts is not None:
+        return C.from_counts_csv(counts)
+    if archive is None:
+        return C.from_ledger(ledger, all_trials=all_trials)
+    from mpreg.ledger.archive import opened_archive
+    from mpreg.ledger.errors import display_url
+
+    arc = stack.enter_context(opened_archive(archive))
+    try:
+        ds = C.from_ledger(arc.url, all_trials=all_trials)
+    except BaseException:
+        stack.close()
+        raise
+    ds.source = ds.source.replace(display_url(arc.url), arc.source, 1)
+    ds.ledger_display = arc.source
+    return ds
 
 
 def _emit(doc, fmt: ReportFormat) -> None:

@@ -62,52 +62,13 @@ def _separation(cells: Sequence[Mapping[str, Any]]) -> str | None:
 def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> dict[str, Any]:
     """Fit the model on ledger cells (setting, condition, checkpoint_id, successes, trials)."""
     confidence = check_confidence(confidence)
-    cells = [c for c in cells if c["setting"] in FACTORIAL and c["trials"] > 0]
-    present = {c["setting"] for c in cells}
-    missing = [s for s in FACTORIAL if s not in present]
-    if missing:
-        return _not_fitted(f"component setting(s) without trials: {', '.join(missing)}")
-    # A condition whose trials all failed (or all succeeded) has an infinite fixed effect and
-    # adds nothing to the likelihood of the other coefficients in the limit, so the MLE of
-    # those is the fit without its cells: drop it and say so. A separated setting is the
-    # effect of interest itself, so then nothing is reported.
-    dropped = _degenerate(cells, "condition")
-    kept = [c for c in cells if c["condition"] not in dropped]
-    if dropped and not kept:
-        name, (k, n) = next(iter(dropped.items()))
-        return _not_fitted(
-            f"perfect prediction: in condition {name!r} {_outcome(k)} ({k}/{n}) and no other "
-            "condition has both outcomes (separation); no model is reported"
-        )
-    cells = kept
-    reason = _separation(cells)
-    if reason:
-        return _not_fitted(reason)
-
+    usable = _usable_cells(cells)
+    if isinstance(usable, dict):
+        return usable
+    cells, dropped = usable
     import numpy as np
-    from scipy.stats import norm
-    from statsmodels.genmod import families
-    from statsmodels.genmod.generalized_linear_model import GLM
-    from statsmodels.tools.sm_exceptions import (
-        ConvergenceWarning,
-        PerfectSeparationError,
-        PerfectSeparationWarning,
-    )
 
-    conds = [c for c in CONDITIONS if any(x["condition"] == c for x in cells)]
-    conds += [c for c in dict.fromkeys(x["condition"] for x in cells) if c not in conds]
-    cond_terms = [f"condition[{c}]" for c in conds[1:]]
-    names = list(TERMS) + cond_terms
-    x = np.zeros((len(cells), len(names)))
-    y = np.zeros((len(cells), 2))
-    groups = np.zeros(len(cells), dtype=int)
-    for i, c in enumerate(cells):
-        j, k = FACTORIAL[c["setting"]]
-        x[i, :4] = (1.0, float(j), float(k), float(j and k))
-        if c["condition"] != conds[0]:
-            x[i, 4 + conds.index(c["condition"]) - 1] = 1.0
-        y[i] = (c["successes"], c["trials"] - c["successes"])
-        groups[i] = int(c.get("checkpoint_id") or 0)
+    x, y, groups, names, conds = _design(cells)
     n_trials = int(y.sum())
     per_setting: dict[str, set[int]] = {}
     for c in cells:
@@ -116,22 +77,9 @@ def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95)
     clustered = any(len(v) > 1 for v in per_setting.values())
     if np.linalg.matrix_rank(x) < x.shape[1]:
         return _not_fitted("design matrix is rank-deficient (a condition is confounded)")
-    model = GLM(y, x, family=families.Binomial())
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", PerfectSeparationWarning)
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        warnings.simplefilter("ignore", RuntimeWarning)
-        try:
-            if clustered:
-                res = model.fit(
-                    cov_type="cluster", cov_kwds={"groups": groups, "use_correction": False}
-                )
-            else:
-                res = model.fit()
-        except (PerfectSeparationError, PerfectSeparationWarning):
-            return _not_fitted("perfect prediction (separation): the MLE does not exist")
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            return _not_fitted(f"model could not be fitted: {exc}")
+    res = _fit(x, y, groups, clustered)
+    if isinstance(res, dict):
+        return res
     params = np.asarray(res.params, dtype=float)
     cov = np.asarray(res.cov_params(), dtype=float)
     k = len(names)
@@ -152,6 +100,111 @@ def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95)
             "the fit did not converge to finite coefficients (quasi-separation); no model is "
             "reported"
         )
+    return {
+        "fitted": True,
+        "reason": None,
+        "formula": "success ~ jerk * curvature + C(condition)",
+        "family": "binomial, logit link (statsmodels GLM on setting x condition x checkpoint "
+        "cells, equivalent to the trial-level fit)",
+        "se_type": se_type,
+        "n_trials": n_trials,
+        "n_cells": len(cells),
+        "n_clusters": n_clusters,
+        "reference_condition": conds[0],
+        "dropped_conditions": [
+            {"condition": name, "successes": k, "trials": n} for name, (k, n) in dropped.items()
+        ],
+        "coefficients": _coefficients(names, params, se, confidence),
+        "notes": _notes(conds[0], dropped, clustered, n_clusters),
+    }
+
+
+def _usable_cells(
+    cells: Sequence[Mapping[str, Any]],
+) -> tuple[list[Mapping[str, Any]], dict[str, tuple[int, int]]] | dict[str, Any]:
+    """The component settings' cells the model is fitted on and the conditions dropped for
+    separation, or the not-fitted result that says why there is no model."""
+    cells = [c for c in cells if c["setting"] in FACTORIAL and c["trials"] > 0]
+    present = {c["setting"] for c in cells}
+    missing = [s for s in FACTORIAL if s not in present]
+    if missing:
+        return _not_fitted(f"component setting(s) without trials: {', '.join(missing)}")
+    # A condition whose trials all failed (or all succeeded) has an infinite fixed effect and
+    # adds nothing to the likelihood of the other coefficients in the limit, so the MLE of
+    # those is the fit without its cells: drop it and say so. A separated setting is the
+    # effect of interest itself, so then nothing is reported.
+    dropped = _degenerate(cells, "condition")
+    kept = [c for c in cells if c["condition"] not in dropped]
+    if dropped and not kept:
+        name, (k, n) = next(iter(dropped.items()))
+        return _not_fitted(
+            f"perfect prediction: in condition {name!r} {_outcome(k)} ({k}/{n}) and no other "
+            "condition has both outcomes (separation); no model is reported"
+        )
+    reason = _separation(kept)
+    if reason:
+        return _not_fitted(reason)
+    return kept, dropped
+
+
+def _design(cells: Sequence[Mapping[str, Any]]) -> tuple[Any, Any, Any, list[str], list[str]]:
+    """The binomial GLM's design: X (the terms, then one indicator per non-reference
+    condition), y (successes, failures), the checkpoint of each cell, the term names and the
+    conditions (the reference first: vocabulary order, then others as they appear)."""
+    import numpy as np
+
+    conds = [c for c in CONDITIONS if any(x["condition"] == c for x in cells)]
+    conds += [c for c in dict.fromkeys(x["condition"] for x in cells) if c not in conds]
+    cond_terms = [f"condition[{c}]" for c in conds[1:]]
+    names = list(TERMS) + cond_terms
+    x = np.zeros((len(cells), len(names)))
+    y = np.zeros((len(cells), 2))
+    groups = np.zeros(len(cells), dtype=int)
+    for i, c in enumerate(cells):
+        j, k = FACTORIAL[c["setting"]]
+        x[i, :4] = (1.0, float(j), float(k), float(j and k))
+        if c["condition"] != conds[0]:
+            x[i, 4 + conds.index(c["condition"]) - 1] = 1.0
+        y[i] = (c["successes"], c["trials"] - c["successes"])
+        groups[i] = int(c.get("checkpoint_id") or 0)
+    return x, y, groups, names, conds
+
+
+def _fit(x: Any, y: Any, groups: Any, clustered: bool) -> Any:
+    """The statsmodels binomial GLM fit (cluster-robust by checkpoint when ``clustered``,
+    without statsmodels' own correction), or the not-fitted result when it fails."""
+    import numpy as np
+    from statsmodels.genmod import families
+    from statsmodels.genmod.generalized_linear_model import GLM
+    from statsmodels.tools.sm_exceptions import (
+        ConvergenceWarning,
+        PerfectSeparationError,
+        PerfectSeparationWarning,
+    )
+
+    model = GLM(y, x, family=families.Binomial())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PerfectSeparationWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            if clustered:
+                return model.fit(
+                    cov_type="cluster", cov_kwds={"groups": groups, "use_correction": False}
+                )
+            return model.fit()
+        except (PerfectSeparationError, PerfectSeparationWarning):
+            return _not_fitted("perfect prediction (separation): the MLE does not exist")
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            return _not_fitted(f"model could not be fitted: {exc}")
+
+
+def _coefficients(
+    names: Sequence[str], params: Any, se: Any, confidence: float
+) -> list[dict[str, Any]]:
+    """Per term: log-odds estimate, SE, Wald interval, odds ratio and p (normal reference)."""
+    from scipy.stats import norm
+
     z = norm.ppf(0.5 + confidence / 2)
     coefs = []
     for name, b, s in zip(names, params, se, strict=True):
@@ -167,9 +220,16 @@ def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95)
                 "p_value": float(2 * norm.sf(abs(zval))) if math.isfinite(zval) else None,
             }
         )
+    return coefs
+
+
+def _notes(
+    reference: str, dropped: Mapping[str, tuple[int, int]], clustered: bool, n_clusters: int
+) -> list[str]:
+    """What the coefficients are, the dropped conditions and the few-clusters warning."""
     notes = [
         "Coefficients are log-odds; jerk and curvature are the priors' indicators (Table I), "
-        f"condition is a covariate with reference level {conds[0]!r}.",
+        f"condition is a covariate with reference level {reference!r}.",
         "Wald intervals and p-values (normal reference); descriptive, not preregistered tests.",
     ]
     for name, (k, n) in dropped.items():
@@ -183,20 +243,4 @@ def logistic_model(cells: Sequence[Mapping[str, Any]], confidence: float = 0.95)
             f"Only {n_clusters} clusters: cluster-robust standard errors are unreliable with "
             "few clusters (they tend to be too small)."
         )
-    return {
-        "fitted": True,
-        "reason": None,
-        "formula": "success ~ jerk * curvature + C(condition)",
-        "family": "binomial, logit link (statsmodels GLM on setting x condition x checkpoint "
-        "cells, equivalent to the trial-level fit)",
-        "se_type": se_type,
-        "n_trials": n_trials,
-        "n_cells": len(cells),
-        "n_clusters": n_clusters,
-        "reference_condition": conds[0],
-        "dropped_conditions": [
-            {"condition": name, "successes": k, "trials": n} for name, (k, n) in dropped.items()
-        ],
-        "coefficients": coefs,
-        "notes": notes,
-    }
+    return notes

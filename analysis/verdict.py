@@ -184,8 +184,6 @@ def verdict(
 ) -> dict[str, Any]:
     """Run the preregistered analyses (see the module doc); raises VerdictRefused."""
     from mpreg.analysis.conformance import check, summary
-    from mpreg.analysis.intervals import wilson
-    from mpreg.analysis.pairwise import holm
     from mpreg.ledger.protocol import locked_protocol
 
     devs = check(ledger, protocol_id)
@@ -201,86 +199,10 @@ def verdict(
     original = original_counts(p)
     trials, scope = analysed_trials(ledger, lp.id)
     per, cell = counts_from_trials(trials, p.setting_names, p.condition_names)
-
-    settings_rows = []
-    for s in p.setting_names:
-        k, n = per[s]["successes"], per[s]["trials"]
-        lo, hi = wilson(k, n) if n else (None, None)
-        ok, on = original.get(s, (None, None))
-        settings_rows.append(
-            {
-                "setting": s, "successes": k, "trials": n, "excluded": per[s]["excluded"],
-                "rate": k / n if n else None, "wilson_low": lo, "wilson_high": hi,
-                "original_successes": ok, "original_trials": on,
-                "original_rate": ok / on if on else None,
-            }
-        )  # fmt: skip
-    condition_rows = []
-    for s in p.setting_names:
-        for c in p.condition_names:
-            d = cell[(s, c)]
-            k, n = d["successes"], d["trials"]
-            condition_rows.append(
-                {"setting": s, "condition": c, "successes": k, "trials": n,
-                 "rate": k / n if n else None}
-            )  # fmt: skip
-
-    hyps = []
-    for role, h in [("primary", p.primary)] + [("secondary", h) for h in p.secondary]:
-        kt, nt = per[h.treatment]["successes"], per[h.treatment]["trials"]
-        kc, nc = per[h.control]["successes"], per[h.control]["trials"]
-        row: dict[str, Any] = {
-            "name": h.name, "role": role, "statement": h.statement,
-            "treatment": h.treatment, "control": h.control, "alternative": h.alternative,
-            "alpha": h.alpha, "confidence": h.confidence,
-            "test": TEST_LABELS[h.test], "interval_method": INTERVAL_LABELS[h.interval],
-            "treatment_successes": kt, "treatment_trials": nt,
-            "control_successes": kc, "control_trials": nc,
-        }  # fmt: skip
-        if nt and nc:
-            row.update(estimate(kt, nt, kc, nc, h))
-        else:
-            row.update(
-                {"estimate": None, "low": None, "high": None, "bound": None, "bound_side": None,
-                 "p_value": None}
-            )  # fmt: skip
-        row["p_adjusted"] = row["p_value"]
-        row["adjustment"] = None
-        o = None
-        if h.treatment in original and h.control in original:
-            (okt, ont), (okc, onc) = original[h.treatment], original[h.control]
-            o = estimate(okt, ont, okc, onc, h)
-            o.update(
-                {"treatment_successes": okt, "treatment_trials": ont,
-                 "control_successes": okc, "control_trials": onc}
-            )  # fmt: skip
-        row["original"] = o
-        row["consistency"] = None
-        if o is not None and row["estimate"] is not None:
-            from mpreg.analysis.replication import classify
-
-            b = between_studies(
-                (kt, nt, kc, nc),
-                (o["treatment_successes"], ont, o["control_successes"], onc),
-                p.analysis.consistency_alpha,
-            )
-            inside = bool(row["low"] <= o["estimate"] <= row["high"])
-            rejects = bool(not (b["low"] <= 0 <= b["high"]))
-            label = classify(inside, rejects)
-            row["consistency"] = {
-                "original_in_interval": inside,
-                "between_studies": b,
-                "rejects": rejects,
-                "reading": label,
-                "consistent": label == "consistent",
-            }
-        hyps.append(row)
-
-    sec = [r for r in hyps if r["role"] == "secondary" and r["p_value"] is not None]
-    if sec and p.analysis.secondary_adjustment == "holm":
-        for r, adj in zip(sec, holm([r["p_value"] for r in sec]), strict=True):
-            r["p_adjusted"] = adj
-            r["adjustment"] = "Holm over the secondary family"
+    settings_rows = _settings_rows(p, per, original)
+    roles = [("primary", p.primary)] + [("secondary", h) for h in p.secondary]
+    hyps = [_hypothesis(role, h, per, original, p.analysis.consistency_alpha) for role, h in roles]
+    _adjust(hyps, p.analysis.secondary_adjustment)
     runs_block, replication = _run_level(trials, p, settings_rows, original)
     by_name = {h["name"]: h for h in (replication or {}).get("hypotheses", [])}
     for r in hyps:
@@ -304,23 +226,132 @@ def verdict(
         "deviations": [d.to_dict() for d in devs],
         "scope": scope.to_dict(),
         "settings": settings_rows,
-        "conditions": condition_rows,
+        "conditions": _condition_rows(p, cell),
         "hypotheses": hyps,
         "unit": p.analysis.unit,
         "run_level": runs_block,
         "replication": replication,
-        "notes": [
-            *scope.describe(),
-            "Differences are treatment minus control success rates (proportions).",
-            "Intervals are two-sided at each hypothesis's confidence; `bound` is the one-sided "
-            "1 - alpha bound of a one-sided hypothesis.",
-            f"Reading against the original, one rule: {RULE}. The between-studies interval is "
-            "MOVER (Zou & Donner 2008) from each study's own intervals, so it does not "
-            "collapse at 0/n or n/n; both readings (trial, training run) are given, the "
-            "protocol's declared unit (analysis.unit, default trial) first.",
-            "A non-significant difference is not evidence of no effect; a tie is not equivalence.",
-        ],
+        "notes": [*scope.describe(), *VERDICT_NOTES],
     }
+
+
+VERDICT_NOTES = (
+    "Differences are treatment minus control success rates (proportions).",
+    "Intervals are two-sided at each hypothesis's confidence; `bound` is the one-sided "
+    "1 - alpha bound of a one-sided hypothesis.",
+    f"Reading against the original, one rule: {RULE}. The between-studies interval is "
+    "MOVER (Zou & Donner 2008) from each study's own intervals, so it does not "
+    "collapse at 0/n or n/n; both readings (trial, training run) are given, the "
+    "protocol's declared unit (analysis.unit, default trial) first.",
+    "A non-significant difference is not evidence of no effect; a tie is not equivalence.",
+)
+
+
+def _settings_rows(
+    p: Any, per: Mapping[str, Mapping[str, int]], original: Mapping[str, tuple[int, int]]
+) -> list[dict[str, Any]]:
+    """Per declared setting: analysed successes, trials, exclusions, rate with its Wilson
+    interval, and the original's counts."""
+    from mpreg.analysis.intervals import wilson
+
+    rows = []
+    for s in p.setting_names:
+        k, n = per[s]["successes"], per[s]["trials"]
+        lo, hi = wilson(k, n) if n else (None, None)
+        ok, on = original.get(s, (None, None))
+        rows.append(
+            {
+                "setting": s, "successes": k, "trials": n, "excluded": per[s]["excluded"],
+                "rate": k / n if n else None, "wilson_low": lo, "wilson_high": hi,
+                "original_successes": ok, "original_trials": on,
+                "original_rate": ok / on if on else None,
+            }
+        )  # fmt: skip
+    return rows
+
+
+def _condition_rows(
+    p: Any, cell: Mapping[tuple[str, str], Mapping[str, int]]
+) -> list[dict[str, Any]]:
+    """Per declared setting x condition: analysed successes, trials and rate."""
+    rows = []
+    for s in p.setting_names:
+        for c in p.condition_names:
+            d = cell[(s, c)]
+            k, n = d["successes"], d["trials"]
+            rows.append(
+                {"setting": s, "condition": c, "successes": k, "trials": n,
+                 "rate": k / n if n else None}
+            )  # fmt: skip
+    return rows
+
+
+def _hypothesis(
+    role: str, h: Any, per: Mapping[str, Mapping[str, int]],
+    original: Mapping[str, tuple[int, int]], consistency_alpha: float,
+) -> dict[str, Any]:  # fmt: skip
+    """One preregistered hypothesis at the trial level: its estimate, interval and p, the
+    original's estimate and the reading against it (``consistency``)."""
+    kt, nt = per[h.treatment]["successes"], per[h.treatment]["trials"]
+    kc, nc = per[h.control]["successes"], per[h.control]["trials"]
+    row: dict[str, Any] = {
+        "name": h.name, "role": role, "statement": h.statement,
+        "treatment": h.treatment, "control": h.control, "alternative": h.alternative,
+        "alpha": h.alpha, "confidence": h.confidence,
+        "test": TEST_LABELS[h.test], "interval_method": INTERVAL_LABELS[h.interval],
+        "treatment_successes": kt, "treatment_trials": nt,
+        "control_successes": kc, "control_trials": nc,
+    }  # fmt: skip
+    if nt and nc:
+        row.update(estimate(kt, nt, kc, nc, h))
+    else:
+        row.update(
+            {"estimate": None, "low": None, "high": None, "bound": None, "bound_side": None,
+             "p_value": None}
+        )  # fmt: skip
+    row["p_adjusted"] = row["p_value"]
+    row["adjustment"] = None
+    o = None
+    if h.treatment in original and h.control in original:
+        (okt, ont), (okc, onc) = original[h.treatment], original[h.control]
+        o = estimate(okt, ont, okc, onc, h)
+        o.update(
+            {"treatment_successes": okt, "treatment_trials": ont,
+             "control_successes": okc, "control_trials": onc}
+        )  # fmt: skip
+    row["original"] = o
+    row["consistency"] = None
+    if o is not None and row["estimate"] is not None:
+        from mpreg.analysis.replication import classify
+
+        b = between_studies(
+            (kt, nt, kc, nc),
+            (o["treatment_successes"], o["treatment_trials"], o["control_successes"],
+             o["control_trials"]),
+            consistency_alpha,
+        )  # fmt: skip
+        inside = bool(row["low"] <= o["estimate"] <= row["high"])
+        rejects = bool(not (b["low"] <= 0 <= b["high"]))
+        label = classify(inside, rejects)
+        row["consistency"] = {
+            "original_in_interval": inside,
+            "between_studies": b,
+            "rejects": rejects,
+            "reading": label,
+            "consistent": label == "consistent",
+        }
+    return row
+
+
+def _adjust(hyps: list[dict[str, Any]], adjustment: str) -> None:
+    """Holm's adjustment over the secondary family, when the protocol declares it."""
+    from mpreg.analysis.pairwise import holm
+
+    sec = [r for r in hyps if r["role"] == "secondary" and r["p_value"] is not None]
+    if sec and adjustment == "holm":
+        for r, adj in zip(sec, holm([r["p_value"] for r in sec]), strict=True):
+            r["p_adjusted"] = adj
+            r["adjustment"] = "Holm over the secondary family"
 
 
 def _run_level(

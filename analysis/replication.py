@@ -254,8 +254,6 @@ def reading(
     design_effect: float | None,
 ) -> dict[str, Any]:
     """The report's and verdict's ``replication`` block (see the module doc)."""
-    from mpreg.analysis.verdict import estimate
-
     rep = {str(r["setting"]): (int(r["successes"]), int(r["trials"])) for r in settings}
     alpha = protocol.analysis.consistency_alpha
     conf = 1 - alpha
@@ -277,67 +275,25 @@ def reading(
         if not rep.get(h.treatment, (0, 0))[1] or not rep.get(h.control, (0, 0))[1]:
             rows.append(row)
             continue
-        (kt, nt), (kc, nc) = rep[h.treatment], rep[h.control]
-        (okt, ont), (okc, onc) = original[h.treatment], original[h.control]
-        r_est, o_est = estimate(kt, nt, kc, nc, h), estimate(okt, ont, okc, onc, h)
-        b = between_trials((kt, nt, kc, nc), (okt, ont, okc, onc), conf)
-        inside = bool(r_est["low"] <= o_est["estimate"] <= r_est["high"])
-        rejects = bool(not (b["low"] <= 0 <= b["high"]))
-        th_r, v_r = log_odds_ratio(kt, nt, kc, nc)
-        th_o, v_o = log_odds_ratio(okt, ont, okc, onc)
-        deff = max(1.0, design_effect or 1.0)
-        row["trial"] = {
-            "unit": "trial (every trial independent)",
-            "replication": {k: r_est[k] for k in ("estimate", "low", "high")},
-            "original": {k: o_est[k] for k in ("estimate", "low", "high")},
-            "original_in_interval": inside,
-            "between_studies": b,
-            "rejects": rejects,
-            "reading": classify(inside, rejects),
-            "bf": (
-                replication_bf(th_r, math.sqrt(v_r), th_o, math.sqrt(v_o))
-                if role == "primary"
-                else None
-            ),
-            "heterogeneity": heterogeneity(th_r, v_r, th_o, v_o),
-            "heterogeneity_design_effect": heterogeneity(th_r, v_r * deff, th_o, v_o),
-            "heterogeneity_both_clustered": heterogeneity(th_r, v_r * deff, th_o, v_o * deff),
-            "design_effect": deff,
-        }
+        counts = (*rep[h.treatment], *rep[h.control])
+        orig = (*original[h.treatment], *original[h.control])
+        row["trial"], o_est, o_lor = _trial_reading(role, h, counts, orig, conf, design_effect)
         run = rl.get(h.name)
         if run is not None and run.get("estimated"):
-            t_rates = [x["rate"] for x in run["treatment_runs"]]
-            c_rates = [x["rate"] for x in run["control_runs"]]
-            br = between_runs(t_rates, c_rates, (okt, ont, okc, onc), conf)
-            inside_r = bool(run["low"] <= o_est["estimate"] <= run["high"])
-            rej_r = None if br is None else bool(not (br["low"] <= 0 <= br["high"]))
-            cr2 = run.get("cr2") or {}
-            row["run"] = {
-                "unit": "training run",
-                "replication": {
-                    "estimate": run["difference"],
-                    "low": run["low"],
-                    "high": run["high"],
-                },
-                "original_in_interval": inside_r,
-                "between_studies": br,
-                "rejects": rej_r,
-                "reading": classify(inside_r, rej_r),
-                "bf": (
-                    replication_bf(cr2["log_odds_ratio"], cr2["se"], th_o, math.sqrt(v_o))
-                    if cr2.get("estimated") and role == "primary"
-                    else None
-                ),
-            }
+            row["run"] = _run_reading(role, run, orig, o_est["estimate"], o_lor, conf)
         if role == "primary":
             effect = protocol.analysis.original_effect
             effect = o_est["estimate"] if effect is None else effect
             margin = protocol.analysis.equivalence_margin or abs(effect)
             row["original_effect"] = effect
             if margin > 0:
-                row["trial"]["tost"] = tost_trials(kt, nt, kc, nc, margin)
+                row["trial"]["tost"] = tost_trials(*counts, margin)
                 if row["run"] is not None:
-                    row["run"]["tost"] = tost_runs(t_rates, c_rates, margin)
+                    row["run"]["tost"] = tost_runs(
+                        [x["rate"] for x in run["treatment_runs"]],
+                        [x["rate"] for x in run["control_runs"]],
+                        margin,
+                    )
         rows.append(row)
     return {
         "rule": RULE,
@@ -349,4 +305,74 @@ def reading(
         "these two; an effect far from both, e.g. of the opposite sign, can give BF > 1)",
         "heterogeneity_note": "Q and I^2 on the log odds ratio between the two studies: "
         "heterogeneity of the two cells (their base rates differ), not a refutation",
+    }
+
+
+def _trial_reading(
+    role: str, h: Any, counts: tuple[int, int, int, int], orig: tuple[int, int, int, int],
+    conf: float, design_effect: float | None,
+) -> tuple[dict[str, Any], dict[str, Any], tuple[float, float]]:  # fmt: skip
+    """The trial-level reading of one hypothesis against the original (every trial
+    independent), the original's estimate and its log odds ratio with its variance."""
+    from mpreg.analysis.verdict import estimate
+
+    kt, nt, kc, nc = counts
+    okt, ont, okc, onc = orig
+    r_est, o_est = estimate(kt, nt, kc, nc, h), estimate(okt, ont, okc, onc, h)
+    b = between_trials(counts, orig, conf)
+    inside = bool(r_est["low"] <= o_est["estimate"] <= r_est["high"])
+    rejects = bool(not (b["low"] <= 0 <= b["high"]))
+    th_r, v_r = log_odds_ratio(kt, nt, kc, nc)
+    th_o, v_o = log_odds_ratio(okt, ont, okc, onc)
+    deff = max(1.0, design_effect or 1.0)
+    trial = {
+        "unit": "trial (every trial independent)",
+        "replication": {k: r_est[k] for k in ("estimate", "low", "high")},
+        "original": {k: o_est[k] for k in ("estimate", "low", "high")},
+        "original_in_interval": inside,
+        "between_studies": b,
+        "rejects": rejects,
+        "reading": classify(inside, rejects),
+        "bf": (
+            replication_bf(th_r, math.sqrt(v_r), th_o, math.sqrt(v_o))
+            if role == "primary"
+            else None
+        ),
+        "heterogeneity": heterogeneity(th_r, v_r, th_o, v_o),
+        "heterogeneity_design_effect": heterogeneity(th_r, v_r * deff, th_o, v_o),
+        "heterogeneity_both_clustered": heterogeneity(th_r, v_r * deff, th_o, v_o * deff),
+        "design_effect": deff,
+    }
+    return trial, o_est, (th_o, v_o)
+
+
+def _run_reading(
+    role: str, run: Mapping[str, Any], orig: tuple[int, int, int, int], o_estimate: float,
+    o_lor: tuple[float, float], conf: float,
+) -> dict[str, Any]:  # fmt: skip
+    """The run-level reading of one hypothesis (its run-level comparison, estimated) against
+    the original: between-studies interval on the run rates, the one rule, the CR2 BF."""
+    t_rates = [x["rate"] for x in run["treatment_runs"]]
+    c_rates = [x["rate"] for x in run["control_runs"]]
+    br = between_runs(t_rates, c_rates, orig, conf)
+    inside_r = bool(run["low"] <= o_estimate <= run["high"])
+    rej_r = None if br is None else bool(not (br["low"] <= 0 <= br["high"]))
+    cr2 = run.get("cr2") or {}
+    th_o, v_o = o_lor
+    return {
+        "unit": "training run",
+        "replication": {
+            "estimate": run["difference"],
+            "low": run["low"],
+            "high": run["high"],
+        },
+        "original_in_interval": inside_r,
+        "between_studies": br,
+        "rejects": rej_r,
+        "reading": classify(inside_r, rej_r),
+        "bf": (
+            replication_bf(cr2["log_odds_ratio"], cr2["se"], th_o, math.sqrt(v_o))
+            if cr2.get("estimated") and role == "primary"
+            else None
+        ),
     }

@@ -96,30 +96,11 @@ def _competence(cfg: QuickstartConfig, demos_dir: Path, out: Path) -> dict[str, 
     }
 
 
-def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
-    """Run every step; returns what was made (paths, numbers, head hash)."""
-    import os
-
-    from mpreg.analysis.conformance import check, summary
-    from mpreg.analysis.counts import from_ledger, from_paper
-    from mpreg.analysis.verdict import verdict
+def _paper_and_sample(result: dict[str, Any], out: Path, N: int) -> None:  # noqa: N803
+    """Steps 1 and 2: the paper's figure and table, and a verified ledger of sample trials."""
+    from mpreg.analysis.counts import from_paper
     from mpreg.ledger.csvio import import_csv
-    from mpreg.ledger.protocol import load_protocol, lock
-    from mpreg.ledger.schedule import store_schedule
     from mpreg.ledger.store import Ledger
-    from mpreg.runner.executors import make_executor
-    from mpreg.runner.plan import plan_schedule
-    from mpreg.runner.progress import RichProgress
-    from mpreg.runner.session import run_plan
-    from mpreg.runner.sim_trial import run_sim_trial
-    from mpreg.runner.study import train_protocol
-    from mpreg.sim.demos import record_demos
-
-    t0 = time.monotonic()
-    N = 10 if cfg.competence else 9
-    out = Path(cfg.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    result: dict[str, Any] = {"out": str(out), "steps": {}}
 
     _say(f"1/{N} the paper's Fig. 2 and table from its published counts (data/paper/)")
     paper_dir = out / "paper"
@@ -139,6 +120,44 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
             "head": f"{res.count}:{res.head}",
             "summary": lg.summary(),
         }
+
+
+def _run_schedule(url: str, cfg: QuickstartConfig) -> Any:
+    """Step 7: every scheduled slot through the sim runner on a process pool."""
+    import os
+
+    from mpreg.ledger.store import Ledger
+    from mpreg.runner.executors import make_executor
+    from mpreg.runner.plan import plan_schedule
+    from mpreg.runner.progress import RichProgress
+    from mpreg.runner.session import run_plan
+    from mpreg.runner.sim_trial import run_sim_trial
+
+    with Ledger.open(url) as lg:
+        plan = plan_schedule(lg)
+        workers = cfg.workers or os.cpu_count() or 1
+        ex = make_executor("process", min(workers, len(plan.specs)))
+        return run_plan(lg, plan, ex, run_sim_trial, RichProgress(cfg.progress))
+
+
+def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
+    """Run every step; returns what was made (paths, numbers, head hash)."""
+    from mpreg.analysis.conformance import check, summary
+    from mpreg.analysis.counts import from_ledger
+    from mpreg.analysis.verdict import verdict
+    from mpreg.ledger.protocol import load_protocol, lock
+    from mpreg.ledger.schedule import store_schedule
+    from mpreg.ledger.store import Ledger
+    from mpreg.runner.study import train_protocol
+    from mpreg.sim.demos import record_demos
+
+    t0 = time.monotonic()
+    N = 10 if cfg.competence else 9
+    out = Path(cfg.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict[str, Any] = {"out": str(out), "steps": {}}
+
+    _paper_and_sample(result, out, N)
 
     study = out / "study"
     if study.exists():
@@ -176,11 +195,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         slots = store_schedule(lg, locked.id, locked.protocol)
 
     _say(f"7/{N} run {len(slots)} scheduled trials in the sim cell")
-    with Ledger.open(url) as lg:
-        plan = plan_schedule(lg)
-        workers = cfg.workers or os.cpu_count() or 1
-        ex = make_executor("process", min(workers, len(plan.specs)))
-        summary_run = run_plan(lg, plan, ex, run_sim_trial, RichProgress(cfg.progress))
+    summary_run = _run_schedule(url, cfg)
     if summary_run.terminated:  # SIGTERM: the workers are ended; stop here, not report
         raise SystemExit(143)
 

@@ -15,16 +15,11 @@ measured. Environment: ``MPREG_OPERATOR``, ``MPREG_AUBO_CALIBRATION`` (calibrati
 from __future__ import annotations
 
 import atexit
-import contextlib
 import getpass
 import json
-import math
 import os
-import signal
-import sys
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -33,29 +28,29 @@ import numpy as np
 
 from mpreg.ledger.clock import utcnow as _now
 from mpreg.ledger.errors import MpregError
-from mpreg.ledger.vocabulary import METRICS, PHASES
+from mpreg.ledger.vocabulary import METRICS
 from mpreg.runner.aubo import AuboBackend, AuboConfig, Camera, ToolIoGripper
 from mpreg.runner.operator import InputFn, OperatorConsole, setup_instructions
 from mpreg.runner.plan import TrialSpec
+from mpreg.runner.real_rollout import (
+    DEFAULT_CRITERIA,
+    MAX_TARGET_LEAD_M,
+    MAX_TARGET_LEAD_RAD,
+    PlugTracker,
+    RolloutLog,
+    _rz,
+    rollout,
+    stop_warning,
+)
 from mpreg.runner.sim_trial import load_verified_policy, outcome_record
-from mpreg.sim import spaces
 from mpreg.sim.metrics import trial_metrics
-from mpreg.sim.observation import build_state
 from mpreg.sim.outcome import TrialOutcome
 
-# Defaults of the criteria when a spec does not carry them (those of mpreg.sim.env.EnvConfig).
-DEFAULT_CRITERIA: dict[str, Any] = {
-    "task_budget_s": 25.0, "seat_tolerance_m": 0.003, "dwell_s": 0.5, "force_limit_n": 60.0,
-    "workspace_low": (0.15, -0.45, -0.01), "workspace_high": (0.85, 0.45, 0.60),
-    "policy_hz": 10,
-}  # fmt: skip
-MAX_TARGET_LEAD_M = 0.03  # as EnvConfig.max_target_lead_m / _rad
-MAX_TARGET_LEAD_RAD = 0.3
-
-
-def _rz(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+__all__ = [
+    "DEFAULT_CRITERIA", "MAX_TARGET_LEAD_M", "MAX_TARGET_LEAD_RAD", "Calibration",
+    "PlugTracker", "RealTrialRunner", "RolloutLog", "make_real_trial_fn", "rollout",
+    "stop_warning",
+]  # fmt: skip
 
 
 # ---------------------------------------------------------------------- calibration
@@ -146,230 +141,6 @@ class Calibration:
             (move(self.source_pos), self.source_yaw + dyaw),
             (move(self.target_pos), self.target_yaw + dyaw),
         )
-
-
-class PlugTracker:
-    """Estimated plug pose (no plug sensor): in the source socket until the gripper closes
-    within ``grasp_radius_m`` of it, then carried rigidly with the TCP until it opens."""
-
-    def __init__(self, source: tuple[np.ndarray, float], radius: float) -> None:
-        self.pos = np.asarray(source[0], dtype=float).copy()
-        self.rot = _rz(source[1])
-        self.source_z = float(self.pos[2])
-        self.radius = radius
-        self.held = False
-        self._rel: tuple[np.ndarray, np.ndarray] | None = None
-
-    def update(self, tcp_pos: np.ndarray, tcp_rot: np.ndarray, closed: bool) -> None:
-        if self.held and self._rel is not None:
-            self.pos = tcp_pos + tcp_rot @ self._rel[0]
-            self.rot = tcp_rot @ self._rel[1]
-        if closed and not self.held and np.linalg.norm(tcp_pos - self.pos) < self.radius:
-            self.held = True
-            self._rel = (tcp_rot.T @ (self.pos - tcp_pos), tcp_rot.T @ self.rot)
-        elif not closed and self.held:
-            self.held = False
-            self._rel = None
-
-
-# ---------------------------------------------------------------------- rollout
-@dataclass
-class RolloutLog:
-    """What a rollout measured."""
-
-    positions: list[np.ndarray] = field(default_factory=list)
-    insertion_forces: list[float] = field(default_factory=list)
-    ticks: int = 0
-    wall_s: float = 0.0
-    max_force_n: float = 0.0
-    abort_reason: str | None = None
-    error: str | None = None
-    seated: bool = False
-    phase_guess: str = "start"
-    stop_errors: list[str] = field(default_factory=list)
-
-
-def rollout(
-    backend: AuboBackend,
-    policy: Any,
-    spec: TrialSpec,
-    gripper: Any,
-    sockets: tuple[tuple[np.ndarray, float], tuple[np.ndarray, float]] | None,
-    calibration: Calibration,
-    camera: Any = None,
-    sleep: Callable[[float], None] = time.sleep,
-    clock: Callable[[], float] = time.monotonic,
-) -> RolloutLog:
-    """Run one policy episode on the arm; always leaves servo mode (and stops the arm on an
-    abort, an SDK error or an interruption, which is then re-raised)."""
-    crit = {**DEFAULT_CRITERIA, **{k: v for k, v in spec.env.items() if k in DEFAULT_CRITERIA}}
-    obs_mode = spec.env.get("obs_mode", "state")
-    control_hz, policy_hz = int(backend.config.control_hz), int(crit["policy_hz"])
-    if control_hz % policy_hz:
-        raise MpregError(f"control rate {control_hz} Hz is not a multiple of {policy_hz} Hz")
-    n_ctrl, dt = control_hz // policy_hz, 1.0 / control_hz
-    max_ticks = int(round(float(crit["task_budget_s"]) * control_hz))
-    lo, hi = np.asarray(crit["workspace_low"], float), np.asarray(crit["workspace_high"], float)
-    force_limit = float(crit["force_limit_n"])
-    log = RolloutLog()
-    tracker = PlugTracker(sockets[0], calibration.grasp_radius_m) if sockets else None
-    target = sockets[1] if sockets else None
-    seated_for = 0.0
-    phase = 0
-
-    p_now, r_now = backend.tcp_pose()
-    bias = backend.wrench() if calibration.tare_wrench else np.zeros(6)
-    wrench = backend.wrench() - bias
-    p_t, r_t = p_now.copy(), r_now.copy()
-    log.positions.append(p_now.copy())
-    gripper.command(False)
-    policy.reset(seed=spec.seed)
-    t0 = clock()
-    # One fixed-rate schedule for the whole rollout (the time the policy and the state reads
-    # take is absorbed by the sleeps, so the stream keeps the controller's rate); a stream
-    # more than the controller's lookahead behind restarts it rather than bursting targets.
-    catch_up = max(float(backend.config.lookahead_time), dt)
-    # Whatever ends the rollout, the arm is left out of servo mode; an abort, an SDK error or
-    # an interruption (SIGTERM, a second Ctrl-C) also stops it (stopLine) before this returns
-    # or the interruption unwinds. An interrupted trial is not a result: nothing is returned,
-    # the session logs nothing and leaves the slot to the protocol's interruption rule.
-    interrupted = False
-    try:
-        backend.start_servo()
-        next_t = clock()
-        while log.ticks < max_ticks and log.abort_reason is None and not log.seated:
-            opening = float(gripper.opening())
-            if obs_mode == "state":
-                state = build_state(p_now, r_now, wrench, opening, sockets[0], sockets[1],
-                                    (tracker.pos, tracker.rot))  # fmt: skip
-                obs: dict[str, Any] = {"state": state}
-            else:
-                obs = {"state": build_state(p_now, r_now, wrench, opening),
-                       "image": camera.read()}  # fmt: skip
-            a = np.asarray(policy.act(obs), dtype=float).reshape(-1)
-            if a.shape[0] != spaces.ACTION_DIM or not np.all(np.isfinite(a)):
-                log.abort_reason = "invalid_action"
-                break
-            act = spaces.decode_action(a)
-            closed, soft = act.closing, act.soft
-            p1, r1, rot_total = spaces.next_target(
-                p_t, r_t, p_now, r_now, act, MAX_TARGET_LEAD_M, MAX_TARGET_LEAD_RAD
-            )
-            gripper.command(closed)
-            for k in range(1, n_ctrl + 1):
-                f = k / n_ctrl
-                backend.servo(
-                    p_t + f * (p1 - p_t), spaces.matrix_from_rotvec(rot_total * f) @ r_t, soft=soft
-                )
-                next_t += dt
-                pause = next_t - clock()
-                if pause > 0:
-                    sleep(pause)
-                elif pause < -catch_up:  # too far behind to catch up: restart the schedule
-                    next_t = clock()
-                p_now, r_now = backend.tcp_pose()
-                wrench = backend.wrench() - bias
-                log.ticks += 1
-                log.positions.append(p_now.copy())
-                force = float(np.linalg.norm(wrench[:3]))
-                log.max_force_n = max(log.max_force_n, force)
-                if force > force_limit:
-                    log.abort_reason = "force_limit"
-                elif np.any(p_now < lo) or np.any(p_now > hi):
-                    log.abort_reason = "workspace"
-                if tracker is not None:
-                    tracker.update(p_now, r_now, closed)
-                    phase, seated = _phase_update(phase, tracker, target, p_now, calibration,
-                                                  float(crit["seat_tolerance_m"]))  # fmt: skip
-                    if phase >= PHASES.index("transfer"):
-                        log.insertion_forces.append(force)
-                    seated_for = seated_for + dt if seated else 0.0
-                    log.seated = seated_for >= float(crit["dwell_s"])
-                if log.abort_reason or log.seated or log.ticks >= max_ticks:
-                    break
-            p_t, r_t = p1, r1
-    except MpregError as exc:
-        log.abort_reason, log.error = "runner_error", str(exc)
-    except Exception as exc:  # noqa: BLE001 - an SDK error mid-trial: stop, let the operator judge
-        log.abort_reason = "runner_error"
-        log.error = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
-    except BaseException:  # SIGTERM (the session's _Terminate) or a second Ctrl-C: stop, unwind
-        interrupted = True
-        raise
-    finally:
-        with _signals_deferred():  # a further signal must not cut the stop short
-            if interrupted or log.abort_reason is not None:
-                log.stop_errors = backend.stop()
-            else:
-                try:
-                    backend.stop_servo()
-                except Exception as exc:  # noqa: BLE001
-                    log.stop_errors = [str(exc)] + backend.stop()
-            if interrupted and log.stop_errors:  # no operator prompt follows: say it now
-                with contextlib.suppress(OSError):
-                    sys.stderr.write(f"mpreg: {stop_warning(log.stop_errors)}\n")
-                    sys.stderr.flush()
-        log.wall_s = clock() - t0
-    log.phase_guess = PHASES[min(phase, PHASES.index("insert"))]
-    return log
-
-
-def stop_warning(errors: Sequence[str]) -> str:
-    """The one line telling the operator that stopping the arm failed."""
-    text = " ".join("; ".join(errors).split())[:500]
-    return f"WARNING: stopping the arm reported errors: {text} -- use the emergency stop"
-
-
-@contextlib.contextmanager
-def _signals_deferred() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM while the arm is being stopped; any that arrived are raised
-    again afterwards, to the handlers that were in place (the session's)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield  # only the main thread can set handlers (and only it runs them)
-        return
-    caught: list[int] = []
-    sigs = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.signal(s, lambda n, _f: caught.append(n)) for s in sigs}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)
-        for n in caught:
-            signal.raise_signal(n)
-
-
-def _phase_update(
-    phase: int,
-    tracker: PlugTracker,
-    target: tuple[np.ndarray, float],
-    tcp: np.ndarray,
-    calib: Calibration,
-    seat_tol: float,
-) -> tuple[int, bool]:
-    idx = PHASES.index
-    if tracker.held:
-        phase = max(phase, idx("grasp"))
-        if tracker.pos[2] > tracker.source_z + 0.002:
-            phase = max(phase, idx("unplug"))
-    lateral = float(np.hypot(*(tracker.pos[:2] - target[0][:2])))
-    if phase >= idx("unplug") and lateral < 0.01:
-        phase = max(phase, idx("transfer"))
-    seated = False
-    if phase >= idx("transfer") and tracker.held:
-        if calib.seated_tcp_offset is not None:  # the TCP where a seated plug puts it
-            goal = target[0] + calib.seated_tcp_offset
-            lat = float(np.hypot(*(tcp[:2] - goal[:2])))
-            depth_gap = float(tcp[2] - goal[2])
-            lat_ok = lat < 0.002
-        else:  # the tracked plug: its origin sits on the socket site when fully seated
-            lat = float(np.hypot(*(tracker.pos[:2] - target[0][:2])))
-            depth_gap = float(tracker.pos[2] - target[0][2])
-            lat_ok = lat < calib.seat_lateral_m and tracker.rot[2, 2] > math.cos(math.radians(10))
-        if lat_ok and depth_gap < 0.01:
-            phase = max(phase, idx("insert"))
-        seated = lat_ok and abs(depth_gap) <= seat_tol
-    return phase, seated
 
 
 # ---------------------------------------------------------------------- the trial function

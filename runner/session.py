@@ -114,6 +114,95 @@ class ProgressLike:
     def stop(self) -> None: ...
 
 
+class _Session:
+    """One `run_plan` call's claims, writes and signal handling (its state between trials)."""
+
+    def __init__(self, ledger: Ledger, plan: Plan, executor: Executor, summary: RunSummary,
+                 me: Claimant, prepare: Callable[[TrialSpec], None] | None) -> None:  # fmt: skip
+        self.ledger, self.plan, self.executor, self.summary = ledger, plan, executor, summary
+        self.me, self.prepare = me, prepare
+        self.hits, self.writing, self.term = 0, False, False
+
+    def write(self, op: Callable[[], Any]) -> Any:
+        """A ledger write that SIGTERM does not cut in half (see ``stop_if_terminated``)."""
+        self.writing = True
+        try:
+            return op()
+        finally:
+            self.writing = False
+
+    def stop_if_terminated(self) -> None:
+        """Leave now if a stop arrived during a write."""
+        if self.term:
+            raise _Terminate
+
+    def claim(self, spec: TrialSpec, start: bool) -> bool:
+        """Claim the spec's slot (an ad-hoc spec has none); False: another runner has it."""
+        if spec.slot_id is None:
+            return True
+        ok = self.write(lambda: self.ledger.claim_slot(spec.slot_id, self.me, start=start,
+                                                       reclaim=self.plan.reclaim))  # fmt: skip
+        self.summary.skipped += not ok
+        return ok
+
+    def hand_out(self, spec: TrialSpec) -> bool:
+        """The executor's submit hook: prepare, then claim and mark the slot started."""
+        if self.prepare is not None:
+            self.prepare(spec)
+        ok = self.claim(spec, start=True)
+        self.stop_if_terminated()
+        return ok
+
+    def record_interrupted(self, spec: TrialSpec, runner: str) -> None:
+        """Log an interrupted slot's trial (rule ``record``) after a claim without a start."""
+        if not self.claim(spec, start=False):
+            self.stop_if_terminated()
+            return
+        rec = _interruption_record(spec, runner)
+        if self.write(lambda: _append_slot_trial(self.ledger, rec)) is None:
+            self.summary.skipped += 1
+        else:
+            self.summary.interrupted_recorded += 1
+        self.stop_if_terminated()
+
+    def log(self, spec: TrialSpec, record: dict[str, Any]) -> bool:
+        """Append a returned trial and count it; False when its slot was logged already."""
+        summary = self.summary
+        added = self.write(lambda: _append_slot_trial(self.ledger, record))
+        if added is None:
+            summary.skipped += 1
+            return False
+        summary.logged += 1
+        summary.trial_ids.append(added["id"])
+        key = spec.blind_code if self.plan.blinded and spec.blind_code else spec.setting
+        summary.trials[key] += 1
+        summary.successes[key] += int(bool(record["success"]))
+        return True
+
+    def on_sigint(self, _sig: int, _frame: Any) -> None:
+        """The first Ctrl-C: finish what is in flight; a second: leave at once."""
+        self.hits += 1
+        if self.hits == 1:
+            self.executor.stop()
+            self.summary.stopped_early = True
+        else:  # a second Ctrl-C: leave at once, as SIGTERM does (never mid-write)
+            self.summary.second_interrupt = True
+            self.stop_now()
+
+    def on_sigterm(self, _sig: int, _frame: Any) -> None:
+        """SIGTERM: stop at once (after the write in progress)."""
+        self.executor.stop()
+        self.summary.stopped_early = self.summary.terminated = True
+        self.stop_now()
+
+    def stop_now(self) -> None:
+        """Unwind now, or right after the write in progress."""
+        if self.writing:
+            self.term = True
+        else:
+            raise _Terminate
+
+
 def run_plan(
     ledger: Ledger,
     plan: Plan,
@@ -134,89 +223,24 @@ def run_plan(
     """
     summary = RunSummary()
     progress = progress or ProgressLike()
-    me = plan.claimant or Claimant.current()
-    prepare = prepare or getattr(fn, "prepare", None)
-    state = {"hits": 0, "writing": False, "term": False}
-
-    def write(op: Callable[[], Any]) -> Any:
-        """A ledger write that SIGTERM does not cut in half (see ``stop_if_terminated``)."""
-        state["writing"] = True
-        try:
-            return op()
-        finally:
-            state["writing"] = False
-
-    def stop_if_terminated() -> None:
-        if state["term"]:
-            raise _Terminate
-
-    def claim(spec: TrialSpec, start: bool) -> bool:
-        if spec.slot_id is None:
-            return True
-        ok = write(lambda: ledger.claim_slot(spec.slot_id, me, start=start, reclaim=plan.reclaim))
-        summary.skipped += not ok
-        return ok
-
-    def hand_out(spec: TrialSpec) -> bool:
-        if prepare is not None:
-            prepare(spec)
-        ok = claim(spec, start=True)
-        stop_if_terminated()
-        return ok
-
-    def on_sigint(_sig, _frame) -> None:
-        state["hits"] += 1
-        if state["hits"] == 1:
-            executor.stop()
-            summary.stopped_early = True
-        else:  # a second Ctrl-C: leave at once, as SIGTERM does (never mid-write)
-            summary.second_interrupt = True
-            stop_now()
-
-    def on_sigterm(_sig, _frame) -> None:
-        executor.stop()
-        summary.stopped_early = summary.terminated = True
-        stop_now()
-
-    def stop_now() -> None:
-        if state["writing"]:
-            state["term"] = True
-        else:
-            raise _Terminate
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    previous_term = signal.signal(signal.SIGTERM, on_sigterm)
+    ses = _Session(ledger, plan, executor, summary, plan.claimant or Claimant.current(),
+                   prepare or getattr(fn, "prepare", None))  # fmt: skip
+    previous = signal.signal(signal.SIGINT, ses.on_sigint)
+    previous_term = signal.signal(signal.SIGTERM, ses.on_sigterm)
     finished = False
     progress.start(len(plan.specs))
     try:
         try:
             for spec in plan.interrupted:
-                if not claim(spec, start=False):
-                    stop_if_terminated()
-                    continue
-                rec = _interruption_record(spec, runner)
-                if write(lambda rec=rec: _append_slot_trial(ledger, rec)) is None:
-                    summary.skipped += 1
-                else:
-                    summary.interrupted_recorded += 1
-                stop_if_terminated()
-            for spec, record in executor.run(plan.specs, fn, submit_hook=hand_out):
+                ses.record_interrupted(spec, runner)
+            for spec, record in executor.run(plan.specs, fn, submit_hook=ses.hand_out):
                 if trial_note:
                     record = {**record, "note": with_note(record.get("note"), trial_note)}
-                added = write(lambda record=record: _append_slot_trial(ledger, record))
-                if added is None:
-                    summary.skipped += 1
-                    stop_if_terminated()
-                    continue
-                summary.logged += 1
-                summary.trial_ids.append(added["id"])
-                key = spec.blind_code if plan.blinded and spec.blind_code else spec.setting
-                summary.trials[key] += 1
-                summary.successes[key] += int(bool(record["success"]))
-                progress.advance(spec, record, summary)
-                if on_logged:
-                    on_logged(spec, record)
-                stop_if_terminated()
+                if ses.log(spec, record):
+                    progress.advance(spec, record, summary)
+                    if on_logged:
+                        on_logged(spec, record)
+                ses.stop_if_terminated()
             finished = True
         except _Terminate:
             pass  # SIGTERM / a second Ctrl-C: stop here, with `finished` still False

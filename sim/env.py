@@ -32,7 +32,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium  # noqa: E402
 import mujoco  # noqa: E402
-from gymnasium import spaces as gspaces  # noqa: E402
 
 from mpreg.ledger.errors import MpregError  # noqa: E402
 from mpreg.ledger.vocabulary import PHASES  # noqa: E402
@@ -49,6 +48,7 @@ from mpreg.sim.model import (  # noqa: E402
 )
 from mpreg.sim.observation import build_state, state_names  # noqa: E402
 from mpreg.sim.outcome import TrialOutcome  # noqa: E402
+from mpreg.sim.spaces_gym import action_space, observation_space  # noqa: E402
 
 HOME_TCP = np.array([0.42, 0.0, 0.22])
 GRASP_TOL_Y = 0.010  # m, plug centre off the fingers' midline along the closing axis
@@ -111,32 +111,6 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 
 RENDER_MODES = ("rgb_array",)
 EPISODE_SEED_MAX = 2**31 - 1  # reset() without a seed draws the episode seed below this
-
-
-def action_space() -> gspaces.Box:
-    """The 11-D action as a Box: translation increment within the per-step cap (m), the 6-D
-    rotation increment's entries in [-1, 1], gripper and compliance codes in [0, 1]."""
-    t, low, high = (
-        spaces.MAX_TRANSLATION_STEP,
-        np.empty(spaces.ACTION_DIM),
-        np.empty(spaces.ACTION_DIM),
-    )
-    low[spaces.TRANSLATION], high[spaces.TRANSLATION] = -t, t
-    low[spaces.ROTATION], high[spaces.ROTATION] = -1.0, 1.0
-    low[[spaces.GRIPPER, spaces.COMPLIANCE]] = 0.0
-    high[[spaces.GRIPPER, spaces.COMPLIANCE]] = 1.0
-    return gspaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
-
-
-def observation_space(n_state: int, image_size: int | None) -> gspaces.Dict:
-    """``state`` (unbounded float32: poses and wrench have no hard limit) and, with an image
-    size, the eye-in-hand ``image`` (uint8 H x W x 3)."""
-    parts: dict[str, gspaces.Space] = {
-        "state": gspaces.Box(-np.inf, np.inf, shape=(n_state,), dtype=np.float32)
-    }
-    if image_size is not None:
-        parts["image"] = gspaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
-    return gspaces.Dict(parts)
 
 
 class InsertionEnv(gymnasium.Env):

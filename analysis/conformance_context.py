@@ -12,6 +12,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from mpreg.ledger.vocabulary import INTERRUPTED  # noqa: F401 - re-exported (rule "record")
+
 VIOLATION = "violation"
 WARNING = "warning"
 # Correction reasons that say nothing (the ledger refuses empty ones; these slip through).
@@ -20,7 +22,6 @@ PLACEHOLDER_REASONS = frozenset(
      "?", "??", "x", "xx", "xxx", "asdf", "test", "reason", "no reason", "correction", "changed",
      "update", "updated", "see above", "whatever", "."}
 )  # fmt: skip
-INTERRUPTED = "interrupted"  # abort_reason of a trial logged under interruption rule "record"
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,10 @@ CONDITIONS: tuple[str, ...] = ("seen", "geometry", "pose", "lighting")
 # robot data, and never part of a protocol's analysis (analysis.conformance).
 RUNNERS: tuple[str, ...] = ("sim", "real", "import", "rehearsal")
 
+# The abort reason of a trial logged under the protocol's interruption rule "record" (its
+# rollout started and never ended; `runner.session` writes it, `replicate check` reads it).
+INTERRUPTED = "interrupted"
+
 # Executed-motion metrics stored with each trial (all nullable), with units.
 METRICS: dict[str, str] = {
     "executed_jerk_rms": "m/s^3, RMS jerk of the executed end-effector path",

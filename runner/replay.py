@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from mpreg.ledger.errors import MpregError
+from mpreg.ledger.vocabulary import INTERRUPTED
 
 METRIC_RTOL = 1e-6  # relative tolerance on each metric (absolute floor METRIC_ATOL)
 METRIC_ATOL = 1e-9
@@ -99,7 +100,7 @@ def replay_spec(ledger: Any, trial: dict[str, Any]) -> Any:
         what = {"real": "on the real robot", "rehearsal": "as a rehearsal against the AUBO "
                 "simulator"}.get(str(runner), f"by runner {runner!r}")  # fmt: skip
         raise MpregError(f"trial {tid} was run {what}; only sim trials can be replayed")
-    if trial.get("abort_reason") == "interrupted":
+    if trial.get("abort_reason") == INTERRUPTED:
         raise MpregError(
             f"trial {tid} was interrupted before it ended; it has no outcome to replay"
         )

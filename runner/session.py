@@ -21,6 +21,7 @@ from typing import Any
 from mpreg.ledger.claims import Claimant
 from mpreg.ledger.clock import utcnow
 from mpreg.ledger.store import Ledger
+from mpreg.ledger.vocabulary import INTERRUPTED
 from mpreg.runner.executors import Executor, TrialFn
 from mpreg.runner.plan import Plan, TrialSpec
 
@@ -84,7 +85,7 @@ def _interruption_record(spec: TrialSpec, runner: str) -> dict[str, Any]:
     return {
         "setting": spec.setting, "condition": spec.condition, "seed": spec.seed,
         "checkpoint_id": spec.checkpoint_id, "runner": runner, "success": False, "abort": True,
-        "abort_reason": "interrupted", "ended_at": now,
+        "abort_reason": INTERRUPTED, "ended_at": now,
         "note": "trial interrupted before it was logged; recorded per the protocol's rule",
         "protocol_id": spec.protocol_id, "slot_id": spec.slot_id, "run_params": spec.run_params,
     }  # fmt: skip

@@ -18,12 +18,11 @@ import numpy as np
 
 from mpreg.ledger.errors import MpregError
 
-# Action layout (11-D): translation increment (3), 6-D rotation increment (6), gripper, compliance.
-ACTION_DIM = 11
-A_TRANS = slice(0, 3)
-A_ROT = slice(3, 9)
-A_GRIP = 9
-A_COMP = 10
+# The 11-D action layout is the sim's, defined once in sim/spaces.py (translation increment
+# (3), 6-D rotation increment (6), gripper, compliance); policy code reads it from there.
+from mpreg.sim.spaces import ACTION_DIM
+from mpreg.sim.spaces import TRANSLATION as A_TRANS
+
 # State layout contract: ee position (3), ee 6-D rotation (6), wrench (6), gripper (1), then
 # (state observation mode only) privileged entries.
 N_PROPRIO = 16

@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 from mpreg.policy import regularizers as R
 from mpreg.policy.config import LossWeights, PolicyConfig, RegularizerConfig
-from mpreg.policy.data import ACTION_DIM, MinMax, StateLayout
+from mpreg.policy.data import A_TRANS, ACTION_DIM, MinMax, StateLayout
 from mpreg.policy.diffusion import NoiseSchedule
 from mpreg.policy.nets import MLP, ConditionalUnet1D, ImageEncoder
 
@@ -259,7 +259,7 @@ class DiffusionPolicy(nn.Module):
                 terms["bc"] = (w * (x0_hat - x0).pow(2).mean(dim=(1, 2))).mean()
             if "jerk" in active or "curvature" in active:
                 unit = reg.length_unit_m
-                incr = self.denorm_action(x0_hat)[..., 0:3] / unit
+                incr = self.denorm_action(x0_hat)[..., A_TRANS] / unit
                 pos = R.positions_from_increments(p0 / unit, incr)
                 if "jerk" in active:
                     terms["jerk"] = (w * R.jerk_loss(pos)).mean()
@@ -273,7 +273,7 @@ class DiffusionPolicy(nn.Module):
                     )
                     terms["curvature"] = (w * lc).mean()
             if "generic" in active:
-                c = R.generic_matching_scale(self.a_half[0:3] / reg.length_unit_m, ACTION_DIM)
+                c = R.generic_matching_scale(self.a_half[A_TRANS] / reg.length_unit_m, ACTION_DIM)
                 terms["generic"] = (w * c * R.generic_smoothness(x0_hat)).mean()
             if "eqv" in active:
                 terms["eqv"] = self._eqv_loss(

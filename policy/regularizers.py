@@ -29,6 +29,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from mpreg.sim.spaces import ROTATION, TRANSLATION
+
 # ----------------------------------------------------------------------------- weighting
 
 
@@ -334,8 +336,8 @@ def transform_actions(action: Tensor, R: Tensor, frame: str = "base") -> Tensor:
     if frame == "tool":
         return action
     out = action.clone()
-    out[..., 0:3] = rotate_vectors(action[..., 0:3], R)
-    out[..., 3:9] = conjugate_rot6d(action[..., 3:9], R.unsqueeze(1))
+    out[..., TRANSLATION] = rotate_vectors(action[..., TRANSLATION], R)
+    out[..., ROTATION] = conjugate_rot6d(action[..., ROTATION], R.unsqueeze(1))
     return out
 
 

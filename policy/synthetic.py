@@ -13,7 +13,15 @@ from typing import Any
 import numpy as np
 
 from mpreg.sim.observation import PROPRIO_NAMES as PROPRIO  # the sim's real state layout
-from mpreg.sim.spaces import ACTION_NAMES
+from mpreg.sim.spaces import (
+    ACTION_DIM,
+    ACTION_NAMES,
+    COMPLIANCE,
+    GRIPPER,
+    IDENTITY_ROT6D,
+    ROTATION,
+    TRANSLATION,
+)
 
 # A reduced privileged part (the target socket only) keeps the synthetic task small.
 PRIVILEGED = ("target_x", "target_y", "target_z", "target_cos_yaw", "target_sin_yaw")
@@ -56,11 +64,11 @@ def make_demos(
         state[:, 16:19] = target
         state[:, 19] = np.cos(yaw)
         state[:, 20] = np.sin(yaw)
-        action = np.zeros((T, 11), np.float32)
-        action[:, 0:3] = inc
-        action[:, 3:9] = [1, 0, 0, 0, 1, 0]
-        action[:, 9] = close.astype(np.float32)
-        action[:, 10] = (np.arange(T) >= int(0.6 * T)).astype(np.float32)
+        action = np.zeros((T, ACTION_DIM), np.float32)
+        action[:, TRANSLATION] = inc
+        action[:, ROTATION] = IDENTITY_ROT6D
+        action[:, GRIPPER] = close.astype(np.float32)
+        action[:, COMPLIANCE] = (np.arange(T) >= int(0.6 * T)).astype(np.float32)
         ep: dict[str, Any] = {"state": state, "action": action}
         if image:
             ep["image"] = rng.integers(0, 255, (T, image_size, image_size, 3), dtype=np.uint8)

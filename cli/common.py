@@ -13,7 +13,7 @@ import typer
 import typer.core
 
 from mpreg.ledger.defaults import DEFAULT_URL, LEDGER_ENV
-from mpreg.ledger.errors import MpregError
+from mpreg.ledger.errors import MpregError, first_line
 
 DEFAULT_LEDGER = DEFAULT_URL  # the one default of every command's --ledger
 
@@ -246,7 +246,7 @@ def _guarded(func: Callable[..., Any]) -> Callable[..., Any]:
         try:
             return func(*args, **kwargs)
         except MpregError as exc:
-            raise fail(_one_line(exc)) from None
+            raise fail(first_line(exc)) from None
         except BrokenPipeError:
             raise  # the reader of stdout went away (`| head`): click exits quietly
         except OSError as exc:
@@ -258,14 +258,9 @@ def _guarded(func: Callable[..., Any]) -> Callable[..., Any]:
             err = database_error(exc)
             if err is None:
                 raise
-            raise fail(_one_line(err)) from None
+            raise fail(first_line(err)) from None
 
     return wrapper
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
 
 
 class Group(typer.core.TyperGroup):

@@ -76,9 +76,21 @@ def _driver_error(exc: BaseException) -> BaseException | None:
     return None
 
 
-def _first_line(exc: BaseException) -> str:
+def first_line(exc: BaseException) -> str:
+    """An exception's first line (its type's name when it has no message): the one-line
+    error every room shows (the CLI's stderr line, typed ledger errors)."""
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
+
+
+def one_line(exc: BaseException, limit: int, ellipsis: bool = False) -> str:
+    """An exception's whole message folded onto one line (its type's name when it has no
+    message), at most ``limit`` characters (the cut marked ``...`` with ``ellipsis``): for
+    messages that span lines or paragraphs (SDK errors, torch's unpickling errors)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if len(text) <= limit:
+        return text
+    return text[: limit - 3] + "..." if ellipsis else text[:limit]
 
 
 def display_url(url: str) -> str:
@@ -100,7 +112,7 @@ def _where(url: str | None, opening: bool) -> str:
 
 def _sqlite_error(exc: BaseException, where: str) -> LedgerError | None:
     code = getattr(exc, "sqlite_errorcode", None)
-    msg = _first_line(exc)
+    msg = first_line(exc)
     if code is None:
         if "readonly database" in msg:  # raised without a code by some sqlite3 versions
             code = _SQLITE_READONLY
@@ -148,7 +160,7 @@ def _sqlite_error(exc: BaseException, where: str) -> LedgerError | None:
 
 def _postgres_error(exc: BaseException, where: str) -> LedgerError | None:
     state = getattr(exc, "sqlstate", None) or ""
-    msg = _first_line(exc)
+    msg = first_line(exc)
     if state in ("55P03", "57014", "40P01"):  # lock not available, timeout, deadlock
         return LockedError(
             f"{where}locked, or the statement timed out ({msg}); nothing was written: retry"
@@ -197,8 +209,8 @@ def database_error(
         )
         if out is not None:
             return out
-        return LedgerError(f"{where}database error ({_first_line(drv)})")
+        return LedgerError(f"{where}database error ({first_line(drv)})")
     sa = sys.modules.get("sqlalchemy.exc")
     if sa is not None and isinstance(exc, sa.SQLAlchemyError):
-        return LedgerError(f"{where}{_first_line(exc)}")
+        return LedgerError(f"{where}{first_line(exc)}")
     return None

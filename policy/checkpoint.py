@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from mpreg.ledger.errors import MpregError
+from mpreg.ledger.errors import MpregError, one_line
 from mpreg.ledger.version import (
     library_versions,
     software_version,  # noqa: F401 - one place, re-exported
@@ -69,12 +69,6 @@ def save_policy(path: Path, model: Any, meta: dict[str, Any]) -> str:
     return checkpoint_sha256(path)
 
 
-def _one_line(exc: BaseException) -> str:
-    """An exception's message on one line (torch's unpickling errors span paragraphs)."""
-    text = " ".join(str(exc).split())
-    return text if len(text) <= 200 else text[:197] + "..."
-
-
 def load_plain(path: str | Path, what: str = "checkpoint") -> Any:
     """``torch.load`` that only ever rebuilds tensors and plain data (``weights_only=True``).
 
@@ -101,7 +95,7 @@ def load_plain(path: str | Path, what: str = "checkpoint") -> Any:
             f"cannot read {what} {p}: not a torch file of tensors and plain data"
         ) from None
     except Exception as exc:  # noqa: BLE001 - any unreadable file is bad input
-        raise MpregError(f"cannot read {what} {p}: {_one_line(exc)}") from None
+        raise MpregError(f"cannot read {what} {p}: {one_line(exc, 200, ellipsis=True)}") from None
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from mpreg.ledger.errors import MpregError
+from mpreg.ledger.errors import MpregError, one_line
 
 AUBO_RPC_PORT = 30004
 INSTALL_HINT = "pip install 'mpreg[aubo]'"
@@ -181,7 +181,7 @@ class AuboBackend:
             raise
         except Exception as exc:  # noqa: BLE001 - the SDK raises its own types
             raise MpregError(f"cannot reach the AUBO controller at {self.where}: "
-                             f"{_one_line(exc)}") from None  # fmt: skip
+                             f"{one_line(exc, 300)}") from None  # fmt: skip
         try:
             client.login(cfg.user, cfg.password)
             if hasattr(client, "hasLogined") and not client.hasLogined():
@@ -194,7 +194,7 @@ class AuboBackend:
         except Exception as exc:  # noqa: BLE001
             _quiet(client.disconnect)
             raise MpregError(f"cannot log in to the AUBO controller at {self.where}: "
-                             f"{_one_line(exc)}") from None  # fmt: skip
+                             f"{one_line(exc, 300)}") from None  # fmt: skip
         self.client = client
         try:
             self.convention_check = self.check_pose_convention()
@@ -349,7 +349,7 @@ class AuboBackend:
             try:
                 step()
             except Exception as exc:  # noqa: BLE001
-                errors.append(_one_line(exc))
+                errors.append(one_line(exc, 300))
         self._servo_on = False
         return errors
 
@@ -416,11 +416,6 @@ class Camera:
 
     def close(self) -> None:
         self.cap.release()
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text[:300]
 
 
 def _quiet(fn: Callable[[], Any]) -> None:

@@ -16,7 +16,6 @@ Datasette and uvicorn are imported inside functions (heavy imports).
 
 from __future__ import annotations
 
-import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -236,86 +235,28 @@ def study_running(ledger: Any) -> bool:
     return bool(ledger.slots(pid)) and bool(ledger.pending_slots(pid))
 
 
-def _ro(path: Path) -> sqlite3.Connection:
-    """The ledger file, read-only and immutable (no locks, no journal, nothing written)."""
-    return sqlite3.connect(f"file:{path.resolve()}?mode=ro&immutable=1", uri=True)
-
-
 def blinded_copy(src: Path, dest: Path) -> list[str]:
     """Write ``dest``: every table of ``src`` that `TABLES` describes, without the
     `HIDDEN_WHILE_BLINDED` columns and without views (a table it does not know might hold
     outcomes: left out). Returns what was left out (``table.column``, or a whole table)."""
-    if dest.exists():
-        raise MpregError(f"{dest} exists")
-    left_out: list[str] = []
-    con = sqlite3.connect(dest)
-    try:
-        con.execute(f"ATTACH DATABASE 'file:{src.resolve()}?mode=ro&immutable=1' AS src")
-        tables = [r[0] for r in con.execute(
-            "SELECT name FROM src.sqlite_master WHERE type = 'table' AND name NOT LIKE "
-            "'sqlite_%' ORDER BY name")]  # fmt: skip
-        for t in tables:
-            cols = [r[1] for r in con.execute(f'PRAGMA src.table_info("{t}")')]
-            if t not in TABLES:  # a newer schema's table: it might hold outcomes
-                left_out.append(f"{t} (whole table)")
-                continue
-            hide = HIDDEN_WHILE_BLINDED.get(t, set())
-            keep = [c for c in cols if c not in hide]
-            left_out += [f"{t}.{c}" for c in cols if c in hide]
-            sel = ", ".join(f'"{c}"' for c in keep)
-            con.execute(f'CREATE TABLE main."{t}" AS SELECT {sel} FROM src."{t}"')
-        con.commit()
-        con.execute("DETACH DATABASE src")
-    finally:
-        con.close()
-    return left_out
+    from mpreg.ledger.datasette_sql import copy_without
+
+    return copy_without(src, dest, TABLES, HIDDEN_WHILE_BLINDED)
 
 
 def _scope_where(ledger: Any) -> str:
-    """The analysis scope's SQL condition (the report's trials), over an unqualified row."""
+    """The analysis scope's condition (the report's trials), as the ledger room writes it."""
     from mpreg.analysis.scope import trial_scope
+    from mpreg.ledger.readout import scope_where
 
-    return trial_scope(ledger).where_sql or "1 = 1"
+    return scope_where(ledger, trial_scope(ledger).selection)
 
 
 def canned_queries(where: str) -> dict[str, dict[str, str]]:
     """Datasette canned queries: the analysed effective trials and their rates."""
-    base = f"SELECT * FROM trials_effective\n  WHERE excluded = 0\n  AND ({where})"
-    rate = ("COUNT(*) AS trials, SUM(effective_success) AS successes,\n"
-            "  ROUND(1.0 * SUM(effective_success) / COUNT(*), 4) AS success_rate")  # fmt: skip
-    return {
-        "effective_trials": {
-            "title": "Analysed trials, corrections applied",
-            "description": "The trials the report analyses (the locked protocol's scope, "
-            "rehearsals never), excluded ones left out, relabels applied.",
-            "sql": f"SELECT id, setting, condition, seed, checkpoint_id, runner, success,\n"
-            f"  effective_success, aborted, abort_reason, phase_reached, protocol_id, slot_id,\n"
-            f"  recorded_at\nFROM ({base})\nORDER BY id",
-        },
-        "per_setting_rates": {
-            "title": "Success rate per setting",
-            "description": "Successes / trials per setting over the analysed trials (the "
-            "report's per-setting counts; intervals are in the report).",
-            "sql": f"SELECT setting, {rate}\nFROM ({base})\nGROUP BY setting ORDER BY setting",
-        },
-        "per_setting_condition_rates": {
-            "title": "Success rate per setting and condition",
-            "description": "Successes / trials per setting x condition cell.",
-            "sql": f"SELECT setting, condition, {rate}\nFROM ({base})\n"
-            "GROUP BY setting, condition ORDER BY setting, condition",
-        },
-        "per_run_rates": {
-            "title": "Success rate per training run",
-            "description": "Successes / trials per checkpoint (setting x training seed): the "
-            "unit of the between-run question.",
-            "sql": f"SELECT t.setting, c.training_seed, c.id AS checkpoint_id,\n"
-            f"  substr(c.sha256, 1, 12) AS checkpoint, COUNT(*) AS trials,\n"
-            f"  SUM(t.effective_success) AS successes,\n"
-            f"  ROUND(1.0 * SUM(t.effective_success) / COUNT(*), 4) AS success_rate\n"
-            f"FROM ({base}) AS t\nJOIN checkpoints AS c ON c.id = t.checkpoint_id\n"
-            f"GROUP BY t.setting, c.training_seed, c.id ORDER BY t.setting, c.training_seed",
-        },
-    }
+    from mpreg.ledger.datasette_sql import canned_queries as queries
+
+    return queries(where)
 
 
 def build_metadata(
@@ -366,14 +307,9 @@ def build_metadata(
 
 def _tables(path: Path) -> dict[str, list[str]]:
     """Tables and views of a SQLite file with their columns."""
-    con = _ro(path)
-    try:
-        names = [r[0] for r in con.execute(
-            "SELECT name FROM sqlite_master WHERE type IN ('table', 'view') AND name NOT LIKE "
-            "'sqlite_%' ORDER BY name")]  # fmt: skip
-        return {n: [r[1] for r in con.execute(f'PRAGMA table_info("{n}")')] for n in names}
-    finally:
-        con.close()
+    from mpreg.ledger.datasette_sql import tables
+
+    return tables(path)
 
 
 def _build_report(url: str, out: Path) -> Path | None:

@@ -122,7 +122,7 @@ def _attach(ctx: _Context) -> None:
     rehearsals on the AUBO simulator, logged under another version, recorded before the lock
     without protocol/slot, or recorded after it without them. The rule is
     `mpreg.analysis.scope`'s, the one the report and the verdict analyse by."""
-    from mpreg.analysis.scope import labels, protocol_case_sql
+    from mpreg.analysis.scope import labels, protocol_selection
 
     bucket = {
         "analysed": ctx.attached,
@@ -132,7 +132,7 @@ def _attach(ctx: _Context) -> None:
         "before_lock": ctx.pre_lock_free,
         "unattached": ctx.unattached,
     }
-    scope = labels(ctx.ledger, protocol_case_sql(ctx.ledger, ctx.lp))
+    scope = labels(ctx.ledger, protocol_selection(ctx.lp))
     for t in ctx.trials:
         bucket[scope[int(t["id"])]].append(t)
 

@@ -1,5 +1,5 @@
-"""Load success counts for the report: from a ledger (aggregated in SQL), a counts CSV, or the
-paper's published counts; and validate them.
+"""Load success counts for the report: from a ledger (its cells as `mpreg.ledger.readout`
+reads them), a counts CSV, or the paper's published counts; and validate them.
 
 Everything downstream works from a ``Dataset``: per-setting totals in report order, optional
 per-condition rows, and (ledger only) the setting x condition x checkpoint cells that the
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mpreg.ledger.errors import MpregError, display_url
+from mpreg.ledger.errors import MpregError
 from mpreg.ledger.vocabulary import order_settings, setting_label
 
 COUNT_COLUMNS = ("setting", "successes", "trials")
@@ -42,11 +42,23 @@ class Dataset:
     excluded: int = 0
     system_comparison: list[dict[str, Any]] | None = None
     notes: list[str] = field(default_factory=list)
-    ledger: Any = None  # the open Ledger (for trial-level metrics), ledger input only
+    ledger: Any = None  # the open Ledger (for trial-level metrics), ledger input only: close
+    # it with ``close()`` or ``with from_ledger(url) as ds:``
     metric_counts: dict[str, int] = field(default_factory=dict)  # non-null values per metric
     scope: Any = None  # ledger input: the analysed trials (`mpreg.analysis.scope.Scope`)
     # the ledger as the report names it (masked URL); an archive's copy names its original
     ledger_display: str | None = None
+
+    def close(self) -> None:
+        """Release the ledger this Dataset reads (ledger input; nothing otherwise)."""
+        if self.ledger is not None:
+            self.ledger.close()
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 # ---------------------------------------------------------------- validation
@@ -176,126 +188,52 @@ def from_paper() -> Dataset:
 
 
 # --------------------------------------------------------------- ledger input
-# One pass over trials grouped by setting x condition x checkpoint, with the (few) corrections
-# folded in by a separate aggregate over corrections joined to their trials. This gives the
-# same counts as grouping the ``trials_effective`` view, without its two correlated subqueries
-# per trial (which dominate at 10^6 trials). Booleans are read through CASE so that the same
-# SQL runs on SQLite (0/1) and PostgreSQL (boolean).
-_CELLS_TEMPLATE = """
-WITH per_trial AS (
-  SELECT c.trial_id,
-         MAX(CASE WHEN c.action = 'exclude' THEN 1 ELSE 0 END) AS excluded,
-         (SELECT CASE WHEN c2.new_success THEN 1 ELSE 0 END FROM corrections c2
-           WHERE c2.trial_id = c.trial_id AND c2.action = 'relabel'
-           ORDER BY c2.id DESC LIMIT 1) AS relabel
-  FROM corrections c GROUP BY c.trial_id
-),
-corr AS (
-  SELECT p.trial_id, t.setting, t.condition, t.checkpoint_id, p.excluded, p.relabel,
-         CASE WHEN t.success THEN 1 ELSE 0 END AS won
-  FROM per_trial p JOIN trials t ON t.id = p.trial_id{where}
-),
-adj AS (
-  SELECT setting, condition, checkpoint_id,
-         SUM(excluded) AS n_excluded,
-         SUM(CASE WHEN excluded = 1 THEN won ELSE 0 END) AS k_excluded,
-         SUM(CASE WHEN excluded = 0 AND relabel IS NOT NULL THEN relabel - won ELSE 0 END)
-           AS k_relabel,
-         SUM(CASE WHEN excluded = 0 AND relabel IS NOT NULL AND relabel <> won THEN 1 ELSE 0 END)
-           AS n_relabelled
-  FROM corr GROUP BY setting, condition, checkpoint_id
-),
-base AS (
-  SELECT setting, condition, checkpoint_id, COUNT(*) AS recorded,
-         SUM(CASE WHEN success THEN 1 ELSE 0 END) AS won,
-         SUM(CASE WHEN aborted THEN 1 ELSE 0 END) AS aborts{metric_counts}
-  FROM trials{hint}{where} GROUP BY setting, condition, checkpoint_id
-)
-SELECT b.setting, b.condition, b.checkpoint_id, b.recorded, b.aborts,
-       b.recorded - COALESCE(a.n_excluded, 0) AS trials,
-       b.won - COALESCE(a.k_excluded, 0) + COALESCE(a.k_relabel, 0) AS successes,
-       COALESCE(a.n_excluded, 0) AS excluded,
-       COALESCE(a.n_relabelled, 0) AS relabelled{metric_select}
-FROM base b LEFT JOIN adj a
-  ON a.setting = b.setting AND a.condition = b.condition AND a.checkpoint_id = b.checkpoint_id
-"""
-
-
-def cells_sql(dialect: str = "sqlite", where: str | None = None) -> str:
-    """The cells query. On SQLite the base scan is ``NOT INDEXED``: a sequential scan with a
-    sorter beats walking ix_trials_setting_condition (random row lookups) at 10^6 rows. The
-    base scan also counts each metric column's non-null values (``n_<metric>``), so that the
-    motion summary knows which metrics exist without another pass. ``where`` (a predicate on
-    trials rows, `mpreg.analysis.scope`) limits both the trials and the corrections counted."""
-    from mpreg.ledger.vocabulary import METRICS
-
-    return _CELLS_TEMPLATE.format(
-        metric_counts="".join(f",\n         COUNT({m}) AS n_{m}" for m in METRICS),
-        metric_select="".join(f", b.n_{m}" for m in METRICS),
-        hint=" NOT INDEXED" if dialect == "sqlite" else "",
-        where=f" WHERE {where}" if where else "",
-    )
-
-
-CELLS_SQL = cells_sql("sqlite")
-
-# The reference definition: the same cells from the ``trials_effective`` view (used by tests to
-# check CELLS_SQL; slower at scale because of the view's correlated subqueries).
-CELLS_VIEW_SQL = """
-SELECT setting, condition, checkpoint_id, COUNT(*) AS recorded,
-       SUM(CASE WHEN aborted THEN 1 ELSE 0 END) AS aborts,
-       SUM(CASE WHEN excluded = 0 THEN 1 ELSE 0 END) AS trials,
-       SUM(CASE WHEN excluded = 0 AND effective_success THEN 1 ELSE 0 END) AS successes,
-       SUM(excluded) AS excluded
-FROM trials_effective GROUP BY setting, condition, checkpoint_id
-"""
-
-
-def ledger_cells(engine: Any, where: str | None = None) -> list[dict[str, Any]]:
-    """Setting x condition x checkpoint counts with corrections applied, aggregated in SQL
-    (over the trials ``where`` selects; all of them by default)."""
-    with engine.connect() as conn:
-        result = conn.exec_driver_sql(cells_sql(engine.dialect.name, where))
-        return [{k: (int(v) if k not in ("setting", "condition") else v)
-                 for k, v in r._mapping.items()} for r in result]  # fmt: skip
-
-
-def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
-    """A Dataset from a ledger: trial-level cells, corrections applied and listed.
+def from_ledger(url: Any, all_trials: bool = False, shown: str | None = None) -> Dataset:
+    """A Dataset from a ledger (a URL text or `mpreg.ledger.url.LedgerURL`): trial-level
+    cells, corrections applied and listed; close it (``with``, or ``close()``).
 
     On a ledger with a locked protocol only the protocol's trials are analysed (see
     `mpreg.analysis.scope`; ``all_trials`` analyses every trial but rehearsals, which no
-    scope analyses); ``Dataset.scope`` says what was left out and why.
+    scope analyses); ``Dataset.scope`` says what was left out and why. ``shown``: how the
+    report names the ledger (an archive's private copy: the ledger it was exported from);
+    default its masked URL.
     """
-    from mpreg.analysis.scope import trial_scope
     from mpreg.ledger.store import Ledger
-    from mpreg.ledger.vocabulary import METRICS
 
     ledger = Ledger.open(url, read_only=True)
-    shown = display_url(ledger.url)  # the URL as messages and the report show it
     try:
-        scope = trial_scope(ledger, all_trials=all_trials)
+        return _from_ledger(ledger, all_trials, shown)
     except BaseException:
         ledger.close()
         raise
-    cells = ledger_cells(ledger.engine, scope.where_sql)
+
+
+def _from_ledger(ledger: Any, all_trials: bool, shown: str | None) -> Dataset:
+    """`from_ledger` on an open ledger (the caller closes it if this raises)."""
+    from mpreg.analysis.scope import trial_scope
+    from mpreg.ledger import readout
+    from mpreg.ledger.vocabulary import METRICS
+
+    where = ledger.shown_url  # the URL as messages show it (masked)
+    shown = where if shown is None else shown  # as the report names it
+    scope = trial_scope(ledger, all_trials=all_trials)
+    cells = readout.cells(ledger, scope.selection)
     recorded = sum(c["recorded"] for c in cells)
     if recorded == 0:
-        ledger.close()
         if scope.recorded == 0:
-            raise MpregError(f"ledger {shown} has no trials")
+            raise MpregError(f"ledger {where} has no trials")
         if scope.mode == "all":  # every trial is a rehearsal: never study evidence
             raise MpregError(
-                f"ledger {shown}: all {scope.recorded} of its trials are rehearsals (the "
+                f"ledger {where}: all {scope.recorded} of its trials are rehearsals (the "
                 "real-robot path on the AUBO simulator), never study evidence"
             )
         why = "; ".join(f"{n} {k}" for k, n in scope.left_out.items())
         raise MpregError(
-            f"ledger {shown}: none of its {scope.recorded} trials belongs to locked "
+            f"ledger {where}: none of its {scope.recorded} trials belongs to locked "
             f"protocol {scope.protocol['id']} ({why}); --all-trials analyses every trial but "
             "rehearsals"
         )
-    corrections = _scoped_corrections(ledger, scope.where_sql)
+    corrections = readout.corrections(ledger, scope.selection)
     excluded = sum(c["excluded"] for c in cells)
     by_cond: dict[tuple[str, str], dict[str, Any]] = {}
     for c in cells:
@@ -316,8 +254,7 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
     for r in conditions:
         r["label"] = setting_label(r["setting"])
     if not conditions:
-        ledger.close()
-        raise MpregError(f"ledger {shown}: every trial is excluded by a correction")
+        raise MpregError(f"ledger {where}: every trial is excluded by a correction")
     totals = _totals(conditions)
     extra = {}
     for r in by_cond.values():
@@ -328,7 +265,7 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
         t.update(extra[t["setting"]])
     return Dataset(
         "ledger",
-        f"ledger {shown} (trial-level; corrections applied)",
+        readout.source_line(shown),
         totals,
         conditions=conditions,
         cells=[c for c in cells if c["trials"] > 0],
@@ -339,19 +276,5 @@ def from_ledger(url: str | None, all_trials: bool = False) -> Dataset:
         ledger=ledger,
         metric_counts={m: sum(c.get(f"n_{m}", 0) for c in cells) for m in METRICS},
         scope=scope,
+        ledger_display=shown,
     )
-
-
-def _scoped_corrections(ledger: Any, where: str | None) -> list[dict[str, Any]]:
-    """The ledger's corrections, only those of analysed trials when ``where`` limits them."""
-    rows = ledger.corrections()
-    if where is None or not rows:
-        return rows
-    with ledger.engine.connect() as conn:
-        keep = {
-            int(i)
-            for (i,) in conn.exec_driver_sql(
-                f"SELECT id FROM trials WHERE {where} AND id IN (SELECT trial_id FROM corrections)"
-            )
-        }
-    return [c for c in rows if int(c["trial_id"]) in keep]

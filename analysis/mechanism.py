@@ -353,33 +353,21 @@ def compare(
 
 
 # --------------------------------------------------------------- the report
-def extra_columns(conds: Sequence[str]) -> list[str]:
-    """The SQL columns read with each trial's metrics: its checkpoint and condition code."""
-    case = (
-        "CASE condition "
-        + " ".join(f"WHEN '{str(c).replace(chr(39), chr(39) * 2)}' THEN {i}"
-                   for i, c in enumerate(conds))
-        + f" ELSE {len(conds)} END"
-    )  # fmt: skip
-    return ["checkpoint_id", case]
-
-
 def mechanism(
-    engine: Any,
-    corrections: Sequence[Mapping[str, Any]],
+    ledger: Any,
+    scope: Any,
     settings: Sequence[str],
     conditions: Sequence[str],
     pairs: Sequence[Mapping[str, str]],
     pairs_from: str,
     metrics: Sequence[str],
-    where: str | None = None,
     confidence: float = 0.95,
     mediate: bool = False,
     loaded: Any = None,
 ) -> dict[str, Any] | None:
-    """The report's ``mechanism`` block over the trials ``where`` selects (None: no metric);
+    """The report's ``mechanism`` block over the trials ``scope`` analyses (None: no metric);
     mediation only with ``mediate`` (see ``MEDIATION_OFF``). ``loaded``: the trials already
-    read by ``motion.load_metrics`` with ``extra=extra_columns(conditions)`` (the report
+    read by ``motion.load_metrics`` with the conditions (deduplicated, in order; the report
     reads them once for this block and the motion summary)."""
     import numpy as np
 
@@ -390,8 +378,7 @@ def mechanism(
         return None
     conds = list(dict.fromkeys(conditions))
     if loaded is None:
-        loaded = load_metrics(engine, corrections, settings, metrics, where,
-                              extra=extra_columns(conds))  # fmt: skip
+        loaded = load_metrics(ledger, scope, settings, metrics, conditions=conds)
     if loaded is None:
         return None
     codes, success, values, names = loaded

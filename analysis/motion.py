@@ -1,7 +1,8 @@
 """Executed-motion metrics per setting (median, IQR) and their association with success.
 
-Read from the ledger's ``trials`` table (only the metric columns that hold any value), with the
-corrections applied: excluded trials are dropped and relabelled ones take the corrected outcome.
+Read by the ledger room (`mpreg.ledger.readout.metric_rows`: only the metric columns that hold
+any value, corrections applied: excluded trials dropped, relabelled ones with the corrected
+outcome).
 Association with success, per setting and pooled: Mann-Whitney U (two-sided, scipy
 ``mannwhitneyu``, asymptotic with tie correction for large samples) between the metric in
 successful and failed trials, with the rank-biserial correlation r = 2U/(n1 n0) - 1 (positive:
@@ -11,7 +12,7 @@ randomized, and an association is not a mechanism.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from mpreg.ledger.vocabulary import METRICS
@@ -22,85 +23,21 @@ ASSOCIATION_TEST = (
 )
 
 
-def present_metrics(engine: Any) -> list[str]:
-    """Metric columns with at least one non-null value (one aggregate query)."""
-    sql = "SELECT " + ", ".join(f"COUNT({m})" for m in METRICS) + " FROM trials"
-    with engine.connect() as conn:
-        row = conn.exec_driver_sql(sql).first()
-    return [m for m, n in zip(METRICS, row, strict=True) if n]
-
-
-def _lit(name: str) -> str:
-    return "'" + str(name).replace("'", "''") + "'"
-
-
 def load_metrics(
-    engine: Any,
-    corrections: Sequence[Mapping[str, Any]],
+    ledger: Any,
+    scope: Any,
     settings: Sequence[str],
     metrics: Sequence[str] | None = None,
-    where: str | None = None,
-    extra: Sequence[str] = (),
+    conditions: Sequence[str] | None = None,
 ):
-    """Kept trials' metrics as arrays: (setting codes, success 0/1, values[n, len(metrics)]).
+    """Kept analysed trials' metrics as arrays: (setting codes, success 0/1, values[n, k],
+    metrics), corrections applied, as `mpreg.ledger.readout.metric_rows` reads them (with
+    ``conditions``: checkpoint id and condition index appended to ``values``). ``scope``: the
+    `mpreg.analysis.scope.Scope` analysed (None: every trial)."""
+    from mpreg.ledger.readout import metric_rows
 
-    Setting codes index ``settings``. ``extra``: numeric SQL expressions over a trials row
-    (e.g. ``checkpoint_id``) read with each trial and appended to ``values`` after the metric
-    columns; they do not select trials. Uncorrected trials are fetched in one query through the
-    DB-API cursor (no per-row ORM work), setting and outcome packed into one integer in SQL;
-    the few corrected trials are fetched by id and their corrections applied here. ``where``
-    (a predicate on trials rows, `mpreg.analysis.scope`) limits the trials read.
-    """
-    import numpy as np
-
-    metrics = list(metrics) if metrics is not None else present_metrics(engine)
-    if not metrics or not settings:
-        return None
-    code = (
-        "CASE setting "
-        + " ".join(f"WHEN {_lit(s)} THEN {i}" for i, s in enumerate(settings))
-        + " ELSE -1 END"
-    )
-    packed = f"({code}) * 2 + CASE WHEN success THEN 1 ELSE 0 END"
-    any_metric = " OR ".join(f"{m} IS NOT NULL" for m in metrics)
-    if where:
-        any_metric = f"{any_metric}) AND ({where}"
-    cols = ", ".join([*metrics, *extra])
-    corrected = sorted({int(c["trial_id"]) for c in corrections})
-    excluded = {int(c["trial_id"]) for c in corrections if c["action"] == "exclude"}
-    relabel: dict[int, int] = {}
-    for c in sorted(corrections, key=lambda c: c["id"]):
-        if c["action"] == "relabel" and c.get("new_success") is not None:
-            relabel[int(c["trial_id"])] = int(bool(c["new_success"]))
-    not_corrected = " AND id NOT IN (SELECT trial_id FROM corrections)" if corrected else ""
-    main_sql = f"SELECT {packed}, {cols} FROM trials WHERE ({any_metric}){not_corrected}"
-    with engine.connect() as conn:
-        cur = conn.connection.driver_connection.cursor()
-        try:
-            cur.execute(main_sql)
-            main = np.array(cur.fetchall(), dtype=float).reshape(-1, 1 + len(metrics) + len(extra))
-            extra = []
-            if corrected:
-                ids = ", ".join(str(i) for i in corrected)
-                cur.execute(
-                    f"SELECT id, {packed}, {cols} FROM trials WHERE ({any_metric}) "
-                    f"AND id IN ({ids})"
-                )
-                for row in cur.fetchall():
-                    tid = int(row[0])
-                    if tid in excluded:
-                        continue
-                    p = int(row[1])
-                    if tid in relabel:
-                        p = (p // 2) * 2 + relabel[tid]
-                    extra.append((p, *row[2:]))
-        finally:
-            cur.close()
-    if extra:
-        main = np.vstack([main, np.array(extra, dtype=float)])
-    main = main[main[:, 0] >= 0]
-    packed_codes = main[:, 0].astype(np.int64)
-    return packed_codes // 2, packed_codes % 2, main[:, 1:], metrics
+    selection = scope.selection if scope is not None else None
+    return metric_rows(ledger, selection, settings, metrics, conditions)
 
 
 def _assoc(values, success) -> dict[str, Any]:
@@ -132,20 +69,19 @@ def _assoc(values, success) -> dict[str, Any]:
 
 
 def motion_summary(
-    engine: Any,
-    corrections: Sequence[Mapping[str, Any]],
+    ledger: Any,
+    scope: Any,
     settings: Sequence[str],
     metrics: Sequence[str] | None = None,
-    where: str | None = None,
     loaded: Any = None,
 ) -> dict[str, Any] | None:
     """Per-setting median/IQR of each recorded metric and its association with success
-    (over the trials ``where`` selects; all of them by default). ``loaded``: the trials as
+    (over the trials ``scope`` analyses; None: all of them). ``loaded``: the trials as
     ``load_metrics`` returned them (extra columns after the metrics are ignored)."""
     import numpy as np
 
     if loaded is None:
-        loaded = load_metrics(engine, corrections, settings, metrics, where)
+        loaded = load_metrics(ledger, scope, settings, metrics)
     if loaded is None:
         return None
     codes, success, values, metrics = loaded

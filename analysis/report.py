@@ -179,9 +179,8 @@ def _counts_doc(ds: Dataset, settings: list[dict[str, Any]], confidence: float) 
     }
     if ds.ledger is not None:  # what the figures and the page's source line quote
         from mpreg.analysis.figures import _basename
-        from mpreg.ledger.errors import display_url
 
-        shown = ds.ledger_display or display_url(ds.ledger.url)
+        shown = ds.ledger_display or ds.ledger.shown_url
         doc["source"]["ledger_name"] = _basename(shown)
         doc["source"]["ledger_head"] = ds.ledger.quoted_head()
     if doc["factorial"] is None:
@@ -238,19 +237,15 @@ def _motion(
     confidence: float, mediation: bool,
 ) -> None:  # fmt: skip
     """The executed-motion summary and mechanism, from one read of the metrics."""
-    from mpreg.analysis.mechanism import extra_columns
     from mpreg.analysis.motion import load_metrics, motion_summary
 
     present = [m for m, n in ds.metric_counts.items() if n]
-    where = ds.scope.where_sql if ds.scope is not None else None
     names = [r["setting"] for r in doc["settings"]]
     conds = [str(c["condition"]) for c in ds.conditions]
     # read once for the motion summary and the mechanism (10^6 trials: seconds each)
-    loaded = load_metrics(ds.ledger.engine, ds.corrections, names, present, where,
-                          extra=extra_columns(list(dict.fromkeys(conds))))  # fmt: skip
-    doc["motion"] = motion_summary(
-        ds.ledger.engine, ds.corrections, names, present, where, loaded=loaded
-    )
+    loaded = load_metrics(ds.ledger, ds.scope, names, present,
+                          conditions=list(dict.fromkeys(conds)))  # fmt: skip
+    doc["motion"] = motion_summary(ds.ledger, ds.scope, names, present, loaded=loaded)
     doc["mechanism"] = _mechanism(
         ds, doc, present, pairs, pairs_from, confidence, mediation, loaded
     )
@@ -305,14 +300,13 @@ def _mechanism(
 
     pairs = [{k: p[k] for k in ("name", "treatment", "control")} for p in pairs]
     return mechanism(
-        ds.ledger.engine,
-        ds.corrections,
+        ds.ledger,
+        ds.scope,
         [r["setting"] for r in doc["settings"]],
         [str(c["condition"]) for c in ds.conditions],
         pairs,
         pairs_from,
         metrics,
-        ds.scope.where_sql if ds.scope is not None else None,
         confidence,
         mediation,
         loaded,

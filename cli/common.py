@@ -38,17 +38,29 @@ def ledger_url(value: str | None) -> str | None:
     return f"sqlite:///{value}"
 
 
-LedgerOpt = Annotated[
-    str,
-    typer.Option(
+def _ledger_option(optional: bool) -> Any:
+    """The one ``--ledger`` option: with $MPREG_LEDGER and the default shown, or, where no
+    ledger given means another input (``report``), optional (None when not given)."""
+    if optional:
+        return typer.Option(
+            "--ledger",
+            help=f"Ledger URL or SQLite file (default: ${LEDGER_ENV}, else the embedded "
+            f"{DEFAULT_LEDGER}).",
+            callback=ledger_url,
+        )
+    return typer.Option(
         "--ledger",
         envvar=LEDGER_ENV,
         help="Ledger URL (sqlite:///FILE or postgresql+psycopg://...), or the path of a "
         "SQLite file.",
         show_default=True,
         callback=ledger_url,
-    ),
-]
+    )
+
+
+LedgerOpt = Annotated[str, _ledger_option(optional=False)]
+# ``--ledger`` where leaving it out picks another input (``report``: --counts, --paper, ...)
+OptionalLedgerOpt = Annotated[str | None, _ledger_option(optional=True)]
 
 # The one progress option of every command that shows progress on stderr.
 QuietOpt = Annotated[

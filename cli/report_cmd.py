@@ -12,8 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import DEFAULT_LEDGER, App, QuietOpt, Stages, ledger_url, note, print_table
-from mpreg.ledger.defaults import LEDGER_ENV
+from mpreg.cli.common import App, OptionalLedgerOpt, QuietOpt, Stages, note, print_table
 from mpreg.ledger.errors import MpregError
 
 
@@ -78,15 +77,7 @@ def register(app: App) -> None:
 
     @app.command("report")
     def report(
-        ledger: Annotated[
-            str | None,
-            typer.Option(
-                "--ledger",
-                help=f"Ledger URL or SQLite file (default: ${LEDGER_ENV}, else the embedded "
-                f"{DEFAULT_LEDGER}).",
-                callback=ledger_url,
-            ),
-        ] = None,
+        ledger: OptionalLedgerOpt = None,
         all_trials: AllTrialsOpt = False,
         counts: CountsOpt = None,
         paper: PaperOpt = False,
@@ -123,8 +114,7 @@ def run_report(
     try:
         doc = R.build(ds, confidence, mediation=mediation)
     finally:
-        if ds.ledger is not None:
-            ds.ledger.close()
+        ds.close()
         stack.close()
     if out is not None:
         stage(f"writing tables and figures to {out}")
@@ -150,17 +140,13 @@ def _dataset(
     if archive is None:
         return C.from_ledger(ledger, all_trials=all_trials)
     from mpreg.ledger.archive import opened_archive
-    from mpreg.ledger.errors import display_url
 
     arc = stack.enter_context(opened_archive(archive))
     try:
-        ds = C.from_ledger(arc.url, all_trials=all_trials)
+        return C.from_ledger(arc.url, all_trials=all_trials, shown=arc.source)
     except BaseException:
         stack.close()
         raise
-    ds.source = ds.source.replace(display_url(arc.url), arc.source, 1)
-    ds.ledger_display = arc.source
-    return ds
 
 
 def _emit(doc, fmt: ReportFormat) -> None:

@@ -16,74 +16,23 @@ from pathlib import Path
 from urllib.parse import quote
 
 from sqlalchemy import create_engine, event
-from sqlalchemy.engine import URL, Engine, make_url
-from sqlalchemy.exc import ArgumentError
+from sqlalchemy.engine import Engine
 
-from mpreg.ledger.defaults import DEFAULT_URL, LEDGER_ENV
-from mpreg.ledger.errors import LedgerError, LedgerURLError
+from mpreg.ledger.errors import LedgerError
+from mpreg.ledger.url import (  # noqa: F401  (resolve_url, parse_url: re-exported)
+    BUSY_TIMEOUT_ENV,
+    LedgerURL,
+    parse_url,
+    resolve_url,
+)
 
 BUSY_TIMEOUT_MS = 60_000
-BUSY_TIMEOUT_ENV = "MPREG_BUSY_TIMEOUT"  # seconds a writer waits for the write lock
 WRITE_OPTION = "mpreg_write"  # execution option marking a write transaction
-_URL_HINT = "use sqlite:///FILE or postgresql+psycopg://USER@HOST/DB"
 
 
-def resolve_url(url: str | None) -> str:
-    """The ledger URL to use: the argument, else $MPREG_LEDGER, else the embedded default.
-
-    An explicitly empty URL stays empty (and is refused by ``parse_url``) rather than
-    silently meaning the default file.
-    """
-    if url is None:
-        env = os.environ.get(LEDGER_ENV)
-        if env is not None and not env.strip():
-            raise LedgerURLError(
-                f"${LEDGER_ENV} is set but empty: {_URL_HINT} (or unset it for the default "
-                f"{DEFAULT_URL})"
-            )
-        return env or DEFAULT_URL
-    return url
-
-
-def parse_url(url: str) -> URL:
-    """Parse and check a ledger URL; ``LedgerURLError`` for an empty, malformed, in-memory
-    or unsupported one (an in-memory ledger vanishes when the command exits)."""
-    if not url or not url.strip():
-        raise LedgerURLError(f"the ledger URL is empty: {_URL_HINT} (--ledger or $MPREG_LEDGER)")
-    try:
-        parsed = make_url(url.strip())
-    except (ArgumentError, ValueError) as exc:
-        raise LedgerURLError(f"not a valid ledger URL: {url!r} ({_URL_HINT})") from exc
-    backend = parsed.get_backend_name()
-    if backend == "sqlite":
-        db = parsed.database or ""
-        if db in ("", ":memory:") or parsed.query.get("mode") == "memory":
-            raise LedgerURLError(
-                f"{url!r} is an in-memory SQLite database, lost when the command exits: "
-                "give a file, sqlite:///PATH"
-            )
-        if parsed.query:
-            # mpreg sets every connection option itself (busy timeout, journal, read-only
-            # opening for read commands); one passed through would be ignored, half applied
-            # or a traceback (?mode=ro on a write, ?timeout=abc)
-            raise LedgerURLError(
-                f"a SQLite ledger URL takes no ?options (got {', '.join(sorted(parsed.query))}):"
-                f" give sqlite:///PATH; the wait for a busy ledger is ${BUSY_TIMEOUT_ENV}, and "
-                "read commands open the file read-only by themselves"
-            )
-        if Path(db).is_dir():
-            raise LedgerURLError(f"{db} is a directory, not a ledger file: give sqlite:///FILE")
-    elif backend != "postgresql":
-        raise LedgerURLError(f"unsupported ledger backend {backend!r} (use sqlite or postgresql)")
-    return parsed
-
-
-def sqlite_path(url: str) -> Path | None:
+def sqlite_path(url: str | LedgerURL) -> Path | None:
     """The file behind a sqlite URL (None for non-sqlite URLs)."""
-    u = parse_url(url)
-    if u.get_backend_name() != "sqlite":
-        return None
-    return Path(u.database)
+    return LedgerURL.of(url).path
 
 
 def busy_timeout_s() -> float:
@@ -143,18 +92,18 @@ def _read_only_uri(path: Path) -> str:
     return uri
 
 
-def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
-    """Create the engine for a ledger URL (sqlite:///FILE or postgresql+psycopg://...)."""
-    url = resolve_url(url)
-    parsed = parse_url(url)
-    backend = parsed.get_backend_name()
-    if backend == "sqlite":
+def make_engine(url: str | LedgerURL | None = None, read_only: bool = False) -> Engine:
+    """Create the engine for a ledger URL (sqlite:///FILE or postgresql+psycopg://...; a
+    `LedgerURL` is used as it is, not parsed again)."""
+    loc = LedgerURL.of(url)
+    parsed = loc.parsed
+    if loc.backend == "sqlite":
         timeout = busy_timeout_s()
         kwargs = {"pool_size": 1, "max_overflow": 4, "connect_args": {"timeout": timeout}}
         if read_only:
             import sqlite3
 
-            uri = _read_only_uri(Path(parsed.database))
+            uri = _read_only_uri(loc.path)
             kwargs["creator"] = lambda: sqlite3.connect(
                 uri, uri=True, timeout=timeout, check_same_thread=False
             )
@@ -166,7 +115,7 @@ def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
     try:
         options = "-c default_transaction_read_only=on" if read_only else None
         return create_engine(
-            url, pool_pre_ping=True, connect_args={"options": options} if options else {}
+            loc.raw, pool_pre_ping=True, connect_args={"options": options} if options else {}
         )
     except ModuleNotFoundError as exc:
         raise LedgerError(

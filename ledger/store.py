@@ -14,14 +14,15 @@ from contextlib import contextmanager
 from operator import itemgetter
 from typing import Any
 
-from sqlalchemy import case, column, func, inspect, select, table, text, true
+from sqlalchemy import func, inspect, select, text
 from sqlalchemy.engine import Connection, Engine
 
+from mpreg.ledger import readout
 from mpreg.ledger import schema as S
 from mpreg.ledger.chain import GENESIS, correction_hash, record_hash, trial_hash
 from mpreg.ledger.claims import Claimant, claim_is_live
 from mpreg.ledger.clock import utcnow  # one place: ledger.clock (re-exported)
-from mpreg.ledger.engine import WRITE_OPTION, make_engine, resolve_url, sqlite_path
+from mpreg.ledger.engine import WRITE_OPTION, make_engine
 from mpreg.ledger.errors import (
     CorruptLedgerError,
     LedgerError,
@@ -41,13 +42,14 @@ from mpreg.ledger.records import (  # noqa: F401  (normalise_time: re-exported)
     validate_protocol,
     validate_trial,
 )
+from mpreg.ledger.url import LedgerURL
 from mpreg.ledger.verify import VerifyResult
 from mpreg.ledger.version import software_version  # one place: ledger.version
 from mpreg.ledger.vocabulary import CONDITIONS, SETTINGS
 
 _PG_LOCK_KEY = 0x6D70726567  # "mpreg"
 REHEARSAL_META = "rehearsal_ledger"  # ledger_meta key of a rehearsal's scratch ledger
-REHEARSAL_RUNNER = "rehearsal"
+REHEARSAL_RUNNER = readout.REHEARSAL_RUNNER
 CORRECTION_ACTIONS = ("exclude", "relabel")
 _TRIAL_COLUMNS = tuple(c.name for c in S.trials.columns)
 _STATE_SQL = (
@@ -65,6 +67,7 @@ class Ledger:
     def __init__(self, engine: Engine, url: str, read_only: bool = False) -> None:
         self.engine = engine
         self.url = url
+        self.location = LedgerURL(url, engine.url)  # `open` sets the value it parsed
         self.dialect = engine.dialect.name
         self.read_only = read_only
         self._checked_for_writes = False
@@ -122,8 +125,8 @@ class Ledger:
         in-memory copy (its input verified first), leaving the file as it is. An older ledger
         opened for writing is refused (``OutdatedLedgerError``): ``Ledger.upgrade`` first.
         """
-        url = resolve_url(url)
-        path = sqlite_path(url)
+        loc = LedgerURL.of(url)  # resolved and parsed once for this open
+        url, path = loc.raw, loc.path
         if path is not None:
             if not path.exists() and not create:
                 raise NotFoundError(f"no ledger at {path} (create one with `mpreg ledger init`)")
@@ -137,8 +140,9 @@ class Ledger:
                     f"ledger {path} {unwritable}: writing needs write access to the file and "
                     "its folder (read commands work without it)"
                 )
-        engine = make_engine(url, read_only=read_only)
+        engine = make_engine(loc, read_only=read_only)
         ledger = cls(engine, url, read_only=read_only)
+        ledger.location = loc
         try:
             ledger._check_schema(create, _upgrade)
         except LedgerError:
@@ -151,6 +155,11 @@ class Ledger:
                 raise
             raise err from exc
         return ledger
+
+    @property
+    def shown_url(self) -> str:
+        """The ledger's URL as messages and reports show it (any password masked)."""
+        return self.location.display
 
     def close(self) -> None:
         """Release the engine's connections."""
@@ -491,6 +500,7 @@ class Ledger:
         added = [{"id": r["id"], "hash": r["hash"], "slot_id": r["slot_id"]} for r in clean]
         return added, resolved
 
+    # ------------------------------------------------ reads (``ledger.readout``)
     def trials(
         self,
         setting: str | None = None,
@@ -501,84 +511,22 @@ class Ledger:
         limit: int | None = None,
     ) -> list[dict[str, Any]]:
         """Trials with corrections applied (``excluded``, ``effective_success``), by id."""
-        view = _effective_view()
-        stmt = select(view, S.checkpoints.c.sha256.label("checkpoint_sha256")).join(
-            S.checkpoints, S.checkpoints.c.id == view.c.checkpoint_id
+        return readout.trials(
+            self, setting, condition, runner, protocol_id, include_excluded, limit
         )
-        if setting:
-            stmt = stmt.where(view.c.setting == setting)
-        if condition:
-            stmt = stmt.where(view.c.condition == condition)
-        if runner:
-            stmt = stmt.where(view.c.runner == runner)
-        if protocol_id is not None:
-            stmt = stmt.where(view.c.protocol_id == protocol_id)
-        if not include_excluded:
-            stmt = stmt.where(view.c.excluded == 0)
-        stmt = stmt.order_by(view.c.id)
-        if limit:
-            stmt = stmt.limit(to_int(limit, "limit", 0, S.INT64_MAX))
-        with self.engine.connect() as conn:
-            rows = conn.execute(stmt).fetchall()
-        out = []
-        for r in rows:
-            d = dict(r._mapping)
-            d["success"] = bool(d["success"])
-            d["aborted"] = bool(d["aborted"])
-            d["excluded"] = bool(d["excluded"])
-            d["effective_success"] = bool(d["effective_success"])
-            out.append(d)
-        return out
 
     def summary(self) -> list[dict[str, Any]]:
         """Per-setting counts (corrections applied), aggregated in SQL, Table I order."""
-        from mpreg.ledger.vocabulary import order_settings
-
-        v = _effective_view()
-        kept = case((v.c.excluded == 0, 1), else_=0)
-        won = case(((v.c.excluded == 0) & (v.c.effective_success == true()), 1), else_=0)
-        stmt = select(
-            v.c.setting,
-            func.count().label("recorded"),
-            func.sum(kept).label("trials"),
-            func.sum(won).label("successes"),
-            func.sum(case((v.c.aborted == true(), 1), else_=0)).label("aborts"),
-        ).group_by(v.c.setting)
-        with self.engine.connect() as conn:
-            rows = {r.setting: dict(r._mapping) for r in conn.execute(stmt)}
-        out = []
-        for name in order_settings(list(rows)):
-            r = rows[name]
-            n, k = int(r["trials"] or 0), int(r["successes"] or 0)
-            out.append(
-                {
-                    "setting": name,
-                    "successes": k,
-                    "trials": n,
-                    "rate": (k / n) if n else None,
-                    "aborts": int(r["aborts"] or 0),
-                    "excluded": int(r["recorded"]) - n,
-                }
-            )
-        return out
+        return readout.summary(self)
 
     def summary_mix(self) -> dict[str, int]:
         """What ``summary`` counts that is not study evidence: rehearsal trials, trials in no
         slot (off-schedule), and trials in a slot (scheduled)."""
-        t = S.trials.c
-        stmt = select(
-            func.sum(case((t.runner == REHEARSAL_RUNNER, 1), else_=0)),
-            func.sum(case((t.slot_id.is_(None), 1), else_=0)),
-            func.sum(case((t.slot_id.is_not(None), 1), else_=0)),
-        )
-        with self.engine.connect() as conn:
-            r, off, on = conn.execute(stmt).one()
-        return {"rehearsal": int(r or 0), "off_schedule": int(off or 0), "scheduled": int(on or 0)}
+        return readout.summary_mix(self)
 
     def count(self) -> int:
         """Number of trials recorded (corrections do not change it)."""
-        with self.engine.connect() as conn:
-            return int(conn.execute(select(func.count()).select_from(S.trials)).scalar_one())
+        return readout.count(self)
 
     # ------------------------------------------------------------ corrections
     def correct(
@@ -630,9 +578,7 @@ class Ledger:
 
     def corrections(self) -> list[dict[str, Any]]:
         """All corrections, oldest first."""
-        with self.engine.connect() as conn:
-            rows = conn.execute(select(S.corrections).order_by(S.corrections.c.id)).fetchall()
-        return [dict(r._mapping) for r in rows]
+        return readout.corrections(self)
 
     # -------------------------------------------------------------- integrity
     def head(self) -> tuple[int, str]:
@@ -975,11 +921,6 @@ def _chained(conn: Connection, tbl: Any, row: Mapping[str, Any]) -> dict[str, st
     last = conn.execute(select(tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)).first()
     prev = last[0] if last is not None and last[0] else GENESIS
     return {"prev_hash": prev, "hash": record_hash(tbl.name, prev, row)}
-
-
-def _effective_view():
-    cols = [c.name for c in S.trials.columns] + ["excluded", "effective_success"]
-    return table(S.EFFECTIVE_VIEW, *[column(c) for c in cols])
 
 
 def _checkpoint_dict(row) -> dict[str, Any]:

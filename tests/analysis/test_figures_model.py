@@ -1,5 +1,5 @@
-"""Figures carry the expected text; the cell-level model equals the trial-level fit; SQL cells
-equal the trials_effective view."""
+"""Figures carry the expected text; the cell-level model equals the trial-level fit (the cells
+against the raw corrections: tests/ledger/test_readout.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from mpreg.analysis import figures as F
 from mpreg.analysis import report as R
-from mpreg.analysis.counts import CELLS_VIEW_SQL, from_ledger, from_paper, ledger_cells
+from mpreg.analysis.counts import from_ledger, from_paper
 from mpreg.analysis.model import logistic_model
 from mpreg.ledger.store import Ledger
 
@@ -60,23 +60,6 @@ def test_condition_and_metrics_figures(ledger_path):
     assert not any("executed_jerk_rms" in t for t in mtexts)  # no raw column names
     for fig in figs.values():
         F.close(fig)
-
-
-def test_sql_cells_equal_view(ledger_path):
-    ledger = Ledger.open(f"sqlite:///{ledger_path}")
-    ledger.correct(1, "exclude", "x", "t")
-    ledger.correct(1, "relabel", "x", "t", new_success=False)
-    ledger.correct(5, "relabel", "x", "t", new_success=False)
-    ledger.correct(5, "relabel", "x", "t", new_success=True)
-    ledger.correct(9, "relabel", "x", "t", new_success=True)
-    key = ("setting", "condition", "checkpoint_id", "trials", "successes", "excluded")
-    fast = sorted(tuple(c[k] for k in key) for c in ledger_cells(ledger.engine))
-    with ledger.engine.connect() as conn:
-        ref = sorted(
-            tuple(r._mapping[k] for k in key) for r in conn.exec_driver_sql(CELLS_VIEW_SQL)
-        )
-    ledger.close()
-    assert fast == ref
 
 
 def test_cell_model_equals_trial_level_logit(ledger_path):

@@ -1,0 +1,381 @@
+"""The ledger's reads of its trials for analysis: defined here once, with the corrections rule.
+
+The corrections rule -- a trial's effective outcome is its logged ``success`` unless a
+``relabel`` correction names another (the latest relabel, by correction id, wins), and a trial
+with an ``exclude`` correction is left out -- is the view ``trials_effective``
+(`mpreg.ledger.schema.EFFECTIVE_VIEW_SQL`), stored in every ledger file so that SQL users
+(Datasette, ``sqlite3``) read the same thing. Every reader of effective outcomes in mpreg
+reads that view: `trials`, `summary`, and, for speed at 10^6 trials, `cells` and `metric_rows`
+aggregate the raw ``trials`` table and fold in the few corrected trials read through the view
+(the view's correlated subqueries then run for those rows only).
+
+Analysis (``mpreg.analysis``) receives data from here -- count cells, correction rows, metric
+arrays, trial labels -- never SQL text: the trials an analysis covers travel as a `Selection`
+(a locked protocol's id, declared cells and lock time, or every trial but rehearsals), which
+this module turns into SQL per backend (SQLite 0/1 and PostgreSQL booleans read alike).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import case, column, func, select, table, true
+
+from mpreg.ledger import schema as S
+from mpreg.ledger.vocabulary import METRICS
+
+ANALYSED = "analysed"  # a trial's scope label when the analysis covers it
+REHEARSAL_RUNNER = "rehearsal"  # the runner of a trial run on the AUBO simulator
+SOURCE_SUFFIX = "(trial-level; corrections applied)"
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which trials an analysis covers: a locked protocol's (``protocol_id`` with its declared
+    ``settings`` and ``conditions`` and its ``locked_at`` time), or, with ``protocol_id``
+    None, every trial but the rehearsals (see `mpreg.analysis.scope` for the rule's reasons)."""
+
+    protocol_id: int | None = None
+    settings: tuple[str, ...] = ()
+    conditions: tuple[str, ...] = ()
+    locked_at: str = ""
+
+
+EVERY_TRIAL = Selection()  # every trial but the rehearsals
+
+
+# ------------------------------------------------------------------ SQL text (private)
+def _lit(value: Any) -> str:
+    """A SQL string literal (the values come from the ledger's own rows)."""
+    return "'" + str(value).replace("'", "''") + "'"
+
+
+_REHEARSAL_WHEN = f"WHEN runner = {_lit(REHEARSAL_RUNNER)} THEN 'rehearsal'"
+
+
+def _label_sql(sel: Selection, dialect: str) -> str:
+    """The SQL expression (over an unqualified ``trials`` row) naming each trial's scope label:
+    ``'analysed'`` or the reason it is left out."""
+    if sel.protocol_id is None:
+        return f"CASE {_REHEARSAL_WHEN} ELSE '{ANALYSED}' END"
+    pid = int(sel.protocol_id)
+    # Timestamps are fixed-format text: compare them byte for byte on every backend.
+    recorded = 'recorded_at COLLATE "C"' if dialect == "postgresql" else "recorded_at"
+    in_settings = ", ".join(_lit(s) for s in sel.settings) or "NULL"
+    in_conditions = ", ".join(_lit(c) for c in sel.conditions) or "NULL"
+    attached = (
+        f"(protocol_id = {pid} OR slot_id IN (SELECT id FROM slots WHERE protocol_id = {pid}))"
+    )
+    return (
+        f"CASE {_REHEARSAL_WHEN}"
+        f" WHEN {attached} THEN CASE WHEN setting IN ({in_settings})"
+        f" AND condition IN ({in_conditions}) THEN '{ANALYSED}' ELSE 'undeclared_cell' END"
+        " WHEN protocol_id IS NOT NULL THEN 'other_protocol'"
+        f" WHEN {recorded} < {_lit(sel.locked_at)} THEN 'before_lock'"
+        " ELSE 'unattached' END"
+    )
+
+
+def _where_sql(sel: Selection | None, dialect: str) -> str | None:
+    """A predicate on ``trials`` rows selecting the covered ones (None: every trial)."""
+    return None if sel is None else f"({_label_sql(sel, dialect)}) = '{ANALYSED}'"
+
+
+def scope_where(ledger: Any, sel: Selection | None) -> str:
+    """The covered trials' SQL predicate over an unqualified row, for SQL users of the ledger
+    (Datasette's canned queries): ``1 = 1`` for every trial."""
+    return _where_sql(sel, ledger.engine.dialect.name) or "1 = 1"
+
+
+def _scalar(conn: Any, sql: str) -> int:
+    return int(conn.exec_driver_sql(sql).scalar() or 0)
+
+
+# ------------------------------------------------------------------------ scope reads
+def scope_counts(ledger: Any, sel: Selection) -> tuple[int, dict[str, int], int]:
+    """(trials recorded, trials per scope label, trials covered that an ``exclude``
+    correction removes): what `mpreg.analysis.scope.trial_scope` reports."""
+    label = _label_sql(sel, ledger.engine.dialect.name)
+    with ledger.engine.connect() as conn:
+        recorded = _scalar(conn, "SELECT COUNT(*) FROM trials")
+        counts = {
+            str(k): int(n)
+            for k, n in conn.exec_driver_sql(
+                f"SELECT {label} AS scope, COUNT(*) FROM trials GROUP BY 1"
+            )
+        }
+        gone = _scalar(
+            conn,
+            "SELECT COUNT(*) FROM trials WHERE id IN (SELECT trial_id FROM corrections "
+            f"WHERE action = 'exclude') AND ({label}) = '{ANALYSED}'",
+        )
+    return recorded, counts, gone
+
+
+def trial_labels(ledger: Any, sel: Selection | None) -> dict[int, str]:
+    """trial id -> ``'analysed'`` or the reason it is left out, for every trial in the ledger
+    (None: every trial is analysed, rehearsals too)."""
+    expr = f"'{ANALYSED}'" if sel is None else _label_sql(sel, ledger.engine.dialect.name)
+    with ledger.engine.connect() as conn:
+        return {int(i): str(s) for i, s in conn.exec_driver_sql(f"SELECT id, {expr} FROM trials")}
+
+
+# ------------------------------------------------------------------------ count cells
+CELL_KEY = ("setting", "condition", "checkpoint_id")
+
+
+def cells(ledger: Any, sel: Selection | None = None) -> list[dict[str, Any]]:
+    """Setting x condition x checkpoint counts over the covered trials, corrections applied:
+    ``setting, condition, checkpoint_id, recorded, aborts, trials, successes, excluded,
+    relabelled`` and ``n_<metric>`` (each metric column's non-null values), all ints but the
+    names. One pass over ``trials`` grouped by cell (SQLite: ``NOT INDEXED``, a sequential
+    scan with a sorter beats walking the setting/condition index at 10^6 rows), then the
+    corrected trials read through ``trials_effective`` and folded into their cells."""
+    dialect = ledger.engine.dialect.name
+    where = _where_sql(sel, dialect)
+    clause = f" WHERE {where}" if where else ""
+    metric_counts = "".join(f", COUNT({m}) AS n_{m}" for m in METRICS)
+    base = (
+        "SELECT setting, condition, checkpoint_id, COUNT(*) AS recorded, "
+        "SUM(CASE WHEN aborted THEN 1 ELSE 0 END) AS aborts, "
+        f"SUM(CASE WHEN success THEN 1 ELSE 0 END) AS won{metric_counts} "
+        f"FROM trials{' NOT INDEXED' if dialect == 'sqlite' else ''}{clause} "
+        "GROUP BY setting, condition, checkpoint_id"
+    )
+    corrected = (
+        f"SELECT setting, condition, checkpoint_id, success, excluded, effective_success "
+        f"FROM {S.EFFECTIVE_VIEW} WHERE id IN (SELECT trial_id FROM corrections)"
+        + (f" AND {where}" if where else "")
+    )
+    with ledger.engine.connect() as conn:
+        rows = [dict(r._mapping) for r in conn.exec_driver_sql(base)]
+        fixes = conn.exec_driver_sql(corrected).fetchall()
+    delta: dict[tuple[Any, ...], list[int]] = {}  # n excluded, k excluded, k relabel, n relab.
+    for setting, condition, ckpt, success, excluded, effective in fixes:
+        d = delta.setdefault((setting, condition, ckpt), [0, 0, 0, 0])
+        won = int(bool(success))
+        if excluded:
+            d[0] += 1
+            d[1] += won
+        else:
+            now = int(bool(effective))
+            d[2] += now - won
+            d[3] += int(now != won)
+    out = []
+    for r in rows:
+        n_x, k_x, k_r, n_r = delta.get(tuple(r[k] for k in CELL_KEY), (0, 0, 0, 0))
+        recorded, won = int(r["recorded"]), int(r["won"] or 0)
+        cell = {
+            "setting": r["setting"], "condition": r["condition"],
+            "checkpoint_id": int(r["checkpoint_id"]), "recorded": recorded,
+            "aborts": int(r["aborts"] or 0), "trials": recorded - n_x,
+            "successes": won - k_x + k_r, "excluded": n_x, "relabelled": n_r,
+        }  # fmt: skip
+        cell.update({f"n_{m}": int(r[f"n_{m}"] or 0) for m in METRICS})
+        out.append(cell)
+    return out
+
+
+def corrections(ledger: Any, sel: Selection | None = None) -> list[dict[str, Any]]:
+    """The ledger's corrections, oldest first; only those of covered trials with ``sel``."""
+    with ledger.engine.connect() as conn:
+        rows = [
+            dict(r._mapping)
+            for r in conn.execute(select(S.corrections).order_by(S.corrections.c.id))
+        ]
+        where = _where_sql(sel, ledger.engine.dialect.name)
+        if where is None or not rows:
+            return rows
+        keep = {
+            int(i)
+            for (i,) in conn.exec_driver_sql(
+                f"SELECT id FROM trials WHERE {where} AND id IN (SELECT trial_id FROM corrections)"
+            )
+        }
+    return [c for c in rows if int(c["trial_id"]) in keep]
+
+
+# ----------------------------------------------------------------------- metric arrays
+def present_metrics(ledger: Any) -> list[str]:
+    """Metric columns with at least one non-null value in the ledger (one aggregate query)."""
+    sql = "SELECT " + ", ".join(f"COUNT({m})" for m in METRICS) + " FROM trials"
+    with ledger.engine.connect() as conn:
+        row = conn.exec_driver_sql(sql).first()
+    return [m for m, n in zip(METRICS, row, strict=True) if n]
+
+
+def metric_rows(
+    ledger: Any,
+    sel: Selection | None,
+    settings: Sequence[str],
+    metrics: Sequence[str] | None = None,
+    conditions: Sequence[str] | None = None,
+):
+    """Kept covered trials' metrics as arrays: ``(setting codes, effective success 0/1,
+    values[n, k], metrics)`` (None when no metric or setting), trials of other settings and
+    trials without any of ``metrics`` (default: `present_metrics`) left out.
+
+    Setting codes index ``settings``. With ``conditions``, two columns follow the metrics in
+    ``values``: the trial's checkpoint id and its condition's index in ``conditions``
+    (``len(conditions)`` for another). Uncorrected trials come in one query through the DB-API
+    cursor (no per-row ORM work), setting and outcome packed into one integer in SQL; the
+    corrected ones, by id, from ``trials_effective``.
+    """
+    import numpy as np
+
+    metrics = list(metrics) if metrics is not None else present_metrics(ledger)
+    if not metrics or not settings:
+        return None
+    code = (
+        "CASE setting "
+        + " ".join(f"WHEN {_lit(s)} THEN {i}" for i, s in enumerate(settings))
+        + " ELSE -1 END"
+    )
+    extra: list[str] = []
+    if conditions is not None:
+        conds = list(conditions)
+        extra = [
+            "checkpoint_id",
+            "CASE condition "
+            + " ".join(f"WHEN {_lit(c)} THEN {i}" for i, c in enumerate(conds))
+            + f" ELSE {len(conds)} END",
+        ]
+    packed = f"({code}) * 2 + CASE WHEN success THEN 1 ELSE 0 END"
+    packed_now = f"({code}) * 2 + CASE WHEN effective_success THEN 1 ELSE 0 END"
+    any_metric = " OR ".join(f"{m} IS NOT NULL" for m in metrics)
+    where = _where_sql(sel, ledger.engine.dialect.name)
+    if where:
+        any_metric = f"{any_metric}) AND ({where}"
+    cols = ", ".join([*metrics, *extra])
+    width = 1 + len(metrics) + len(extra)
+    with ledger.engine.connect() as conn:
+        cur = conn.connection.driver_connection.cursor()
+        try:
+            cur.execute("SELECT COUNT(*) FROM corrections")
+            any_corrected = bool(cur.fetchone()[0])
+            not_corrected = (
+                " AND id NOT IN (SELECT trial_id FROM corrections)" if any_corrected else ""
+            )
+            cur.execute(f"SELECT {packed}, {cols} FROM trials WHERE ({any_metric}){not_corrected}")
+            main = np.array(cur.fetchall(), dtype=float).reshape(-1, width)
+            fixed: list[Any] = []
+            if any_corrected:
+                cur.execute(
+                    f"SELECT {packed_now}, {cols} FROM {S.EFFECTIVE_VIEW} WHERE ({any_metric}) "
+                    "AND id IN (SELECT trial_id FROM corrections) AND excluded = 0 ORDER BY id"
+                )
+                fixed = cur.fetchall()
+        finally:
+            cur.close()
+    if fixed:
+        main = np.vstack([main, np.array(fixed, dtype=float).reshape(-1, width)])
+    main = main[main[:, 0] >= 0]
+    packed_codes = main[:, 0].astype(np.int64)
+    return packed_codes // 2, packed_codes % 2, main[:, 1:], metrics
+
+
+# -------------------------------------------------------------------------- trial rows
+def _effective_view():
+    cols = [c.name for c in S.trials.columns] + ["excluded", "effective_success"]
+    return table(S.EFFECTIVE_VIEW, *[column(c) for c in cols])
+
+
+def trials(
+    ledger: Any,
+    setting: str | None = None,
+    condition: str | None = None,
+    runner: str | None = None,
+    protocol_id: int | None = None,
+    include_excluded: bool = True,
+    limit: int | None = None,
+) -> list[dict[str, Any]]:
+    """Trials with corrections applied (``excluded``, ``effective_success``), by id."""
+    from mpreg.ledger.records import to_int
+
+    view = _effective_view()
+    stmt = select(view, S.checkpoints.c.sha256.label("checkpoint_sha256")).join(
+        S.checkpoints, S.checkpoints.c.id == view.c.checkpoint_id
+    )
+    if setting:
+        stmt = stmt.where(view.c.setting == setting)
+    if condition:
+        stmt = stmt.where(view.c.condition == condition)
+    if runner:
+        stmt = stmt.where(view.c.runner == runner)
+    if protocol_id is not None:
+        stmt = stmt.where(view.c.protocol_id == protocol_id)
+    if not include_excluded:
+        stmt = stmt.where(view.c.excluded == 0)
+    stmt = stmt.order_by(view.c.id)
+    if limit:
+        stmt = stmt.limit(to_int(limit, "limit", 0, S.INT64_MAX))
+    with ledger.engine.connect() as conn:
+        rows = conn.execute(stmt).fetchall()
+    out = []
+    for r in rows:
+        d = dict(r._mapping)
+        for k in ("success", "aborted", "excluded", "effective_success"):
+            d[k] = bool(d[k])
+        out.append(d)
+    return out
+
+
+def summary(ledger: Any) -> list[dict[str, Any]]:
+    """Per-setting counts (corrections applied), aggregated in SQL, Table I order."""
+    from mpreg.ledger.vocabulary import order_settings
+
+    v = _effective_view()
+    kept = case((v.c.excluded == 0, 1), else_=0)
+    won = case(((v.c.excluded == 0) & (v.c.effective_success == true()), 1), else_=0)
+    stmt = select(
+        v.c.setting,
+        func.count().label("recorded"),
+        func.sum(kept).label("trials"),
+        func.sum(won).label("successes"),
+        func.sum(case((v.c.aborted == true(), 1), else_=0)).label("aborts"),
+    ).group_by(v.c.setting)
+    with ledger.engine.connect() as conn:
+        rows = {r.setting: dict(r._mapping) for r in conn.execute(stmt)}
+    out = []
+    for name in order_settings(list(rows)):
+        r = rows[name]
+        n, k = int(r["trials"] or 0), int(r["successes"] or 0)
+        out.append(
+            {
+                "setting": name,
+                "successes": k,
+                "trials": n,
+                "rate": (k / n) if n else None,
+                "aborts": int(r["aborts"] or 0),
+                "excluded": int(r["recorded"]) - n,
+            }
+        )
+    return out
+
+
+def summary_mix(ledger: Any) -> dict[str, int]:
+    """What ``summary`` counts that is not study evidence: rehearsal trials, trials in no
+    slot (off-schedule), and trials in a slot (scheduled)."""
+    t = S.trials.c
+    stmt = select(
+        func.sum(case((t.runner == REHEARSAL_RUNNER, 1), else_=0)),
+        func.sum(case((t.slot_id.is_(None), 1), else_=0)),
+        func.sum(case((t.slot_id.is_not(None), 1), else_=0)),
+    )
+    with ledger.engine.connect() as conn:
+        r, off, on = conn.execute(stmt).one()
+    return {"rehearsal": int(r or 0), "off_schedule": int(off or 0), "scheduled": int(on or 0)}
+
+
+def count(ledger: Any) -> int:
+    """Number of trials recorded (corrections do not change it)."""
+    with ledger.engine.connect() as conn:
+        return int(conn.execute(select(func.count()).select_from(S.trials)).scalar_one())
+
+
+# ---------------------------------------------------------------------- the source line
+def source_line(shown: str) -> str:
+    """The report's source line for a ledger shown as ``shown`` (its masked URL)."""
+    return f"ledger {shown} {SOURCE_SUFFIX}"

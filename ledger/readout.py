@@ -17,13 +17,15 @@ this module turns into SQL per backend (SQLite 0/1 and PostgreSQL booleans read 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import case, column, func, select, table, true
+from sqlalchemy.engine import Connection
 
 from mpreg.ledger import schema as S
+from mpreg.ledger.chain import GENESIS
 from mpreg.ledger.vocabulary import METRICS
 
 ANALYSED = "analysed"  # a trial's scope label when the analysis covers it
@@ -373,6 +375,58 @@ def count(ledger: Any) -> int:
     """Number of trials recorded (corrections do not change it)."""
     with ledger.engine.connect() as conn:
         return int(conn.execute(select(func.count()).select_from(S.trials)).scalar_one())
+
+
+# ------------------------------------------------------------------- the chains' heads
+def head(ledger: Any) -> tuple[int, str]:
+    """Trial count and head hash (the genesis hash for an empty ledger)."""
+    return chain_head(ledger, S.trials)
+
+
+def corrections_head(ledger: Any) -> tuple[int, str]:
+    """Correction count and the head of the corrections' chain (genesis when none)."""
+    return chain_head(ledger, S.corrections)
+
+
+def quoted_head(ledger: Any) -> str:
+    """What to quote: ``COUNT:HASH`` of the trials, plus ``+COUNT:HASH`` of the
+    corrections when there are any (``verify --expect`` accepts both forms)."""
+    return quoted(ledger.head(), ledger.corrections_head())
+
+
+def heads(ledger: Any) -> dict[str, tuple[int, str]]:
+    """Count and head hash of every chain, in ``verify.CHAINS`` order: ``trials``,
+    ``corrections``, ``checkpoints``, ``protocols`` (the genesis hash for an empty one)."""
+    from mpreg.ledger.verify import CHAINS
+
+    with ledger.engine.connect() as conn:
+        return {k: chain_head(ledger, S.metadata.tables[k], conn) for k in CHAINS}
+
+
+def head_lines(ledger: Any, heads: Mapping[str, tuple[int, str]] | None = None) -> list[str]:
+    """What to quote for every chain (``heads``: what ``heads()`` returned, else read
+    now): ``quoted_head()`` first (as ``mpreg ledger head`` always prints it), then one
+    ``KIND COUNT:HASH`` line per chain. ``verify(expect=...)`` accepts the list, or any
+    of its lines."""
+    heads = ledger.heads() if heads is None else heads
+    first = quoted(heads["trials"], heads["corrections"])
+    return [first, *(f"{k} {n}:{h}" for k, (n, h) in heads.items())]
+
+
+def chain_head(ledger: Any, tbl: Any, conn: Connection | None = None) -> tuple[int, str]:
+    """Row count and head hash of one chained table (the genesis hash when empty)."""
+    if conn is None:
+        with ledger.engine.connect() as c:
+            return chain_head(ledger, tbl, c)
+    row = conn.execute(select(tbl.c.id, tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)).first()
+    n = conn.execute(select(func.count()).select_from(tbl)).scalar_one()
+    return int(n), (row[1] if row else GENESIS)
+
+
+def quoted(trials: tuple[int, str], corrections: tuple[int, str]) -> str:
+    """``COUNT:HASH`` of the trials, ``+COUNT:HASH`` of the corrections when there are any."""
+    (n, h), (c, ch) = trials, corrections
+    return f"{n}:{h}" + (f"+{c}:{ch}" if c else "")
 
 
 # ---------------------------------------------------------------------- the source line

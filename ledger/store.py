@@ -9,18 +9,18 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from operator import itemgetter
 from typing import Any
 
-from sqlalchemy import func, inspect, select, text
+from sqlalchemy import inspect, select, text
 from sqlalchemy.engine import Connection, Engine
 
-from mpreg.ledger import readout
+from mpreg.ledger import checkpoint_records, readout, writes
 from mpreg.ledger import schema as S
-from mpreg.ledger.chain import GENESIS, correction_hash, record_hash, trial_hash
-from mpreg.ledger.claims import Claimant, claim_is_live
+from mpreg.ledger import slot_claims as _slots
+from mpreg.ledger.chain import GENESIS, correction_hash, trial_hash
 from mpreg.ledger.clock import utcnow  # one place: ledger.clock (re-exported)
 from mpreg.ledger.engine import WRITE_OPTION, make_engine
 from mpreg.ledger.errors import (
@@ -156,6 +156,12 @@ class Ledger:
             raise err from exc
         return ledger
 
+    @staticmethod
+    def now() -> str:
+        """The ledger's clock (``ledger.clock.utcnow``, through this module's name, so one
+        patch pins every write's time): what each write stamps its rows with."""
+        return utcnow()
+
     @property
     def shown_url(self) -> str:
         """The ledger's URL as messages and reports show it (any password masked)."""
@@ -276,9 +282,7 @@ class Ledger:
                 )
         self._checked_for_writes = True
 
-    @staticmethod
-    def _next_id(conn: Connection, table) -> int:
-        return int(conn.execute(select(func.coalesce(func.max(table.c.id), 0))).scalar_one()) + 1
+    _next_id = staticmethod(writes.next_id)
 
     # ------------------------------------------------------------- vocabulary
     def vocabulary(self, conn: Connection | None = None) -> Vocabulary:
@@ -304,124 +308,18 @@ class Ledger:
         return Vocabulary(tuple(json.loads(settings_json)), tuple(json.loads(conditions_json)))
 
     # ------------------------------------------------------------ checkpoints
-    def register_checkpoint(
-        self,
-        sha256: str,
-        setting: str,
-        training_seed: int | None = None,
-        demos_sha256: str | None = None,
-        weights: Mapping[str, float] | None = None,
-        config: Mapping[str, Any] | None = None,
-        iterations: int | None = None,
-        path: str | None = None,
-        software_version: str | None = None,
-        external: bool = False,
-    ) -> int:
-        """Register a checkpoint by content hash; re-registering the same content is a no-op."""
-        sha256 = sha256.strip().lower()
-        if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):
-            raise LedgerError(f"checkpoint sha256 must be 64 hex digits, got {sha256!r}")
-        row = {
-            "sha256": sha256,
-            "setting": setting,
-            "training_seed": training_seed,
-            "demos_sha256": demos_sha256,
-            "weights_json": json.dumps(dict(weights), sort_keys=True) if weights else None,
-            "config_json": json.dumps(config, sort_keys=True, default=str) if config else None,
-            "iterations": iterations,
-            "path": path,
-            "software_version": software_version,
-            "external": bool(external),
-        }
-        if training_seed is not None:
-            row["training_seed"] = to_int(training_seed, "training_seed", 0, S.SEED_MAX)
-        if iterations is not None:
-            row["iterations"] = to_int(iterations, "iterations", 0, S.ID_MAX)
-        check_row(S.checkpoints, row)
-        with self._write() as conn:
-            return self._register_checkpoint(conn, row)
-
-    def _register_checkpoint(self, conn: Connection, row: dict[str, Any]) -> int:
-        existing = conn.execute(
-            select(S.checkpoints).where(S.checkpoints.c.sha256 == row["sha256"])
-        ).first()
-        if existing is not None:
-            ex = existing._mapping
-            if ex["setting"] != row["setting"]:
-                raise LedgerError(
-                    f"checkpoint {row['sha256'][:12]} is registered for setting "
-                    f"{ex['setting']!r}, not {row['setting']!r}"
-                )
-            return int(ex["id"])
-        new_id = self._next_id(conn, S.checkpoints)
-        full = {**row, "id": new_id, "registered_at": utcnow()}
-        chained = _chained(conn, S.checkpoints, full)
-        conn.execute(S.checkpoints.insert().values(**full, **chained))
-        _confirm(conn, S.checkpoints, new_id, [chained["hash"]], self.url)
-        return new_id
-
-    def checkpoint(self, ref: int | str) -> dict[str, Any] | None:
-        """A checkpoint by id or sha256 (or a unique sha256 prefix of 8+ digits)."""
-        with self.engine.connect() as conn:
-            return self._find_checkpoint(conn, ref)
-
-    @staticmethod
-    def _find_checkpoint(conn: Connection, ref: int | str) -> dict[str, Any] | None:
-        c = S.checkpoints.c
-        if isinstance(ref, int) or (
-            isinstance(ref, str) and ref.strip().isdigit() and len(ref.strip()) < 8
-        ):
-            if isinstance(ref, str) and not ref.strip().isascii():
-                return None
-            if not 1 <= int(ref) <= S.ID_MAX:
-                return None
-            row = conn.execute(select(S.checkpoints).where(c.id == int(ref))).first()
-        else:
-            ref = str(ref).strip().lower()
-            if len(ref) == 64:
-                row = conn.execute(select(S.checkpoints).where(c.sha256 == ref)).first()
-            elif len(ref) >= 8:
-                rows = conn.execute(
-                    select(S.checkpoints).where(c.sha256.like(ref + "%"))
-                ).fetchall()
-                if len(rows) > 1:
-                    raise LedgerError(f"checkpoint prefix {ref!r} is ambiguous")
-                row = rows[0] if rows else None
-            else:
-                row = None
-        return _checkpoint_dict(row) if row is not None else None
-
-    def checkpoints(self) -> list[dict[str, Any]]:
-        """All registered checkpoints, oldest first."""
-        with self.engine.connect() as conn:
-            rows = conn.execute(select(S.checkpoints).order_by(S.checkpoints.c.id)).fetchall()
-        return [_checkpoint_dict(r) for r in rows]
+    register_checkpoint = checkpoint_records.register_checkpoint
+    _register_checkpoint = checkpoint_records.register_row
+    checkpoint = checkpoint_records.checkpoint
+    _find_checkpoint = staticmethod(checkpoint_records.find_checkpoint)
+    checkpoints = checkpoint_records.checkpoints
+    _resolve_checkpoint = checkpoint_records.resolve_checkpoint
 
     # ----------------------------------------------------------------- trials
     def validate_trial(self, record: Mapping[str, Any], vocab: Vocabulary) -> dict[str, Any]:
         """Check and normalise one trial record (``records.validate_trial``, which holds the
         rules and the schema's limits); raises LedgerError naming the bad field."""
         return validate_trial(record, vocab, software_version())
-
-    def _resolve_checkpoint(self, conn: Connection, rec: dict[str, Any]) -> int:
-        ref = rec.pop("_checkpoint_ref")
-        found = self._find_checkpoint(conn, ref)
-        if found is not None:
-            if found["setting"] != rec["setting"]:
-                raise LedgerError(
-                    f"checkpoint {found['sha256'][:12]} belongs to setting {found['setting']!r}, "
-                    f"not {rec['setting']!r}"
-                )
-            return int(found["id"])
-        ref_s = str(ref).strip().lower()
-        if len(ref_s) == 64 and all(c in "0123456789abcdef" for c in ref_s):
-            return self._register_checkpoint(
-                conn,
-                {"sha256": ref_s, "setting": rec["setting"], "training_seed": None,
-                 "demos_sha256": None, "weights_json": None, "config_json": None,
-                 "iterations": None, "path": None, "software_version": None, "external": True},
-            )  # fmt: skip
-        raise LedgerError(f"unknown checkpoint {ref!r} (give a registered id or a sha256)")
 
     def append_trial(self, record: Mapping[str, Any]) -> dict[str, Any]:
         """Validate and append one trial in its own durable transaction; returns id and hash."""
@@ -496,7 +394,7 @@ class Ledger:
             )
             # straight to the driver: this is the hot path of every logged trial
             conn.connection.driver_connection.cursor().executemany(sql, rows)
-            _confirm_trials(conn, first, [r[-1] for r in rows], self.url)
+            writes.confirm_trials(conn, first, [r[-1] for r in rows], self.url)
         added = [{"id": r["id"], "hash": r["hash"], "slot_id": r["slot_id"]} for r in clean]
         return added, resolved
 
@@ -573,7 +471,7 @@ class Ledger:
             }  # fmt: skip
             h = correction_hash(prev, row, trial[2])
             conn.execute(S.corrections.insert().values(**row, prev_hash=prev, hash=h))
-            _confirm(conn, S.corrections, new_id, [h], self.url)
+            writes.confirm(conn, S.corrections, new_id, [h], self.url)
         return new_id
 
     def corrections(self) -> list[dict[str, Any]]:
@@ -581,43 +479,11 @@ class Ledger:
         return readout.corrections(self)
 
     # -------------------------------------------------------------- integrity
-    def head(self) -> tuple[int, str]:
-        """Trial count and head hash (the genesis hash for an empty ledger)."""
-        return self._head(S.trials)
-
-    def corrections_head(self) -> tuple[int, str]:
-        """Correction count and the head of the corrections' chain (genesis when none)."""
-        return self._head(S.corrections)
-
-    def quoted_head(self) -> str:
-        """What to quote: ``COUNT:HASH`` of the trials, plus ``+COUNT:HASH`` of the
-        corrections when there are any (``verify --expect`` accepts both forms)."""
-        return _quoted(self.head(), self.corrections_head())
-
-    def heads(self) -> dict[str, tuple[int, str]]:
-        """Count and head hash of every chain, in ``verify.CHAINS`` order: ``trials``,
-        ``corrections``, ``checkpoints``, ``protocols`` (the genesis hash for an empty one)."""
-        from mpreg.ledger.verify import CHAINS
-
-        with self.engine.connect() as conn:
-            return {k: self._head(S.metadata.tables[k], conn) for k in CHAINS}
-
-    def head_lines(self, heads: Mapping[str, tuple[int, str]] | None = None) -> list[str]:
-        """What to quote for every chain (``heads``: what ``heads()`` returned, else read
-        now): ``quoted_head()`` first (as ``mpreg ledger head`` always prints it), then one
-        ``KIND COUNT:HASH`` line per chain. ``verify(expect=...)`` accepts the list, or any
-        of its lines."""
-        heads = self.heads() if heads is None else heads
-        first = _quoted(heads["trials"], heads["corrections"])
-        return [first, *(f"{k} {n}:{h}" for k, (n, h) in heads.items())]
-
-    def _head(self, tbl: Any, conn: Connection | None = None) -> tuple[int, str]:
-        if conn is None:
-            with self.engine.connect() as c:
-                return self._head(tbl, c)
-        row = conn.execute(select(tbl.c.id, tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)).first()
-        n = conn.execute(select(func.count()).select_from(tbl)).scalar_one()
-        return int(n), (row[1] if row else GENESIS)
+    head = readout.head
+    corrections_head = readout.corrections_head
+    quoted_head = readout.quoted_head
+    heads = readout.heads
+    head_lines = readout.head_lines
 
     def verify(
         self, expect: str | Sequence[str] | None = None, batch: int = 20_000
@@ -656,9 +522,9 @@ class Ledger:
                 "conditions_json": json.dumps(list(conditions)), "locked_at": utcnow(),
                 "amends_id": amends_id, "amendment_reason": amendment_reason,
             }  # fmt: skip
-            chained = _chained(conn, S.protocols, row)
+            chained = writes.chained(conn, S.protocols, row)
             conn.execute(S.protocols.insert().values(**row, **chained))
-            _confirm(conn, S.protocols, new_id, [chained["hash"]], self.url)
+            writes.confirm(conn, S.protocols, new_id, [chained["hash"]], self.url)
         return new_id
 
     def protocols(self) -> list[dict[str, Any]]:
@@ -672,171 +538,18 @@ class Ledger:
         ps = self.protocols()
         return ps[-1] if ps else None
 
-    def add_slots(self, protocol_id: int, slot_rows: Iterable[Mapping[str, Any]]) -> int:
-        """Store a protocol's schedule (refused if it already has one)."""
-        with self._write() as conn:
-            have = conn.execute(
-                select(func.count()).select_from(S.slots)
-                .where(S.slots.c.protocol_id == protocol_id)
-            ).scalar_one()  # fmt: skip
-            if have:
-                raise LedgerError(f"protocol {protocol_id} already has a schedule")
-            start = self._next_id(conn, S.slots)
-            rows = [
-                {**dict(r), "id": start + i, "protocol_id": protocol_id}
-                for i, r in enumerate(slot_rows)
-            ]
-            if rows:
-                conn.execute(S.slots.insert(), rows)
-                _confirm(conn, S.slots, start, len(rows), self.url)
-        return len(rows)
-
-    def slots(self, protocol_id: int) -> list[dict[str, Any]]:
-        """A protocol's schedule, in run order."""
-        with self.engine.connect() as conn:
-            rows = conn.execute(
-                select(S.slots).where(S.slots.c.protocol_id == protocol_id)
-                .order_by(S.slots.c.position)
-            ).fetchall()  # fmt: skip
-        return [dict(r._mapping) for r in rows]
-
-    def pending_slots(self, protocol_id: int) -> list[dict[str, Any]]:
-        """Slots of a protocol's schedule that have no trial logged yet, in run order."""
-        done = select(S.trials.c.slot_id).where(S.trials.c.slot_id.is_not(None))
-        with self.engine.connect() as conn:
-            rows = conn.execute(
-                select(S.slots).where(S.slots.c.protocol_id == protocol_id)
-                .where(S.slots.c.id.not_in(done)).order_by(S.slots.c.position)
-            ).fetchall()  # fmt: skip
-        return [dict(r._mapping) for r in rows]
-
-    def mark_started(self, slot_ids: Sequence[int], host: str | None = None) -> None:
-        """Record that these slots' trials are starting, without claiming them (runners use
-        ``claim_slot``, which checks and records both in one transaction)."""
-        with self._write() as conn:
-            start = self._next_id(conn, S.slot_starts)
-            now = utcnow()
-            conn.execute(
-                S.slot_starts.insert(),
-                [{"id": start + i, "slot_id": sid, "started_at": now, "host": host}
-                 for i, sid in enumerate(slot_ids)],
-            )  # fmt: skip
-            _confirm(conn, S.slot_starts, start, len(slot_ids), self.url)
-
-    def claim_slot(
-        self, slot_id: int, claimant: Claimant, start: bool = True, reclaim: bool = False
-    ) -> bool:
-        """Claim a slot for ``claimant`` (and, with ``start``, mark its rollout started).
-
-        One serialised write transaction checks that the slot has no trial and no live claim
-        (``ledger.claims``) and appends the claim, so of N runners claiming one slot exactly
-        one gets True. ``start=False`` claims a slot only to record its interruption.
-        """
-        with self._write() as conn:
-            logged = select(S.trials.c.id).where(S.trials.c.slot_id == slot_id)
-            if conn.execute(logged).first() is not None:
-                return False
-            last = conn.execute(
-                select(S.slot_claims).where(S.slot_claims.c.slot_id == slot_id)
-                .order_by(S.slot_claims.c.id.desc()).limit(1)
-            ).first()  # fmt: skip
-            if last is not None and claim_is_live(last._mapping, claimant, reclaim):
-                return False
-            now = utcnow()
-            claim_id = self._next_id(conn, S.slot_claims)
-            conn.execute(
-                S.slot_claims.insert().values(
-                    id=claim_id, slot_id=slot_id, claimed_at=now,
-                    purpose="run" if start else "record", **claimant.row(),
-                )
-            )  # fmt: skip
-            _confirm(conn, S.slot_claims, claim_id, 1, self.url)
-            if start:
-                start_id = self._next_id(conn, S.slot_starts)
-                conn.execute(
-                    S.slot_starts.insert().values(
-                        id=start_id, slot_id=slot_id, started_at=now, host=claimant.host,
-                    )
-                )  # fmt: skip
-                _confirm(conn, S.slot_starts, start_id, 1, self.url)
-        return True
-
-    def slot_trial(self, slot_id: int) -> int | None:
-        """The id of the trial logged for a slot, or None."""
-        stmt = select(S.trials.c.id).where(S.trials.c.slot_id == slot_id)
-        with self.engine.connect() as conn:
-            row = conn.execute(stmt).first()
-        return None if row is None else int(row[0])
-
-    def slot_claims(self, protocol_id: int) -> list[dict[str, Any]]:
-        """Every claim on a protocol's slots, oldest first."""
-        stmt = (
-            select(S.slot_claims)
-            .join(S.slots, S.slots.c.id == S.slot_claims.c.slot_id)
-            .where(S.slots.c.protocol_id == protocol_id)
-            .order_by(S.slot_claims.c.id)
-        )  # fmt: skip
-        with self.engine.connect() as conn:
-            return [dict(r._mapping) for r in conn.execute(stmt)]
-
-    def _open_claims(self, protocol_id: int) -> dict[int, dict[str, Any]]:
-        """The latest claim of each slot that has no trial yet."""
-        done = select(S.trials.c.slot_id).where(S.trials.c.slot_id.is_not(None))
-        stmt = (
-            select(S.slot_claims)
-            .join(S.slots, S.slots.c.id == S.slot_claims.c.slot_id)
-            .where(S.slots.c.protocol_id == protocol_id)
-            .where(S.slot_claims.c.slot_id.not_in(done))
-            .order_by(S.slot_claims.c.id)
-        )  # fmt: skip
-        with self.engine.connect() as conn:
-            return {int(r.slot_id): dict(r._mapping) for r in conn.execute(stmt)}
-
-    def held_slots(
-        self, protocol_id: int, claimant: Claimant | None = None, reclaim: bool = False
-    ) -> set[int]:
-        """Slots with no trial that another live runner holds (``claimant``: who asks)."""
-        me = claimant or Claimant.current()
-        return {
-            sid for sid, c in self._open_claims(protocol_id).items()
-            if c["token"] != me.token and claim_is_live(c, me, reclaim)
-        }  # fmt: skip
-
-    def interrupted_slots(
-        self, protocol_id: int, claimant: Claimant | None = None, reclaim: bool = False
-    ) -> list[int]:
-        """Slots whose rollout started but that have no trial and no live claim: interrupted.
-
-        A start without any claim (written before schema version 4, or by ``mark_started``)
-        has no runner left to finish it. A slot a live runner holds is not interrupted.
-        """
-        done = select(S.trials.c.slot_id).where(S.trials.c.slot_id.is_not(None))
-        stmt = (
-            select(S.slot_starts.c.slot_id).distinct()
-            .join(S.slots, S.slots.c.id == S.slot_starts.c.slot_id)
-            .where(S.slots.c.protocol_id == protocol_id)
-            .where(S.slot_starts.c.slot_id.not_in(done))
-            .order_by(S.slot_starts.c.slot_id)
-        )  # fmt: skip
-        with self.engine.connect() as conn:
-            started = [int(r[0]) for r in conn.execute(stmt)]
-        me = claimant or Claimant.current()
-        claims = self._open_claims(protocol_id) if started else {}
-        return [
-            sid for sid in started
-            if sid not in claims or not claim_is_live(claims[sid], me, reclaim)
-        ]  # fmt: skip
-
-    def slot_start_counts(self, protocol_id: int) -> dict[int, int]:
-        """How many times each slot of a protocol was started (more than once: rerun)."""
-        stmt = (
-            select(S.slot_starts.c.slot_id, func.count())
-            .join(S.slots, S.slots.c.id == S.slot_starts.c.slot_id)
-            .where(S.slots.c.protocol_id == protocol_id)
-            .group_by(S.slot_starts.c.slot_id)
-        )  # fmt: skip
-        with self.engine.connect() as conn:
-            return {int(a): int(b) for a, b in conn.execute(stmt)}
+    # the schedule and its slot claims (``ledger.slot_claims``)
+    add_slots = _slots.add_slots
+    slots = _slots.slots
+    pending_slots = _slots.pending_slots
+    mark_started = _slots.mark_started
+    claim_slot = _slots.claim_slot
+    slot_trial = _slots.slot_trial
+    slot_claims = _slots.slot_claims
+    _open_claims = _slots.open_claims
+    held_slots = _slots.held_slots
+    interrupted_slots = _slots.interrupted_slots
+    slot_start_counts = _slots.slot_start_counts
 
     def meta(self) -> dict[str, str]:
         """The ledger's own metadata (schema version, creation time)."""
@@ -859,73 +572,3 @@ def _unwritable(path: Any) -> str | None:
     if not os.access(path, os.W_OK):
         return "is read-only to this user (the file is not writable)"
     return None
-
-
-def _not_stored(table: str, why: str, url: str) -> LedgerError:
-    """The error for a write the database did not keep as written (a trigger's
-    ``RAISE(IGNORE)``, a ``DO INSTEAD NOTHING`` rule, a trigger that alters the row)."""
-    return LedgerError(
-        f"ledger {display_url(url)}: the database did not store the {table} written ({why}): "
-        f"a trigger or rule on {table} drops or alters writes; nothing was written (run "
-        "`mpreg ledger verify`)"
-    )
-
-
-def _confirm(conn: Connection, tbl: Any, first: int, want: Sequence[str] | int, url: str) -> None:
-    """Read back, inside the write's transaction, the rows just inserted from id ``first``:
-    they must all be there (``want``: their count, or the hashes they must carry)."""
-    n = want if isinstance(want, int) else len(want)
-    cols = [tbl.c.id] if isinstance(want, int) else [tbl.c.id, tbl.c.hash]
-    got = conn.execute(
-        select(*cols).where(tbl.c.id >= first).where(tbl.c.id < first + n).order_by(tbl.c.id)
-    ).fetchall()  # fmt: skip
-    if [int(r[0]) for r in got] != list(range(first, first + n)):
-        raise _not_stored(tbl.name, f"{len(got)} of {n} rows found after the insert", url)
-    if not isinstance(want, int) and [r[1] for r in got] != list(want):
-        raise _not_stored(tbl.name, "a row read back does not carry its hash", url)
-
-
-def _confirm_trials(
-    conn: Connection, first: tuple[int, str] | None, hashes: Sequence[str], url: str
-) -> None:
-    """Read back the trials just inserted (``first``: the first id and the hash before it):
-    every id with the hash it was given, in order, and the new head's content recomputed (it
-    must be stored exactly as it was hashed)."""
-    if first is None:
-        return
-    start, prev = first
-    t = S.trials.c
-    got = conn.execute(
-        select(t.id, t.prev_hash, t.hash).where(t.id >= start).where(t.id < start + len(hashes))
-        .order_by(t.id)
-    ).fetchall()  # fmt: skip
-    if len(got) != len(hashes):
-        raise _not_stored("trials", f"{len(got)} of {len(hashes)} rows found after the insert", url)
-    for (rid, p, h), want in zip(got, hashes, strict=True):
-        if p != prev or h != want:
-            raise _not_stored("trials", f"trial {rid} read back with another hash", url)
-        prev = want
-    head = conn.execute(select(S.trials).where(t.id == got[-1][0])).one()._mapping
-    if trial_hash(head["prev_hash"], head) != head["hash"]:
-        raise _not_stored("trials", f"trial {head['id']} read back differs from what was hashed",
-                          url)  # fmt: skip
-
-
-def _quoted(trials: tuple[int, str], corrections: tuple[int, str]) -> str:
-    (n, h), (c, ch) = trials, corrections
-    return f"{n}:{h}" + (f"+{c}:{ch}" if c else "")
-
-
-def _chained(conn: Connection, tbl: Any, row: Mapping[str, Any]) -> dict[str, str]:
-    """``prev_hash`` and ``hash`` of a new checkpoint or protocol row on its table's chain."""
-    last = conn.execute(select(tbl.c.hash).order_by(tbl.c.id.desc()).limit(1)).first()
-    prev = last[0] if last is not None and last[0] else GENESIS
-    return {"prev_hash": prev, "hash": record_hash(tbl.name, prev, row)}
-
-
-def _checkpoint_dict(row) -> dict[str, Any]:
-    d = dict(row._mapping)
-    d["weights"] = json.loads(d.pop("weights_json")) if d.get("weights_json") else None
-    d["config"] = json.loads(d.pop("config_json")) if d.get("config_json") else None
-    d["external"] = bool(d["external"])
-    return d

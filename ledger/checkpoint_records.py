@@ -56,7 +56,7 @@ def register_checkpoint(
         row["iterations"] = to_int(iterations, "iterations", 0, S.ID_MAX)
     check_row(S.checkpoints, row)
     with ledger._write() as conn:
-        return register_row(conn, row)
+        return register_row(ledger, conn, row)
 
 
 def register_row(ledger: Ledger, conn: Connection, row: dict[str, Any]) -> int:
@@ -129,6 +129,7 @@ def resolve_checkpoint(ledger: Ledger, conn: Connection, rec: dict[str, Any]) ->
     ref_s = str(ref).strip().lower()
     if len(ref_s) == 64 and all(c in "0123456789abcdef" for c in ref_s):
         return register_row(
+            ledger,
             conn,
             {"sha256": ref_s, "setting": rec["setting"], "training_seed": None,
              "demos_sha256": None, "weights_json": None, "config_json": None,
@@ -137,7 +138,8 @@ def resolve_checkpoint(ledger: Ledger, conn: Connection, rec: dict[str, Any]) ->
     raise LedgerError(f"unknown checkpoint {ref!r} (give a registered id or a sha256)")
 
 
-def checkpoint_dict(row) -> dict[str, Any]:
+def checkpoint_dict(row: Any) -> dict[str, Any]:
+    """A checkpoint row as the API gives it: weights and config decoded, external a bool."""
     d = dict(row._mapping)
     d["weights"] = json.loads(d.pop("weights_json")) if d.get("weights_json") else None
     d["config"] = json.loads(d.pop("config_json")) if d.get("config_json") else None

@@ -158,7 +158,7 @@ def held_slots(
     """Slots with no trial that another live runner holds (``claimant``: who asks)."""
     me = claimant or Claimant.current()
     return {
-        sid for sid, c in open_claims(protocol_id).items()
+        sid for sid, c in open_claims(ledger, protocol_id).items()
         if c["token"] != me.token and claim_is_live(c, me, reclaim)
     }  # fmt: skip
 
@@ -182,7 +182,7 @@ def interrupted_slots(
     with ledger.engine.connect() as conn:
         started = [int(r[0]) for r in conn.execute(stmt)]
     me = claimant or Claimant.current()
-    claims = open_claims(protocol_id) if started else {}
+    claims = open_claims(ledger, protocol_id) if started else {}
     return [
         sid for sid in started
         if sid not in claims or not claim_is_live(claims[sid], me, reclaim)

@@ -322,11 +322,8 @@ def _build_report(url: str, out: Path) -> Path | None:
         ds = C.from_ledger(url)
     except MpregError:
         return None
-    try:
+    with ds:
         doc = R.build(ds)
-    finally:
-        if ds.ledger is not None:
-            ds.ledger.close()
     R.write(doc, out)
     return out
 

@@ -60,6 +60,7 @@ def register_checkpoint(
 
 
 def register_row(ledger: Ledger, conn: Connection, row: dict[str, Any]) -> int:
+    """Register a checked row inside the write ``conn``; the id of the same sha256 if stored."""
     existing = conn.execute(
         select(S.checkpoints).where(S.checkpoints.c.sha256 == row["sha256"])
     ).first()
@@ -86,6 +87,7 @@ def checkpoint(ledger: Ledger, ref: int | str) -> dict[str, Any] | None:
 
 
 def find_checkpoint(conn: Connection, ref: int | str) -> dict[str, Any] | None:
+    """A checkpoint by id, sha256 or unique 8+ digit prefix (None when none matches)."""
     c = S.checkpoints.c
     if isinstance(ref, int) or (
         isinstance(ref, str) and ref.strip().isdigit() and len(ref.strip()) < 8
@@ -117,6 +119,7 @@ def checkpoints(ledger: Ledger) -> list[dict[str, Any]]:
 
 
 def resolve_checkpoint(ledger: Ledger, conn: Connection, rec: dict[str, Any]) -> int:
+    """The checkpoint id of a trial record (an unknown sha256 is registered as external)."""
     ref = rec.pop("_checkpoint_ref")
     found = find_checkpoint(conn, ref)
     if found is not None:

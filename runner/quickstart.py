@@ -203,12 +203,8 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
     with Ledger.open(url) as lg:
         devs = check(lg)
     study_report = study / "report"
-    ds = from_ledger(url)
-    try:
+    with from_ledger(url) as ds:
         doc = _report(ds, study_report)
-    finally:
-        if ds.ledger is not None:
-            ds.ledger.close()
 
     _say(f"9/{N} the preregistered verdict")
     with Ledger.open(url) as lg:

@@ -180,7 +180,8 @@ def test_a_protocol_scope_reads_only_its_trials(tmp_path):
 # SQL in Python source: a statement keyword followed by SQL, a CASE WHEN, a driver call
 _SQL = re.compile(
     r"\b(SELECT|INSERT INTO|UPDATE \w+ SET|DELETE FROM|CREATE (TABLE|VIEW|INDEX)|ATTACH|"
-    r"PRAGMA|GROUP BY|ORDER BY|CASE WHEN|IS NOT NULL)\b|exec_driver_sql|\.execute\(|"
+    r"PRAGMA|GROUP BY|ORDER BY|CASE WHEN|IS NOT NULL)\b|exec_driver_sql|"
+    r"\b(conn|con|cur|cursor|connection|c)\.execute(many)?\(|"
     r"\bsqlalchemy\b|\bsqlite3\b|\.engine\b|cursor\("
 )
 ANALYSIS = Path(__file__).resolve().parents[2] / "analysis"
@@ -203,6 +204,11 @@ def test_the_sql_scan_sees_sql():
         'conn.exec_driver_sql("SELECT COUNT(*) FROM trials")',
         "CASE WHEN success THEN 1 ELSE 0 END",
         "x = ledger.engine.connect()",
+        "rows = conn.execute(stmt)",
     ):
         assert _SQL.search(line)
-    assert not _SQL.search("the trials an analysis selects, grouped by setting")
+    for line in (
+        "the trials an analysis selects, grouped by setting",
+        "TightLayoutEngine(rect=rect).execute(fig)",  # matplotlib's, not a database's
+    ):
+        assert not _SQL.search(line)

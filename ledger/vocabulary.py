@@ -23,7 +23,8 @@ CONDITIONS: tuple[str, ...] = ("seen", "geometry", "pose", "lighting")
 
 # "rehearsal": the real-robot path run against the AUBO simulator (runner.sim_aubo); never
 # robot data, and never part of a protocol's analysis (analysis.conformance).
-RUNNERS: tuple[str, ...] = ("sim", "real", "import", "rehearsal")
+REHEARSAL = "rehearsal"
+RUNNERS: tuple[str, ...] = ("sim", "real", "import", REHEARSAL)
 
 # The abort reason of a trial logged under the protocol's interruption rule "record" (its
 # rollout started and never ended; `runner.session` writes it, `replicate check` reads it).

@@ -30,6 +30,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from mpreg.ledger.errors import MpregError
+from mpreg.ledger.vocabulary import REHEARSAL
 from mpreg.runner.operator import InputFn, OperatorConsole
 from mpreg.runner.rehearsal_cell import (
     RehearsalOperator,
@@ -58,8 +59,6 @@ __all__ = [
     "outcome_of", "rehearse", "run_pair", "scratch_ledger", "sim_twin", "summarise",
     "write_calibration",
 ]  # fmt: skip
-
-REHEARSAL = "rehearsal"
 
 
 def make_rehearsal_fn(

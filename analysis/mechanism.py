@@ -108,15 +108,22 @@ def _arm(values: Any, groups: Any) -> dict[str, Any]:
 
 def mann_whitney(treat: Any, ctrl: Any) -> dict[str, Any] | None:
     """Two-sided Mann-Whitney U of treatment vs control values with rank-biserial r."""
-    from scipy.stats import mannwhitneyu
+    from mpreg.analysis.large_sample import LARGE
+    from mpreg.analysis.large_sample import mann_whitney as from_sorted
 
     if not treat.size or not ctrl.size:
         return None
-    res = mannwhitneyu(treat, ctrl, alternative="two-sided")
+    if treat.size + ctrl.size > LARGE:  # the same U and p from one sort (large_sample)
+        u, p = from_sorted(treat, ctrl)
+    else:
+        from scipy.stats import mannwhitneyu
+
+        res = mannwhitneyu(treat, ctrl, alternative="two-sided")
+        u, p = float(res.statistic), float(res.pvalue)
     return {
-        "u": float(res.statistic),
-        "p_value": float(res.pvalue),
-        "rank_biserial": float(2 * res.statistic / (treat.size * ctrl.size) - 1),
+        "u": u,
+        "p_value": p,
+        "rank_biserial": float(2 * u / (treat.size * ctrl.size) - 1),
         "independence": "treats trials as independent",
     }
 
@@ -155,29 +162,19 @@ def metric_difference(
 ) -> dict[str, Any]:
     """Treated-minus-control difference of mean metric, clustered by checkpoint (and iid)."""
     import numpy as np
-    from statsmodels.regression.linear_model import OLS
 
     reason = _size_reason(metric, treated, groups, "difference")
     if reason:
         return {"estimated": False, "reason": reason}
     if np.ptp(np.asarray(metric, dtype=float)) == 0:
         return {"estimated": False, "reason": "the metric takes one value only"}
-    x, _, _ = _design(treated, conditions)
-    alpha = 1 - confidence
     try:
-        if np.linalg.matrix_rank(x) < x.shape[1]:
-            return {"estimated": False, "reason": "the design is rank-deficient"}
-        model = OLS(np.asarray(metric, dtype=float), x)
-        res = _fit(model, np.asarray(groups), use_t=True)
-        iid = model.fit()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            low, high = (float(v) for v in np.asarray(res.conf_int(alpha))[1])
-            ilow, ihigh = (float(v) for v in np.asarray(iid.conf_int(alpha))[1])
-            est, se, p = float(res.params[1]), float(res.bse[1]), float(res.pvalues[1])
-            se_iid = float(iid.bse[1])
+        fit = _ols(metric, treated, groups, conditions, confidence)
     except Exception as exc:  # noqa: BLE001 - any fit failure becomes a stated reason
         return {"estimated": False, "reason": f"the OLS fit failed: {_why(exc)}"}
+    if fit is None:
+        return {"estimated": False, "reason": "the design is rank-deficient"}
+    est, se, low, high, p, ilow, ihigh, se_iid = fit
     if not all(math.isfinite(v) for v in (est, se, low, high)):
         return {"estimated": False, "reason": "the OLS fit gave non-finite estimates"}
     return {
@@ -192,9 +189,42 @@ def metric_difference(
         "iid_high": ihigh,
         "se_iid": se_iid,
         "n_trials": int(len(metric)),
-        "n_checkpoints": len(set(np.asarray(groups).tolist())),
+        "n_checkpoints": int(np.unique(np.asarray(groups)).size),
         "independence": "clustered by checkpoint (trials of one training run not independent)",
     }
+
+
+def _ols(metric: Any, treated: Any, groups: Any, conditions: Any,
+         confidence: float) -> tuple[float, ...] | None:  # fmt: skip
+    """(estimate, se, low, high, p, iid_low, iid_high, se_iid) of the treated coefficient:
+    statsmodels on the trials, or above ``large_sample.LARGE`` trials the same fit from its
+    cells' sufficient statistics; None when the design is rank-deficient."""
+    import numpy as np
+
+    from mpreg.analysis.large_sample import LARGE, ols_cluster
+
+    if len(metric) > LARGE:
+        try:
+            r = ols_cluster(metric, treated, conditions, groups, confidence)
+        except ValueError:
+            return None
+        return (r["estimate"], r["se"], r["low"], r["high"], r["p_value"], r["iid_low"],
+                r["iid_high"], r["se_iid"])  # fmt: skip
+    from statsmodels.regression.linear_model import OLS
+
+    x, _, _ = _design(treated, conditions)
+    alpha = 1 - confidence
+    if np.linalg.matrix_rank(x) < x.shape[1]:
+        return None
+    model = OLS(np.asarray(metric, dtype=float), x)
+    res = _fit(model, np.asarray(groups), use_t=True)
+    iid = model.fit()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        low, high = (float(v) for v in np.asarray(res.conf_int(alpha))[1])
+        ilow, ihigh = (float(v) for v in np.asarray(iid.conf_int(alpha))[1])
+        est, se, p = float(res.params[1]), float(res.bse[1]), float(res.pvalues[1])
+        return est, se, low, high, p, ilow, ihigh, float(iid.bse[1])
 
 
 def _why(exc: BaseException) -> str:

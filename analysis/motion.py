@@ -42,7 +42,6 @@ def load_metrics(
 
 def _assoc(values, success) -> dict[str, Any]:
     import numpy as np
-    from scipy.stats import mannwhitneyu
 
     ok = values[success == 1]
     bad = values[success == 0]
@@ -60,11 +59,11 @@ def _assoc(values, success) -> dict[str, Any]:
         "p_value": None,
         "rank_biserial": None,
     }
-    if ok.size and bad.size:
-        res = mannwhitneyu(ok, bad, alternative="two-sided")
-        out["u"] = float(res.statistic)
-        out["p_value"] = float(res.pvalue)
-        out["rank_biserial"] = float(2 * res.statistic / (ok.size * bad.size) - 1)
+    if ok.size and bad.size:  # scipy's, or the same U and p from one sort when large
+        from mpreg.analysis.mechanism import mann_whitney
+
+        mw = mann_whitney(ok, bad)
+        out.update({k: mw[k] for k in ("u", "p_value", "rank_biserial")})
     return out
 
 

@@ -8,9 +8,9 @@ from typing import Annotated
 import typer
 
 from mpreg.cli.common import (
+    DEFAULT_FORMAT,
     DEFAULT_LEDGER,
     App,
-    Format,
     FormatOpt,
     LedgerOpt,
     emit_output,
@@ -52,7 +52,7 @@ def loss(
     out: Annotated[
         str | None, typer.Option("--out", help="Write the loss curve here (.png, .svg, .pdf).")
     ] = None,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Print a training's loss history (each term per logging window), and plot it with --out.

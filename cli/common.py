@@ -76,8 +76,11 @@ class Format(str, Enum):
     json = "json"
 
 
-# The one --format option of every command that prints data (table, csv or json on stdout).
+# The one --format option of every command that prints data (table, csv or json on stdout),
+# and its one default: every command writes ``fmt: FormatOpt = DEFAULT_FORMAT`` (a script that
+# reads the output asks for ``--format json``; tests/test_cli_defaults.py walks every command).
 FormatOpt = Annotated[Format, typer.Option("--format", "-f", help="Output format on stdout.")]
+DEFAULT_FORMAT = Format.table
 
 
 def _cell(value: Any) -> str:

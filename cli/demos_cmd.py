@@ -7,7 +7,15 @@ from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import App, Format, FormatOpt, QuietOpt, emit_output, emit_rows, note
+from mpreg.cli.common import (
+    DEFAULT_FORMAT,
+    App,
+    FormatOpt,
+    QuietOpt,
+    emit_output,
+    emit_rows,
+    note,
+)
 
 demos_app = App(help="Scripted demonstrations in the MuJoCo stand-in cell.")
 
@@ -62,9 +70,9 @@ def record(
 @demos_app.command("info")
 def info(
     directory: Annotated[Path, typer.Argument(help="Dataset directory.")],
-    fmt: FormatOpt = Format.json,
+    fmt: FormatOpt = DEFAULT_FORMAT,
 ) -> None:
-    """Verify a dataset's hash and print a summary (JSON by default)."""
+    """Verify a dataset's hash and print a summary (a table; `--format json` for scripts)."""
     from mpreg.sim.demos import load_demos
 
     ds = load_demos(directory)

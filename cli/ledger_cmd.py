@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from mpreg.cli.common import (
+    DEFAULT_FORMAT,
     DEFAULT_LEDGER,
     App,
     Format,
@@ -185,7 +186,7 @@ def trials(
     limit: Annotated[
         str | None, typer.Option(help="At most this many rows (0 or more).", metavar="INTEGER")
     ] = None,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """List trials with corrections applied."""
@@ -225,7 +226,7 @@ CORRECTION_COLUMNS = ["id", "trial_id", "action", "new_success", "operator", "cr
 
 
 @app.command("corrections")
-def corrections(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
+def corrections(fmt: FormatOpt = DEFAULT_FORMAT, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """List every correction, oldest first, with its place in the corrections' hash chain."""
     with _open(ledger, read_only=True) as lg:
         rows = lg.corrections()
@@ -329,7 +330,7 @@ def head(
             "corrections, checkpoints, protocols).",
         ),
     ] = False,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Print COUNT:HASH (trials) a paper or commit can quote; +COUNT:HASH of the
@@ -349,7 +350,7 @@ def head(
 
 
 @app.command("summary")
-def summary(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
+def summary(fmt: FormatOpt = DEFAULT_FORMAT, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """Successes and trials per setting (corrections applied)."""
     with _open(ledger, read_only=True) as lg:
         rows = lg.summary()

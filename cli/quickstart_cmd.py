@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import Format, FormatOpt, QuietOpt, emit_output, emit_rows
+from mpreg.cli.common import DEFAULT_FORMAT, Format, FormatOpt, QuietOpt, emit_output, emit_rows
 
 
 def quickstart(
@@ -38,7 +38,7 @@ def quickstart(
         int, typer.Option(min=1, help="Step 10's rollouts on `seen`.")
     ] = 20,
     quiet: QuietOpt = False,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
 ) -> None:
     """Reproduce Fig. 2, then run a small preregistered study end to end in a fresh ledger.
 

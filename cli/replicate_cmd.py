@@ -13,6 +13,7 @@ from typing import Annotated, Any
 import typer
 
 from mpreg.cli.common import (
+    DEFAULT_FORMAT,
     DEFAULT_LEDGER,
     App,
     Format,
@@ -88,7 +89,7 @@ def init(
         int | None, typer.Option("--amends", help="Id of the locked protocol this amends.")
     ] = None,
     reason: Annotated[str | None, typer.Option("--reason", help="Why (amendments).")] = None,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Validate a protocol and lock it in the ledger: canonical text, sha256, UTC time."""
@@ -117,7 +118,7 @@ PROTOCOL_COLUMNS = ["name", "version", "preset", "observation", "slots", "demos"
 
 
 @app.command("protocols")
-def protocols(fmt: FormatOpt = Format.table) -> None:
+def protocols(fmt: FormatOpt = DEFAULT_FORMAT) -> None:
     """The protocols mpreg ships: `replicate init NAME` and `power --protocol NAME` take a name."""
     from mpreg.data import shipped_protocols
     from mpreg.ledger.protocol import load_protocol
@@ -150,7 +151,7 @@ def schedule(
             "json always carry every slot.",
         ),
     ] = False,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Build and store the trial slots of the locked protocol (shows the stored one if any)."""
@@ -212,7 +213,7 @@ def check(
     protocol_id: Annotated[
         int | None, typer.Option("--protocol-id", help="Default: the protocol in force.")
     ] = None,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
     archive: ArchiveOpt = None,
 ) -> None:
@@ -252,7 +253,7 @@ STATUS_COLUMNS = ["setting", "training_run", "training_seed", "checkpoint_id", "
 
 
 @app.command("status")
-def status(fmt: FormatOpt = Format.table, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
+def status(fmt: FormatOpt = DEFAULT_FORMAT, ledger: LedgerOpt = DEFAULT_LEDGER) -> None:
     """How far the locked study has got: trainings registered, schedule, slots with a trial
     (never an outcome: safe to run during the study)."""
     from mpreg.runner.study import study_status
@@ -296,7 +297,7 @@ def verdict(
     protocol_id: Annotated[
         int | None, typer.Option("--protocol-id", help="Default: the protocol in force.")
     ] = None,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
     archive: ArchiveOpt = None,
 ) -> None:

@@ -9,7 +9,14 @@ from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import DEFAULT_LEDGER, Format, FormatOpt, LedgerOpt, emit_output, emit_rows
+from mpreg.cli.common import (
+    DEFAULT_FORMAT,
+    DEFAULT_LEDGER,
+    FormatOpt,
+    LedgerOpt,
+    emit_output,
+    emit_rows,
+)
 
 
 def power(
@@ -76,7 +83,7 @@ def power(
             "ICC for the run-level t-test's power and runs needed (0: closed form only).",
         ),
     ] = 0,
-    fmt: FormatOpt = Format.table,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Sample size per arm and power of the primary hypothesis, over a range of effects;

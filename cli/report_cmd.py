@@ -12,7 +12,15 @@ from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import App, OptionalLedgerOpt, QuietOpt, Stages, note, print_table
+from mpreg.cli.common import (
+    DEFAULT_FORMAT,
+    App,
+    OptionalLedgerOpt,
+    QuietOpt,
+    Stages,
+    note,
+    print_table,
+)
 from mpreg.ledger.errors import MpregError
 
 
@@ -82,7 +90,7 @@ def register(app: App) -> None:
         counts: CountsOpt = None,
         paper: PaperOpt = False,
         out: OutOpt = None,
-        fmt: ReportFormatOpt = ReportFormat.table,
+        fmt: ReportFormatOpt = ReportFormat(DEFAULT_FORMAT.value),
         confidence: ConfidenceOpt = 0.95,
         archive: ArchiveOpt = None,
         quiet: QuietOpt = False,

@@ -60,9 +60,12 @@ def test_cli_record_and_info(tmp_path, dataset):
     assert res.exit_code == 0, res.output
     sha = res.stdout.strip().splitlines()[-1]
     assert sha == dataset_hash(out)
-    res = runner.invoke(app, ["demos", "info", str(dataset.path)])
+    res = runner.invoke(app, ["demos", "info", str(dataset.path), "--format", "json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["dataset_sha256"] == dataset.sha256
+    res = runner.invoke(app, ["demos", "info", str(dataset.path)])  # the default: a table
+    assert res.exit_code == 0, res.output
+    assert dataset.sha256 in res.stdout and not res.stdout.lstrip().startswith("{")
     res = runner.invoke(app, ["demos", "info", str(tmp_path / "missing")])
     assert res.exit_code == 2
     assert "mpreg: error" in res.stderr

@@ -13,7 +13,8 @@ the time (the issue's band)?
 * the ML ICC's profile-likelihood interval (``analysis/icc_ml.py``): it does NOT reach the
   band; it covers about 0.76 (five setting means estimated from 15 runs make the profile too
   narrow, as ML variance components are); the test pins the measured coverage so that a fixed
-  method has to change it, and docs/analysis.md reports it.
+  method has to change it, and docs/analysis.md reports it. A Cox-Reid adjusted profile (the
+  candidate fix, computed here only) covers 0.94-0.95 on the same studies.
 
 Fixed seeds. The binomial SE of a coverage of 0.95 over 2 000 studies is 0.005.
 """
@@ -55,7 +56,7 @@ def _ll_mu(k: np.ndarray, n: float, mu: np.ndarray, rho: np.ndarray) -> np.ndarr
     return np.sum(const + betaln(k + a, n - k + b) - betaln(a, b), axis=-1)
 
 
-def _profile(k: np.ndarray, n: float, rho: np.ndarray) -> np.ndarray:
+def _profile(k: np.ndarray, n: float, rho: np.ndarray, adjusted: bool = False) -> np.ndarray:
     """l_p(rho) per study: each setting's mean maximised, as icc_ml's profile (Fisher scoring
     on the score in mu from the pooled rate: the expected information of R beta-binomial runs
     is R n / (mu (1 - mu) (1 + (n - 1) rho)))."""
@@ -67,7 +68,11 @@ def _profile(k: np.ndarray, n: float, rho: np.ndarray) -> np.ndarray:
         g = np.sum(s * (digamma(k + a) - digamma(a) - digamma(n - k + b) + digamma(b)), -1)
         info = k.shape[-1] * n / (mu * (1 - mu) * deff)
         mu = np.clip(mu + g / info, 1e-9, 1 - 1e-9)
-    return _ll_mu(k, n, mu, rho).sum(-1)
+    out = _ll_mu(k, n, mu, rho).sum(-1)
+    if adjusted:  # Cox-Reid: less half the log information of each setting's mean
+        info = k.shape[-1] * n / (mu * (1 - mu) * deff)
+        out = out - 0.5 * np.log(info).sum(-1)
+    return out
 
 
 def _binomial_profile(k: np.ndarray, n: float) -> np.ndarray:
@@ -77,28 +82,33 @@ def _binomial_profile(k: np.ndarray, n: float) -> np.ndarray:
     return np.sum(const + k * np.log(mu) + (n - k) * np.log1p(-mu), axis=(-1, -2))
 
 
-def _l_max(k: np.ndarray, n: float) -> np.ndarray:
+def _l_max(k: np.ndarray, n: float, adjusted: bool = False) -> np.ndarray:
     """max over rho of l_p (icc_ml's search: a logit grid on [-12, 3], then refined; rho = 0
     when the binomial fits at least as well)."""
     grid = np.linspace(-12, 3, 16)
-    vals = np.stack([_profile(k, n, np.full(len(k), 1 / (1 + math.exp(-z)))) for z in grid])
+    vals = np.stack([_profile(k, n, np.full(len(k), 1 / (1 + math.exp(-z))), adjusted)
+                     for z in grid])  # fmt: skip
     i = np.argmax(vals, axis=0)
     lo, hi = grid[np.maximum(i - 1, 0)], grid[np.minimum(i + 1, len(grid) - 1)]
     gr = (math.sqrt(5) - 1) / 2  # golden section, every study at once
     for _ in range(25):
         z1, z2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
-        f1 = _profile(k, n, 1 / (1 + np.exp(-z1)))
-        f2 = _profile(k, n, 1 / (1 + np.exp(-z2)))
+        f1 = _profile(k, n, 1 / (1 + np.exp(-z1)), adjusted)
+        f2 = _profile(k, n, 1 / (1 + np.exp(-z2)), adjusted)
         lo, hi = np.where(f1 > f2, lo, z1), np.where(f1 > f2, z2, hi)
-    best = np.maximum(vals.max(axis=0), _profile(k, n, 1 / (1 + np.exp(-(lo + hi) / 2))))
-    return np.maximum(best, _binomial_profile(k, n))
+    mid = _profile(k, n, 1 / (1 + np.exp(-(lo + hi) / 2)), adjusted)
+    best = np.maximum(vals.max(axis=0), mid)
+    return best if adjusted else np.maximum(best, _binomial_profile(k, n))
 
 
-def _icc_covers(k: np.ndarray, rho: float, confidence: float = 0.95) -> np.ndarray:
+def _icc_covers(k: np.ndarray, rho: float, confidence: float = 0.95,
+                adjusted: bool = False) -> np.ndarray:  # fmt: skip
     """Whether the profile-likelihood interval {rho: 2 (l_max - l_p(rho)) <= chi2_1} holds the
-    true rho, per study (the interval icc_ml finds by root-finding on that inequality)."""
+    true rho, per study (the interval icc_ml finds by root-finding on that inequality);
+    ``adjusted``: the same with the Cox-Reid adjusted profile (not what icc_ml does)."""
     cut = chi2.ppf(confidence, 1) / 2
-    return _l_max(k, PER_RUN) - _profile(k, PER_RUN, np.full(len(k), rho)) <= cut
+    l_true = _profile(k, PER_RUN, np.full(len(k), rho), adjusted)
+    return _l_max(k, PER_RUN, adjusted) - l_true <= cut
 
 
 def _rows(k_study: np.ndarray) -> list[dict]:
@@ -132,6 +142,18 @@ def test_ml_icc_interval_undercovers_at_study_v3s_shape(rho):
     coverage = float(_icc_covers(k, rho).mean())
     assert 0.70 <= coverage <= 0.82, coverage
     assert coverage < BAND[0]
+
+
+@pytest.mark.parametrize("rho", [0.033, 0.1])
+def test_a_cox_reid_adjusted_profile_would_reach_the_band(rho):
+    """The candidate fix for the ML ICC's interval (not in icc_ml yet): the Cox-Reid adjusted
+    profile l_p(rho) - 1/2 sum_s log I_s(mu_s(rho), rho) (the expected information of each
+    setting's mean) covers 0.952 (ICC 0.033) and 0.941 (0.1) on the same studies, in the
+    band (0.978 at 0.01: conservative near the boundary)."""
+    rng = np.random.default_rng(int(rho * 1e4))
+    k = _runs(rng, V3_RATES, rho, S)
+    coverage = float(_icc_covers(k, rho, adjusted=True).mean())
+    assert BAND[0] <= coverage <= BAND[1], coverage
 
 
 # ---------------------------------------------------------------- run level, two arms

@@ -97,9 +97,17 @@ def test_the_recording_visits_beside_the_bore_and_recovers(episode, seen_env):
     assert after[-1]["lateral_m"] < g.bore_half - g.pin_radius + 0.0005
 
 
-def test_the_disturbance_level_is_validated_and_level_zero_is_undisturbed(seen_env):
+def test_the_disturbance_level_is_validated_and_level_zero_is_undisturbed(seen_env, tmp_path):
+    from mpreg.cli.main import app
+
     with pytest.raises(ValueError):
         Disturbance(-1.0)
+    out = tmp_path / "neg"
+    res = CliRunner().invoke(app, ["demos", "record", "--n", "1", "--disturbance", "-1",
+                                   "--out", str(out), "-q"])  # fmt: skip
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and "disturbance level" in lines[0]
+    assert not out.exists() and "Traceback" not in res.output
     trace: list[dict] = []
     out, *_ = run_disturbed_episode(seen_env, 3, Disturbance(0.0), trace=trace)
     assert all(np.array_equal(t["executed"], t["label"]) for t in trace)

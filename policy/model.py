@@ -157,7 +157,9 @@ class DiffusionPolicy(nn.Module):
         scale. Min–max ranges span whole trajectories (tens of cm), so a millimetre offset
         between the plug and a bore is ~0.01 in normalised units; the squashed differences
         resolve it near zero while staying bounded far away. Computed from the raw state,
-        they follow the SE(3) consistency transform automatically.
+        they follow the SE(3) consistency transform automatically. With ``contact_scales``
+        the three contact quantities of `mpreg.sim.contact` follow, squashed as
+        tanh(value / scale) (invariant to the task frame and to the consistency transform).
         """
         x = self.norm_state(obs)
         parts = [x]

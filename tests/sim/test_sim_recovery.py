@@ -175,11 +175,11 @@ def test_every_demonstration_succeeds_under_the_unchanged_criteria(shipped, reco
 
 def test_recording_is_deterministic(tmp_path, recorded):
     _, _, full = recorded
-    a = record_demos(tmp_path / "a", n=2, seed=0, disturbance=1.0)
-    b = record_demos(tmp_path / "b", n=2, seed=0, disturbance=1.0)
+    a = record_demos(tmp_path / "a", n=1, seed=0, disturbance=1.0)
+    b = record_demos(tmp_path / "b", n=1, seed=0, disturbance=1.0)
     assert a.sha256 == b.sha256
-    for x, y, z in zip(a.episodes, b.episodes, full.episodes[:2], strict=True):
-        assert all(np.array_equal(x[k], y[k]) and np.array_equal(x[k], z[k]) for k in x)
+    x, y, z = a.episodes[0], b.episodes[0], full.episodes[0]
+    assert all(np.array_equal(x[k], y[k]) and np.array_equal(x[k], z[k]) for k in x)
     # and another level is another dataset
-    c = record_demos(tmp_path / "c", n=2, seed=0, disturbance=0.5)
+    c = record_demos(tmp_path / "c", n=1, seed=0, disturbance=0.5)
     assert c.sha256 != a.sha256

@@ -1,0 +1,47 @@
+"""bench/competence.py as issue 23's measurement drives it (bench/competence_recovery.sh), at
+the smoke size: a shipped dataset by name, one JSON line per (tag, seed) appended to a file, a
+second call skips what is there (resumable), and the summary's pooled counts, per-seed rates
+and spread are the lines' own (the real measurement needs hours of CPU)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("competence", ROOT / "bench" / "competence.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_competence_lines_resume_and_summarize(tmp_path, monkeypatch, capsys):
+    mod = _script()
+    jsonl = tmp_path / "m.jsonl"
+    args = ["competence.py", "--tag", "t", "--preset", "smoke", "--override", "iterations=2",
+            "--demos", "seen-recovery-n15-seed0", "--n", "1", "--conditions", "seen",
+            "--seed0", "2200000", "--protocol", str(ROOT / "data/protocols/recovery-cpu.toml"),
+            "--out", str(tmp_path / "runs"), "--jsonl", str(jsonl)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", [*args, "--seeds", "0", "1"])
+    mod.main()
+    rows = [json.loads(x) for x in jsonl.read_text().splitlines()]
+    assert [r["seed"] for r in rows] == [0, 1]
+    assert rows[0]["demos_sha256"].startswith("5951f1f74f00")
+    assert all(set(r["success"]) == {"seen"} and r["n"] == 1 for r in rows)
+    capsys.readouterr()
+    monkeypatch.setattr(sys, "argv", [*args, "--seeds", "1"])
+    mod.main()  # already measured: nothing trained, nothing appended
+    assert len(jsonl.read_text().splitlines()) == 2
+    assert "already in" in capsys.readouterr().err
+    (summary,) = mod.summarize(jsonl)
+    ks = [sum(v[0] for v in r["success"].values()) for r in rows]
+    assert summary["pooled"][:2] == [sum(ks), 2]
+    assert [s["k"] for s in summary["per_seed"]] == ks
+    assert summary["worst_seed_rate"] == min(ks)
+    assert summary["spread"] == max(ks) - min(ks)
+    assert summary["per_class"]["seen"][:2] == [sum(ks), 2]

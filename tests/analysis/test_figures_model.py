@@ -35,6 +35,30 @@ def test_fig2_paper_labels_axis_and_caption(tmp_path):
     F.close(fig)
 
 
+def test_each_file_is_one_render_and_no_pyplot(tmp_path):
+    """A built figure keeps no layout engine (savefig would draw it twice: once to lay it out,
+    once to write it) and is not pyplot's; PNG, PDF and SVG with the inline SVG: 3 draws."""
+    import sys
+
+    doc = R.build(from_paper())
+    fig = F.fig2(doc["settings"], paper=True, context=F.context_line(doc))
+    assert fig.get_layout_engine() is None
+    draws = []
+    original = fig.draw
+
+    def counting(renderer):
+        draws.append(type(renderer).__name__)
+        return original(renderer)
+
+    fig.draw = counting
+    paths, svg = F.save_with_svg(fig, tmp_path, "fig2")
+    assert len(draws) == 3 and len(paths) == 3 and svg.startswith("<svg")
+    import matplotlib.pyplot  # noqa: F401 (imported here, after the figure: it lists none)
+
+    assert sys.modules["matplotlib.pyplot"].get_fignums() == []
+    F.close(fig)
+
+
 def test_fig2_same_axis_for_other_data():
     rows = [R._with_interval({"setting": s, "successes": k, "trials": 40}, 0.95)
             for s, k in (("a", 10), ("b", 30))]  # fmt: skip

@@ -191,12 +191,16 @@ def emit_json(obj: Any) -> None:
     sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
 
 
+def flat_value(value: Any) -> Any:
+    """A value for one cell: a nested one (dict, list) as compact JSON text, else itself."""
+    if isinstance(value, dict | list):
+        return json.dumps(value, separators=(",", ":"), default=str)
+    return value
+
+
 def _flat(row: dict[str, Any]) -> dict[str, Any]:
-    """A row whose nested values (dicts, lists) are compact JSON text, for one CSV cell."""
-    return {
-        k: json.dumps(v, separators=(",", ":"), default=str) if isinstance(v, dict | list) else v
-        for k, v in row.items()
-    }
+    """A row whose nested values are compact JSON text, for one CSV cell each."""
+    return {k: flat_value(v) for k, v in row.items()}
 
 
 def emit_output(

@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 from enum import Enum
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import DEFAULT_LEDGER, Format, FormatOpt, LedgerOpt, emit_output, note
+from mpreg.cli.common import (
+    DEFAULT_FORMAT,
+    DEFAULT_LEDGER,
+    FormatOpt,
+    LedgerOpt,
+    emit_output,
+    emit_rows,
+    flat_value,
+    note,
+)
 
 
 class Camera(str, Enum):
@@ -30,7 +39,7 @@ def replay(
         bool,
         typer.Option("--unblind", help="Replay a trial of a blinded study that is still running."),
     ] = False,
-    fmt: FormatOpt = Format.json,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Re-simulate a logged sim trial: write its video and trajectory, check its outcome.
@@ -53,7 +62,7 @@ def replay(
            "phase_reached": result.replayed["phase_reached"],
            "video": doc["video"]["path"] if doc["video"] else None,
            "trajectory": doc["trajectory"]}  # fmt: skip
-    emit_output(fmt, doc, [row])
+    emit_output(fmt, doc, [row], table=lambda: _table(doc))
     if result.video is not None:
         note(f"video: {result.video.path} ({result.video.format}, {result.video.frames} frames "
              f"at {result.video.fps} fps)")  # fmt: skip
@@ -62,6 +71,27 @@ def replay(
         raise typer.Exit(1)
     note(f"trial {trial_id} reproduced: same outcome, drawn condition and metrics (rel. tol. "
          f"{doc['tolerance']['metrics_rtol']:g})")  # fmt: skip
+
+
+def _table(doc: dict[str, Any]) -> None:
+    """The replay as a table: each compared field as logged and as replayed (``differs``
+    marks where they part), then the files it wrote."""
+    logged, replayed = doc["logged"], doc["replayed"]
+    differing = {d.split(":", 1)[0] for d in doc["differences"]}
+    pairs = [(k, logged[k], replayed[k]) for k in ("success", "abort", "abort_reason",
+                                                    "phase_reached")]  # fmt: skip
+    pairs += [(k, v, (replayed.get("metrics") or {}).get(k)) for k, v in logged["metrics"].items()]
+    drawn = replayed.get("realised") or {}
+    pairs += [(f"drawn {k}", v, drawn.get(k)) for k, v in (logged.get("realised") or {}).items()]
+    rows = [{"field": k, "logged": flat_value(a), "replayed": flat_value(b),
+             "differs": "yes" if k in differing else ""} for k, a, b in pairs]  # fmt: skip
+    verdict = "reproduced" if doc["reproduced"] else "NOT reproduced"
+    emit_rows(rows, "table", ["field", "logged", "replayed", "differs"],
+              title=f"trial {doc['trial_id']}: {verdict}")  # fmt: skip
+    if doc["video"] is not None:
+        typer.echo(f"video: {doc['video']['path']}")
+    if doc["trajectory"] is not None:
+        typer.echo(f"trajectory: {doc['trajectory']}")
 
 
 def register(app: typer.Typer) -> None:

@@ -10,6 +10,7 @@ from typing import Annotated, Any
 import typer
 
 from mpreg.cli.common import (
+    DEFAULT_FORMAT,
     DEFAULT_LEDGER,
     Format,
     FormatOpt,
@@ -147,7 +148,7 @@ def run(
     record_video: RecordVideoOpt = 0,
     video_dir: VideoDirOpt = None,
     quiet: QuietOpt = False,
-    fmt: FormatOpt = Format.json,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Run trials and append each to the ledger as it ends (resumable; Ctrl-C stops cleanly)."""
@@ -390,8 +391,9 @@ def _plan_foreign(
 
 
 def _emit_summary(fmt: Format, doc: dict[str, Any]) -> None:
-    """What the run logged: JSON (the default), one CSV row (per-setting counts as JSON text),
-    or a table of the trials and successes per setting, then the ledger head."""
+    """What the run logged: a table of the trials (and successes, where shown) per setting,
+    the films, then one line of counts and the ledger head; one CSV row (nested values as
+    JSON text); or the whole summary as JSON (``--format json``, for scripts)."""
 
     def table() -> None:
         trials, wins = doc.get("trials") or {}, doc.get("successes")
@@ -400,9 +402,25 @@ def _emit_summary(fmt: Format, doc: dict[str, Any]) -> None:
                 for s, n in trials.items()]  # fmt: skip
         if rows:
             emit_rows(rows, "table", cols, title="logged this run")
-        typer.echo(f"logged {doc['logged']} trials; head {doc['head']}")
+        if doc.get("videos"):
+            emit_rows(doc["videos"], "table", ["trial_id", "video", "reproduced"], title="videos")
+        typer.echo("; ".join(_counts(doc)) + f"; head {doc['head']}")
 
     emit_output(fmt, doc, [doc], table=table)
+
+
+def _counts(doc: dict[str, Any]) -> list[str]:
+    """The table's summary line: trials logged, and what else the run met, where it did."""
+    parts = [f"logged {doc['logged']} trials"]
+    if doc.get("interrupted_recorded"):
+        parts.append(f"{doc['interrupted_recorded']} interrupted trials recorded")
+    if doc.get("skipped"):
+        parts.append(f"{doc['skipped']} slots skipped (another runner took them)")
+    if doc.get("held"):
+        parts.append(f"{doc['held']} pending slots held by other runners")
+    if doc.get("stopped_early"):
+        parts.append("stopped early")
+    return parts
 
 
 def register(app: typer.Typer) -> None:

@@ -16,7 +16,7 @@ import re
 from typing import Any
 
 from mpreg.ledger.protocol_lock import LockedProtocol
-from mpreg.ledger.protocol_model import Hypothesis, Protocol
+from mpreg.ledger.protocol_model import Design, Hypothesis, Protocol
 
 FENCE_INFO = "toml"
 
@@ -45,6 +45,30 @@ def canonical_block(markdown: str) -> str | None:
     lines between the ``toml`` fence that follows the "Canonical protocol text" heading."""
     m = re.search(r"## Canonical protocol text\n.*?\n(`{3,})toml\n(.*?\n)\1\n", markdown, re.S)
     return m.group(2) if m else None
+
+
+def training_mode_text(design: Design) -> str:
+    """How the locked runs are trained, in words: part of what the lock means (`train
+    --locked` trains this mode; another one only as a recorded deviation)."""
+    if design.mode == "ensemble":
+        return (
+            f"ensemble of up to {design.ensemble_size} runs (`design.training_mode = "
+            f'"ensemble"`, `design.ensemble_size = {design.ensemble_size}`): runs that train the '
+            "same loss terms are trained together as one batched computation, each keeping "
+            "its own training seed, loss weights, data order and checkpoint, and registered as "
+            "its own run; a member is close to, not bit-identical with, the solo training of "
+            "its seed. Training in another mode is a deviation, recorded in each checkpoint "
+            "it trains."
+        )
+    declared = (
+        '`design.training_mode = "solo"`'
+        if design.training_mode is not None
+        else "not declared: `design.training_mode` absent means solo"
+    )
+    return (
+        f"solo ({declared}): each run is trained on its own. Training in another mode (an "
+        "ensemble) is a deviation, recorded in each checkpoint it trains."
+    )
 
 
 def export_markdown(locked: LockedProtocol) -> str:
@@ -137,6 +161,8 @@ def export_markdown(locked: LockedProtocol) -> str:
         f"{', '.join(str(x) for x in p.design.training_seeds)}); {p.design.demonstrations} "
         f"demonstrations (sha256 {p.design.demos_sha256}); {p.design.observation} observations; "
         f"policy preset `{p.design.policy_preset}`.",
+        "",
+        f"**Training mode:** {training_mode_text(p.design)}",
         "",
     ]
     if p.sample_size is not None:

@@ -52,6 +52,33 @@ def test_every_ledger_option_has_the_one_default_and_the_env_var():
         assert "sqlite:///mpreg.db" not in f.read_text(), f.name
 
 
+def test_every_format_option_has_the_one_default():
+    """sqlite-utils' rule: one output option, one default (a table), for every command that
+    prints data; a script asks for ``--format json``. ``ledger export``'s --format is the
+    type of the file it writes (csv, json or parquet: no table), not this option."""
+    from mpreg.cli.common import DEFAULT_FORMAT
+
+    root = typer.main.get_command(app)
+    seen = set()
+    for path, cmd in _commands(root):
+        for p in getattr(cmd, "params", []):
+            if "--format" not in getattr(p, "opts", []) or path == ("ledger", "export"):
+                continue
+            seen.add(" ".join(path))
+            assert "-f" in p.opts, path
+            assert getattr(p.default, "value", p.default) == DEFAULT_FORMAT.value, (path, p.default)
+    # the three that printed JSON by default take the one default now, with the others
+    assert {"run", "replay", "demos info", "report", "ledger trials", "quickstart"} <= seen
+    assert len(seen) >= 17
+    given = {  # the default is spelled once, in cli/common.py: each command names it
+        (f.name, d)
+        for f in sorted(CLI_DIR.glob("*.py"))
+        for d in re.findall(r": \w*FormatOpt = ([\w.]+(?:\([\w.]+\))?)", f.read_text())
+    }
+    assert len({f for f, _ in given}) >= 8
+    assert {d for _, d in given} == {"DEFAULT_FORMAT", "ReportFormat(DEFAULT_FORMAT.value)"}
+
+
 def test_train_registers_in_the_env_ledger(tmp_path, monkeypatch):
     from mpreg.ledger.store import Ledger
     from mpreg.sim.demos import record_demos

@@ -142,12 +142,14 @@ def test_run_with_nothing_to_run_prints_in_every_format(tmp_path):
     st.append(st.records())
     head = st.ledger.quoted_head()
     st.ledger.close()
-    js = _invoke("run", "--ledger", st.url)  # json stays the default
+    js = _invoke("run", "--ledger", st.url, "--format", "json")
     assert js.exit_code == 0, js.output
     assert json.loads(js.stdout)["logged"] == 0 and json.loads(js.stdout)["head"] == head
     cs = _invoke("run", "--ledger", st.url, "--format", "csv")
     assert cs.exit_code == 0, cs.output
     (row,) = _csv(cs.stdout)
     assert row["logged"] == "0" and row["head"] == head
-    tb = _invoke("run", "--ledger", st.url, "--format", "table")
-    assert tb.exit_code == 0 and head in tb.stdout
+    tb = _invoke("run", "--ledger", st.url)  # the default, as every command's: a table
+    assert tb.exit_code == 0, tb.output
+    assert tb.stdout == f"logged 0 trials; head {head}\n"  # data only: the notes are on stderr
+    assert "nothing to run" in tb.stderr

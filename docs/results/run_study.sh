@@ -36,7 +36,7 @@ fi
 [ "$STAGE" = train ] && exit 0
 # 4. the randomised, blinded schedule; 5. run it in the sim cell (a rerun runs what is left)
 $MPREG replicate schedule --ledger "$LEDGER" --format json > "$OUT/schedule.json"
-$MPREG run --runner sim --workers 2 -q --ledger "$LEDGER" > "$OUT/run.json"
+$MPREG run --runner sim --workers 2 -q --format json --ledger "$LEDGER" > "$OUT/run.json"
 # 6. audit, report, verdict, power
 $MPREG ledger verify --ledger "$LEDGER"
 $MPREG replicate check --ledger "$LEDGER" --format json > "$RESULTS/check.json" || true

@@ -113,3 +113,34 @@ def test_report_quotes_the_registration(tmp_path):
     assert doc["scope"]["protocol"]["registration"] == OSF
     assert f"Preregistered at {OSF}." in (out / "report.md").read_text()
     assert f"Preregistered at {OSF}." in (out / "report.html").read_text()
+
+
+@pytest.mark.parametrize(
+    ("changes", "says"),
+    [
+        ({}, "solo (not declared: `design.training_mode` absent means solo): each run is "
+             "trained on its own"),
+        ({"design.training_mode": "solo"}, 'solo (`design.training_mode = "solo"`)'),
+        ({"design.training_mode": "ensemble", "design.ensemble_size": 3},
+         'ensemble of up to 3 runs (`design.training_mode = "ensemble"`, '
+         "`design.ensemble_size = 3`): runs that train the same loss terms are trained "
+         "together as one batched computation"),
+    ],
+)  # fmt: skip
+def test_export_states_the_training_mode(tmp_path, changes, says):
+    """Which mode trains the runs is part of what the lock means: the registration says it,
+    and it is the mode the locked canonical text declares."""
+    st = Study(tmp_path, text=protocol_text(**changes), schedule=False)
+    st.ledger.close()
+    md = _invoke("replicate", "export", "--ledger", st.url).stdout
+    (line,) = [ln for ln in md.splitlines() if ln.startswith("**Training mode:**")]
+    assert line.startswith(f"**Training mode:** {says}")
+    assert "deviation, recorded in each checkpoint" in line
+    other = "solo" if "ensemble" in changes.get("design.training_mode", "") else "ensemble"
+    assert f"**Training mode:** {other}" not in md
+    locked = load_protocol(canonical_block(md)).design  # the text the lock hashed agrees
+    assert (locked.training_mode, locked.ensemble_size) == (
+        changes.get("design.training_mode"),
+        changes.get("design.ensemble_size"),
+    )
+    assert md.index("## 3. Sampling plan") < md.index(line) < md.index("## 4. Variables")

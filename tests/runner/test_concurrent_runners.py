@@ -126,7 +126,7 @@ def test_three_runners_finish_one_schedule_together(shared_study):
     """Three `mpreg run` processes at once: none crashes, every slot runs exactly once."""
     procs = [
         subprocess.Popen(
-            _cli("run", "--executor", "serial", "-q", "--ledger", shared_study),
+            _cli("run", "--executor", "serial", "-q", "-f", "json", "--ledger", shared_study),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

@@ -45,7 +45,7 @@ def _demos_sha(trained_study) -> str:
 
 
 def _run(*args: str):
-    res = runner.invoke(app, ["run", "--executor", "serial", "-q", *args])
+    res = runner.invoke(app, ["run", "--executor", "serial", "-q", "-f", "json", *args])
     return res
 
 

@@ -47,7 +47,7 @@ def test_replay_reproduces_a_logged_trial_with_video_and_trajectory(study_ledger
                                   "--ledger", study_ledger])  # fmt: skip
     assert refused.exit_code == 2 and "blinded study" in refused.stderr and not out.exists()
     res = runner.invoke(app, ["replay", str(trial["id"]), "--out", str(out), "--unblind",
-                              "--ledger", study_ledger])  # fmt: skip
+                              "-f", "json", "--ledger", study_ledger])  # fmt: skip
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
     assert doc["reproduced"] is True and doc["differences"] == []
@@ -78,13 +78,23 @@ def test_replay_says_plainly_when_the_logged_outcome_differs(study_ledger, tmp_p
                        phase_reached="done" if trial["phase_reached"] != "done" else "start",
                        success=False)  # fmt: skip
     res = runner.invoke(app, ["replay", str(tid), "--out", str(tmp_path / "r"), "--no-video",
-                              "--ledger", study_ledger])  # fmt: skip
+                              "-f", "json", "--ledger", study_ledger])  # fmt: skip
     assert res.exit_code == 1
     doc = json.loads(res.stdout)
     assert doc["reproduced"] is False
     kinds = {d.split(":")[0] for d in doc["differences"]}
     assert {"executed_jerk_rms", "phase_reached"} <= kinds
     assert "NOT reproduced" in res.stderr and "executed_jerk_rms" in res.stderr
+    # the default output is a table: each compared field logged vs replayed, the differing
+    # ones marked; the diagnostics stay on stderr
+    tb = runner.invoke(app, ["replay", str(tid), "--out", str(tmp_path / "t"), "--no-video",
+                             "--ledger", study_ledger], env={"COLUMNS": "160"})  # fmt: skip
+    assert tb.exit_code == 1 and not tb.stdout.lstrip().startswith("{")
+    assert f"trial {tid}: NOT reproduced" in tb.stdout and "NOT reproduced:" in tb.stderr
+    marked = {ln.split("│")[1].strip() for ln in tb.stdout.splitlines()
+              if ln.count("│") == 5 and ln.split("│")[4].strip() == "yes"}  # fmt: skip
+    assert {"executed_jerk_rms", "phase_reached"} <= marked <= kinds | {"success"}
+    assert f"trajectory: {tmp_path / 't'}" in tb.stdout and "video:" not in tb.stdout
 
 
 def test_replay_refusals_are_one_line(study_ledger, tmp_path):
@@ -140,7 +150,7 @@ def test_record_video_films_the_first_trials_and_changes_no_outcome(study_ledger
     assert refused.exit_code == 2 and "--unblind" in refused.stderr
     videos = tmp_path / "videos"
     res = runner.invoke(app, ["run", "--executor", "serial", "--limit", "2", "-q", "--unblind",
-                              "--record-video", "1", "--video-dir", str(videos),
+                              "--record-video", "1", "--video-dir", str(videos), "-f", "json",
                               "--ledger", study_ledger])  # fmt: skip
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)

@@ -40,7 +40,9 @@ def blinded_ledger(trained_study, tmp_path, fast_protocol):
 def _run(url: str, *extra: str):
     env = {"MPREG_PROGRESS_EVERY_PCT": "50"}  # plain progress lines (stderr is no terminal)
     res = CliRunner().invoke(
-        app, ["run", "--executor", "serial", "--limit", "4", *extra, "--ledger", url], env=env
+        app,
+        ["run", "--executor", "serial", "--limit", "4", "-f", "json", *extra, "--ledger", url],
+        env=env,
     )
     assert res.exit_code == 0, res.output
     return res

@@ -29,7 +29,8 @@ def _outcomes(url: str) -> list[tuple]:
 
 
 def test_serial_run_logs_exactly_the_schedule(study_ledger):
-    res = runner.invoke(app, ["run", "--executor", "serial", "-q", "--ledger", study_ledger])
+    res = runner.invoke(app, ["run", "--executor", "serial", "-q", "-f", "json",
+                              "--ledger", study_ledger])  # fmt: skip
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     with Ledger.open(study_ledger) as lg:
@@ -47,7 +48,7 @@ def test_serial_run_logs_exactly_the_schedule(study_ledger):
         assert t["runner"] == "sim" and t["duration_s"] is not None
         assert json.loads(t["run_params"])["criteria"]["task_budget_s"] == 3.0
     # a rerun has nothing left to do
-    again = runner.invoke(app, ["run", "-q", "--ledger", study_ledger])
+    again = runner.invoke(app, ["run", "-q", "-f", "json", "--ledger", study_ledger])
     assert again.exit_code == 0 and json.loads(again.stdout)["logged"] == 0
 
 

@@ -39,13 +39,12 @@ def _free_port() -> int:
 def cluster():
     """`ray start --head` and `ray start --address` (a worker node), each its own raylet with
     one CPU, in their own process groups (ended here; `ray stop` would end every Ray)."""
-    import signal
+    import shutil
+    import tempfile
     import time
 
     port = _free_port()
     address = f"127.0.0.1:{port}"
-    import tempfile
-
     temp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # Ray's socket paths must stay short
     ray = [sys.executable, "-m", "ray.scripts.scripts", "start", "--block", "--num-cpus=1",
            "--disable-usage-stats"]  # fmt: skip
@@ -76,15 +75,28 @@ def cluster():
             pytest.fail("the two-node Ray cluster did not come up")
         yield address
     finally:
-        for p in reversed(procs):
-            try:
-                os.killpg(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                continue
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+        for p in reversed(procs):  # the worker node first, then the head
+            _stop_node(p)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def _stop_node(proc: subprocess.Popen) -> None:
+    """End one `ray start --block` node: SIGTERM to that process alone, which drains the node
+    through the GCS and then ends its raylet, agents and workers (about a second); whatever of
+    its process group is still there after that is killed. Signalling the whole group at once
+    killed the GCS too, so the drain waited 30 s for a GCS that was gone."""
+    import signal
+
+    proc.terminate()
+    try:
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        pass
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
 
 
 def test_ray_cluster_trains_every_run_once(cluster, tmp_path):

@@ -5,7 +5,7 @@ BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.mpreg-installed
 OUT    ?= out
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-fast lint bench clean
 
 # constraints.txt: the versions the shipped demonstrations were recorded with. PYTHONWARNINGS
 # hides only setuptools' notice that every editable install of a package-dir layout prints
@@ -22,10 +22,21 @@ $(STAMP): pyproject.toml constraints.txt
 demo: $(STAMP)
 	$(BIN)/mpreg quickstart --out $(OUT)
 
+# `make test`: the whole suite, in TEST_WORKERS pytest-xdist workers (tests/conftest.py: one
+# PostgreSQL database per worker, one worker per test module, the Ray and chromium tests on one
+# worker each). `make test-fast`: the same without the tests marked `slow` (the inner loop).
+TEST_WORKERS ?= 2
+PYTEST_XDIST = -n $(TEST_WORKERS) --dist loadgroup
+
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q $(PYTEST_XDIST)
+
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/pytest -q $(PYTEST_XDIST) -m "not slow"
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(BIN)/python $$b || exit 1; done

@@ -1,4 +1,10 @@
-"""Shared fixtures: temporary SQLite ledgers and, when CI provides one, PostgreSQL."""
+"""Shared fixtures: temporary SQLite ledgers and, when CI provides one, PostgreSQL.
+
+Under pytest-xdist (``make test`` runs ``-n 2``) each worker gets a database of its own on
+the one server: ``pytest_configure`` creates ``<database>_<worker>`` and points
+``MPREG_TEST_POSTGRES_URL`` (which the tests and the CLI subprocesses they start read) at it,
+so the workers' schema resets never touch each other's tables.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +12,40 @@ import os
 
 import pytest
 
-PG_URL = os.environ.get("MPREG_TEST_POSTGRES_URL")
+PG_ENV = "MPREG_TEST_POSTGRES_URL"
+
+
+def pytest_configure(config) -> None:
+    """Give this xdist worker its own PostgreSQL database (created if missing)."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    base = os.environ.get(PG_ENV)
+    if worker and base:
+        os.environ[PG_ENV] = _worker_database(base, worker)
+
+
+def _worker_database(url: str, worker: str) -> str:
+    """URL of the database ``<name>_<worker>`` beside the one ``url`` names, created once."""
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    name = f"{parsed.database}_{worker}"
+    if not name.replace("_", "").isalnum():
+        raise pytest.UsageError(f"unexpected PostgreSQL test database name {name!r}")
+    engine = create_engine(url, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            found = conn.execute(text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": name})
+            if found.first() is None:
+                conn.execute(text(f'CREATE DATABASE "{name}"'))
+    finally:
+        engine.dispose()
+    return parsed.set(database=name).render_as_string(hide_password=False)
+
+
+def pg_url() -> str | None:
+    """This process's PostgreSQL test database (its worker's own under xdist), or None."""
+    return os.environ.get(PG_ENV)
 
 
 def _reset_postgres(url: str) -> None:
@@ -30,10 +69,11 @@ def ledger_url(request, tmp_path) -> str:
     """A fresh, empty database URL on each backend (PostgreSQL only when CI gives a server)."""
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'ledger.db'}"
-    if not PG_URL:
+    url = pg_url()
+    if not url:
         pytest.skip("no PostgreSQL server: set MPREG_TEST_POSTGRES_URL (.ci/run does)")
-    _reset_postgres(PG_URL)
-    return PG_URL
+    _reset_postgres(url)
+    return url
 
 
 SHA_A = "a" * 64
@@ -86,3 +126,14 @@ def edit_behind_triggers(lg, sql: str, table: str = "trials") -> None:
 def behind_the_triggers():
     """``edit_behind_triggers(ledger, sql or [sql, ...], table)``."""
     return edit_behind_triggers
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Under pytest-xdist (``make test``: ``--dist loadgroup``) each test module runs on one
+    worker, so its module-scoped fixtures are built once; a test that names its own
+    ``xdist_group`` (a Ray cluster, chromium: one at a time) joins that group instead."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))

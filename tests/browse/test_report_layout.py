@@ -13,6 +13,8 @@ from typer.testing import CliRunner
 from mpreg.cli.main import app
 
 CHROMIUM = "/usr/bin/chromium"
+# one chromium at a time under pytest-xdist (`make test`): the browser tests share one worker
+pytestmark = pytest.mark.xdist_group("chromium")
 ROOT = Path(__file__).resolve().parents[2]
 
 LAYOUT_JS = """() => {

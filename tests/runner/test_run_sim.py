@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 from typer.testing import CliRunner
 
 from mpreg.cli.main import app
@@ -169,6 +170,7 @@ def test_no_schedule_and_unreachable_ledger(tmp_path):
     assert res.exit_code == 2 and "no ledger at" in res.stderr
 
 
+@pytest.mark.xdist_group("ray")  # one Ray cluster at a time (tests/runner/test_training_ray.py)
 def test_ray_matches_serial(study_ledger, tmp_path):
     """A local Ray instance logs the same outcomes as a serial run for the same seeds."""
     from mpreg.runner.executors import RayExecutor

@@ -25,6 +25,8 @@ from .conftest import fast_protocol_text
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
        "RAY_USAGE_STATS_ENABLED": "0"}  # fmt: skip
+# one Ray cluster at a time under pytest-xdist (`make test`): the Ray tests share one worker
+pytestmark = [pytest.mark.xdist_group("ray"), pytest.mark.slow]
 
 
 def _free_port() -> int:

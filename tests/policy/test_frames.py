@@ -106,13 +106,56 @@ def test_policy_with_task_frame_acts_equivariantly(demos):
     assert not torch.allclose(R.transform_actions(a, Rm, "base"), b, atol=1e-3)
 
 
+def _task_frame_by_hand(obs: np.ndarray, action: np.ndarray, names: list[str], prefix: str):
+    """The task-frame windows written out in numpy from the frames module's docstring: origin
+    at the object's x, y (z = 0), R = Rz(-psi) of its yaw at the window's latest step; points
+    move as R (p - origin), the tool rotation is left-multiplied, yaws lose psi; action
+    increments rotate (dx' = R dx, dR' = R dR R^T); wrench, gripper, compliance stay."""
+    i = {n: k for k, n in enumerate(names)}
+    last = obs[:, -1].astype(np.float64)
+    c, s = last[:, i[f"{prefix}cos_yaw"]], last[:, i[f"{prefix}sin_yaw"]]
+    norm = np.hypot(c, s)
+    c, s = c / norm, s / norm
+    zeros, ones = np.zeros_like(c), np.ones_like(c)
+    Rm = np.stack([c, s, zeros, -s, c, zeros, zeros, zeros, ones], -1).reshape(-1, 3, 3)
+    origin = np.stack([last[:, i[f"{prefix}x"]], last[:, i[f"{prefix}y"]], zeros], -1)
+    o = obs.astype(np.float64).copy()
+    for point in {n[: -len("x")] for n in names if n.endswith("_x")}:
+        ix = [i[point + a] for a in "xyz"]
+        o[..., ix] = np.einsum("bij,btj->bti", Rm, obs[..., ix] - origin[:, None])
+    for rot in {n[: -len("r11")] for n in names if n.endswith("_r11")}:
+        for col in ("1", "2"):
+            ix = [i[f"{rot}r{row}{col}"] for row in "123"]
+            o[..., ix] = np.einsum("bij,btj->bti", Rm, obs[..., ix])
+    for yaw in {n[: -len("cos_yaw")] for n in names if n.endswith("cos_yaw")}:
+        psi = np.arctan2(obs[..., i[f"{yaw}sin_yaw"]], obs[..., i[f"{yaw}cos_yaw"]])
+        psi = psi - np.arctan2(s, c)[:, None]
+        o[..., i[f"{yaw}cos_yaw"]], o[..., i[f"{yaw}sin_yaw"]] = np.cos(psi), np.sin(psi)
+    a = action.astype(np.float64).copy()
+    a[..., 0:3] = np.einsum("bij,btj->bti", Rm, action[..., 0:3])
+    c1, c2 = action[..., 3:6], action[..., 6:9]  # rot6d: dR's first two columns
+    dR = np.stack([c1, c2, np.cross(c1, c2)], -1)
+    conj = Rm[:, None] @ dR @ np.swapaxes(Rm, 1, 2)[:, None]
+    a[..., 3:9] = np.concatenate([conj[..., :, 0], conj[..., :, 1]], -1)
+    return o, a
+
+
 def test_task_frame_needs_its_entries(demos):
     layout, win = _windows(demos)
     with pytest.raises(MpregError, match="source_cos_yaw"):
         frame_indices(layout, "source_")
     o, a = arrays_for_fit(win.obs, win.action, layout, "")
-    assert o is win.obs and a is win.action
-    assert np.isfinite(arrays_for_fit(win.obs, win.action, layout, "target_")[0]).all()
+    assert np.array_equal(o, win.obs) and np.array_equal(a, win.action)  # no frame: unchanged
+    o, a = arrays_for_fit(win.obs, win.action, layout, "target_")
+    names = [n.lower() for n in layout.names]
+    want_o, want_a = _task_frame_by_hand(win.obs, win.action, names, "target_")
+    assert o.shape == win.obs.shape and a.shape == win.action.shape
+    assert np.allclose(o, want_o, atol=1e-5) and np.allclose(a, want_a, atol=1e-5)
+    i = {n: k for k, n in enumerate(names)}
+    last = o[:, -1]  # the strip itself sits at the frame's origin, turned by 0
+    assert np.allclose(last[:, [i["target_x"], i["target_y"], i["target_sin_yaw"]]], 0, atol=1e-5)
+    assert np.allclose(last[:, i["target_cos_yaw"]], 1, atol=1e-5)
+    assert not np.allclose(o[..., i["ee_x"]], win.obs[..., i["ee_x"]], atol=1e-3)  # it moved
 
 
 def test_windows_converted_once_train_bit_for_bit_as_per_batch(demos):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -276,6 +277,307 @@ def _expected() -> dict[str, list[dict[str, Any]]]:
 
 def test_every_scenario_is_pinned():
     assert sorted(_expected()) == sorted(SCENARIOS)
+
+
+# ------------------------------------------------------------ the independent expectation
+# What each scenario's construction must make `check` report, written from the scenario and the
+# deviation kinds' meaning (analysis/conformance.py's docstring), not from check's output: the
+# kind, the severity and exactly which trials, and for the count deviations the message.
+# The golden file above pins the rest of each message (a regression pin of our own output).
+
+
+class Facts:
+    """What an oracle needs of a built scenario: the schedule, the trials, their slots."""
+
+    def __init__(self, st: Study) -> None:
+        self.st = st
+        self.trials = st.ledger.trials()
+        self.by_slot = {t["slot_id"]: t["id"] for t in self.trials if t["slot_id"] is not None}
+        self.n = st.protocol.design.trials_per_cell
+        self.cells = [(s, c) for s in st.protocol.setting_names
+                      for c in st.protocol.condition_names]  # fmt: skip
+
+    def tid(self, slot_index: int) -> int:
+        """The id of the trial logged for the schedule's slot at ``slot_index``."""
+        return self.by_slot[self.st.slots[slot_index]["id"]]
+
+    def ids(self, **want: Any) -> list[int]:
+        """Ids of the logged trials whose slot has these fields (all trials: no fields)."""
+        slot = {s["id"]: s for s in self.st.slots}
+        return sorted(t["id"] for t in self.trials
+                      if all(slot.get(t["slot_id"], {}).get(k) == v for k, v in want.items())
+                      and (t["slot_id"] is not None or not want))  # fmt: skip
+
+    def cell(self, slot_index: int) -> tuple[str, str]:
+        s = self.st.slots[slot_index]
+        return s["setting"], s["condition"]
+
+    def missing(self, recorded: dict[tuple[str, str], int] | None = None) -> list[tuple]:
+        """missing_trials for every cell short of its declared count (``recorded``: per cell,
+        how many trials count; absent cells count ``n``)."""
+        recorded = recorded or {}
+        out = []
+        for s, c in self.cells:
+            got = recorded.get((s, c), self.n)
+            if got < self.n:
+                msg = f"{s} x {c}: {got} of {self.n} trials recorded ({self.n - got} missing)"
+                out.append(("missing_trials", "violation", (), msg))
+        return out
+
+    def none_recorded(self) -> dict[tuple[str, str], int]:
+        return dict.fromkeys(self.cells, 0)
+
+    def extra(self, cell: tuple[str, str], trials: list[int]) -> tuple:
+        s, c = cell
+        msg = f"{s} x {c}: {self.n + len(trials)} trials recorded, {self.n} declared"
+        return ("extra_trials", "violation", tuple(trials), msg)
+
+    def out_of_order(self) -> list[tuple]:
+        """From the logged order alone: a trial logged after a trial of a later block broke
+        the blocks (violation); one logged after a later position of its own block, the order
+        within the block (warning)."""
+        slot = {s["id"]: s for s in self.st.slots}
+        seen: list[dict[str, Any]] = []
+        across, within = [], []
+        for t in self.trials:
+            s = slot.get(t["slot_id"])
+            if s is None:
+                continue
+            if any(p["block"] > s["block"] for p in seen):
+                across.append(t["id"])
+            elif any(p["block"] == s["block"] and p["position"] > s["position"] for p in seen):
+                within.append(t["id"])
+            seen.append(s)
+        out = []
+        if across:
+            out.append(("out_of_order", "violation", tuple(across), None))
+        if within:
+            out.append(("out_of_order", "warning", tuple(within), None))
+        return out
+
+    def slot_index(self, **want: Any) -> int:
+        return _slot(self.st, **want)
+
+
+def _x_conforming(f: Facts) -> list[tuple]:
+    return []
+
+
+def _x_empty(f: Facts) -> list[tuple]:
+    return f.missing(f.none_recorded())
+
+
+def _x_no_schedule(f: Facts) -> list[tuple]:
+    no_schedule = ("no_schedule", "violation", (), f"protocol {f.st.pid} has no schedule "
+                   "(`replicate schedule`)")  # fmt: skip
+    return [no_schedule, *f.missing(f.none_recorded())]
+
+
+def _x_missing_and_extra(f: Facts) -> list[tuple]:
+    extra = [f.trials[-1]["id"]]  # the copy of the first record, appended last, no slot
+    return [*f.missing({f.cell(-1): f.n - 1}), f.extra(f.cell(0), extra),
+            ("outside_schedule", "violation", tuple(extra), None)]  # fmt: skip
+
+
+def _x_stray_trials(f: Facts) -> list[tuple]:
+    no_protocol, no_slot = f.trials[-2]["id"], f.trials[-1]["id"]
+    return [("outside_schedule", "violation", (no_protocol,), None),
+            ("unattached", "warning", (no_slot,), None)]  # fmt: skip
+
+
+def _x_out_of_order(f: Facts) -> list[tuple]:
+    return f.out_of_order()
+
+
+def _x_pre_lock(f: Facts) -> list[tuple]:
+    return [("pre_lock", "violation", (f.tid(3),), None)]
+
+
+def _checkpoint_changes(f: Facts) -> list[tuple]:
+    i = f.slot_index(setting="jerk_only", training_run=0)
+    j = f.slot_index(setting="full", training_run=1)
+    k = f.slot_index(setting="neither", training_run=1)
+    g = f.slot_index(setting="generic", training_run=0)
+    return [("checkpoint_weights", "violation", (f.tid(i),), None),
+            ("checkpoint_demos", "violation", (f.tid(j),), None),
+            ("checkpoint_config", "violation", (f.tid(k),), None),
+            ("checkpoint_config", "warning", (f.tid(g),), None)]  # fmt: skip
+
+
+def _x_checkpoints(f: Facts) -> list[tuple]:
+    return _checkpoint_changes(f)
+
+
+def _x_demos_unpinned(f: Facts) -> list[tuple]:
+    per_checkpoint = [d for d in _checkpoint_changes(f) if d[0] != "checkpoint_demos"]
+    return [*per_checkpoint, ("checkpoint_demos", "violation", tuple(f.ids()), None),
+            ("demos_unpinned", "warning", (), None)]  # fmt: skip
+
+
+def _x_other_setting(f: Facts) -> list[tuple]:
+    i = f.slot_index(setting="jerk_only")
+    now_full = ("full", f.cell(i)[1])
+    last_of_cell = max(t["id"] for t in f.trials if (t["setting"], t["condition"]) == now_full)
+    return [
+        ("checkpoint_setting", "violation", (f.tid(i),), None),
+        f.extra(now_full, [last_of_cell]),
+        *f.missing({f.cell(i): f.n - 1}),
+    ]
+
+
+def _x_training_runs(f: Facts) -> list[tuple]:
+    other_run = f.ids(setting="neither", training_run=1) + f.ids(setting="full", training_run=1)
+    return [
+        ("slot_mismatch", "violation", tuple(sorted(other_run)), None),
+        ("training_runs", "violation", tuple(f.ids(setting="full")), None),
+        ("training_runs", "violation", tuple(f.ids(setting="neither")), None),
+    ]
+
+
+def _x_run_params(f: Facts) -> list[tuple]:
+    out = [("criteria", "violation", (f.tid(7),), "criterion dwell_s not recorded"),
+           ("criteria", "violation", (f.tid(7),), None),  # task_budget_s 30 for 25
+           ("criteria", "violation", (f.tid(2), f.tid(3)), None),  # no usable run_params
+           ("observation", "violation", (f.tid(4),), None),
+           ("condition_magnitudes", "violation", (f.tid(4),), None),  # names another condition
+           ("slot_mismatch", "violation", (f.tid(5),), None)]  # fmt: skip
+    if f.cell(4)[1] == "lighting":  # a state policy under lighting: the perturbation is inert
+        out.append(("inert_condition", "violation", (f.tid(4),), None))
+    return out
+
+
+def _x_magnitudes(f: Facts) -> list[tuple]:
+    i, j = f.slot_index(condition="pose"), f.slot_index(condition="pose", setting="neither")
+    return [
+        ("condition_magnitudes", "violation", (f.tid(i),), None),
+        ("condition_magnitudes", "violation", (f.tid(j),), "pose: magnitudes not recorded"),
+    ]
+
+
+def _x_corrections(f: Facts) -> list[tuple]:
+    t = [x["id"] for x in f.trials]
+    return [
+        ("correction_reason", "violation", (t[0],), None),  # 'n/a'
+        ("exclusion", "warning", (t[2],), None),  # a reason the protocol does not list
+        ("relabel", "warning", (t[3],), None),
+        ("correction_reason", "violation", (t[4],), None),
+    ]  # blanked behind the triggers
+
+
+def _x_chain(f: Facts) -> list[tuple]:
+    return []  # only the chain, which verify reports (and the test checks separately)
+
+
+def _x_protocol_edited(f: Facts) -> list[tuple]:
+    return [("protocol_tampered", "violation", (), None),
+            ("criteria", "violation", tuple(f.ids()),
+             "criterion task_budget_s = 25.0, locked value 40.0")]  # fmt: skip
+
+
+def _x_protocol_rewritten(f: Facts) -> list[tuple]:
+    return [("criteria", "violation", tuple(f.ids()),
+             "criterion task_budget_s = 25.0, locked value 40.0")]  # fmt: skip
+
+
+def _x_protocol_lists(f: Facts) -> list[tuple]:
+    return [("protocol_tampered", "violation", (), None)]
+
+
+def _x_inert_lighting(f: Facts) -> list[tuple]:
+    return [("inert_condition", "warning", tuple(f.ids(condition="lighting")), None)]
+
+
+def _x_lighting_state_policy(f: Facts) -> list[tuple]:
+    lighting = tuple(f.ids(condition="lighting"))
+    return [
+        ("inert_condition", "violation", lighting, None),
+        ("observation", "violation", lighting, None),
+    ]
+
+
+def _interruptions(f: Facts, rule: str) -> list[tuple]:
+    severity = "violation" if rule == "record" else "warning"
+    out = [
+        *f.missing({f.cell(-1): f.n - 1}),
+        ("interruption", severity, (), None),  # the last slot: started, never logged
+        ("interruption", severity, (f.tid(0),), None),  # the first: started more than once
+    ]
+    if rule == "rerun":  # an 'interrupted' trial logged although the rule reruns the slot
+        out.append(("interruption", "violation", (f.tid(6),), None))
+    return out
+
+
+def _x_interrupted_rerun(f: Facts) -> list[tuple]:
+    return _interruptions(f, "rerun")
+
+
+def _x_interrupted_record(f: Facts) -> list[tuple]:
+    return _interruptions(f, "record")
+
+
+def _x_schedule_altered(f: Facts) -> list[tuple]:
+    first = {f.cell(i) for i in range(5)}
+    runs = [("training_runs", "violation", tuple(f.ids(setting=s)), None)
+            for s in f.st.protocol.setting_names if f.ids(setting=s)]  # fmt: skip
+    return [
+        ("schedule_mismatch", "violation", (), None),
+        ("slot_mismatch", "violation", (f.tid(0),), None),
+        *f.missing({c: (1 if c in first else 0) for c in f.cells}),
+        *runs,
+    ]
+
+
+def _x_amendments(f: Facts) -> list[tuple]:
+    every = tuple(f.ids())
+    return [("amendment", "warning", (), None),  # protocol 2, before any trial
+            ("amendment", "violation", every, None),  # protocol 3, after every trial
+            ("superseded", "warning", every, None),  # logged under protocol 1
+            ("no_schedule", "violation", (), "protocol 3 has no schedule (`replicate schedule`)"),
+            *f.missing(f.none_recorded())]  # fmt: skip
+
+
+def _x_many(f: Facts) -> list[tuple]:
+    i = f.slot_index(setting="jerk_only", training_run=1)
+    extra = f.trials[-1]["id"]
+    t = [x["id"] for x in f.trials]
+    return [*f.out_of_order(), ("pre_lock", "violation", (f.tid(3),), None),
+            ("interruption", "violation", (f.tid(6),), None),
+            ("checkpoint_weights", "violation", (f.tid(i),), None),
+            f.extra(f.cell(1), [extra]), ("outside_schedule", "violation", (extra,), None),
+            *f.missing({f.cell(-2): f.n - 1, f.cell(-1): f.n - 1}),
+            ("correction_reason", "violation", (t[8],), None),  # 'tbd'
+            ("relabel", "warning", (t[9],), None)]  # fmt: skip
+
+
+def _oracle(name: str, tmp: Path) -> tuple[list[dict[str, Any]], list[tuple]]:
+    """check's own deviations on the scenario, and the independent expectation for it."""
+    from mpreg.analysis.conformance import check
+
+    changes, schedule, build = SCENARIOS[name]
+    st = Study(tmp, protocol_text(**changes) if changes else None, schedule)
+    try:
+        build(st)
+        devs = _own([d.to_dict() for d in check(st.ledger)])
+        return devs, globals()[f"_x_{name}"](Facts(st))
+    finally:
+        st.ledger.close()
+
+
+def test_every_scenario_has_an_independent_expectation():
+    assert sorted(n for n in SCENARIOS if f"_x_{n}" in globals()) == sorted(SCENARIOS)
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_check_finds_what_each_scenario_built(name, tmp_path):
+    """check reports exactly the departures the scenario made: each kind and severity once per
+    departure, on exactly its trials, and the stated message where the expectation gives one."""
+    devs, expected = _oracle(name, tmp_path)
+    got = Counter((d["kind"], d["severity"], tuple(d["trials"])) for d in devs)
+    assert got == Counter(e[:3] for e in expected)
+    for kind, severity, trials, message in expected:
+        if message is not None:
+            assert {"kind": kind, "severity": severity, "message": message,
+                    "trials": list(trials)} in devs  # fmt: skip
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))

@@ -111,3 +111,28 @@ def study_ledger(trained_study, tmp_path):
         locked = locked_protocol(lg)
         store_schedule(lg, locked.id, locked.protocol)
     return url
+
+
+def private_checkpoint(url: str, checkpoint_id: int, dest: Path) -> Path:
+    """Register in the ledger at ``url`` a private copy of checkpoint ``checkpoint_id``'s file
+    at ``dest`` (same setting, training seed, weights, demos and config; a marker appended so
+    its sha256 is its own), so the plan picks the copy (the latest registered checkpoint of its
+    cell) and a test may tamper with it: the session's files other tests read stay as they are.
+    """
+    import shutil
+
+    from mpreg.ledger.store import Ledger
+    from mpreg.policy.checkpoint import checkpoint_sha256
+
+    with Ledger.open(url) as lg:
+        ck = lg.checkpoint(checkpoint_id)
+        shutil.copy(ck["path"], dest)
+        with open(dest, "ab") as f:
+            f.write(b"private copy")
+        lg.register_checkpoint(
+            checkpoint_sha256(dest), ck["setting"], training_seed=ck["training_seed"],
+            demos_sha256=ck["demos_sha256"], weights=ck["weights"], config=ck["config"],
+            iterations=ck["iterations"], path=str(dest),
+            software_version=ck["software_version"],
+        )  # fmt: skip
+    return dest

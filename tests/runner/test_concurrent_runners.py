@@ -22,6 +22,8 @@ from mpreg.ledger.claims import Claimant, process_alive, process_start
 from mpreg.ledger.store import Ledger
 from mpreg.runner.plan import plan_schedule
 
+from .conftest import private_checkpoint
+
 runner = CliRunner()
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -122,6 +124,7 @@ def shared_study(ledger_url, study_ledger, trained_study):
     return _copy_to(ledger_url, f"sqlite:///{trained_study['template']}")
 
 
+@pytest.mark.slow
 def test_three_runners_finish_one_schedule_together(shared_study):
     """Three `mpreg run` processes at once: none crashes, every slot runs exactly once."""
     procs = [
@@ -168,6 +171,7 @@ def _children(parent: int) -> list[tuple[int, str | None]]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGINT", "SIGKILL"])
 def test_killing_a_parallel_run_ends_its_workers(study_ledger, how):
     proc = subprocess.Popen(
@@ -215,16 +219,18 @@ def test_refused_checkpoint_leaves_no_started_slot(trained_study, tmp_path, fast
         head = lg.latest_protocol()["id"]
         locked = lock(lg, load_protocol(text), amends_id=head, reason="record interruptions")
         store_schedule(lg, locked.id, locked.protocol)
-        path = plan_schedule(lg, limit=1).specs[0].checkpoint_path
-    original = Path(path).read_bytes()
-    try:
-        with open(path, "ab") as f:
-            f.write(b"tampered")
-        res = runner.invoke(app, ["run", "--workers", "2", "-q", "--limit", "1",
-                                  "--ledger", url])  # fmt: skip
-    finally:
-        Path(path).write_bytes(original)  # the checkpoint is shared by the other tests
-    assert res.exit_code == 2 and "the ledger expects" in res.stderr
+        shared = plan_schedule(lg, limit=1).specs[0]
+    shared_bytes = Path(shared.checkpoint_path).read_bytes()
+    copy = private_checkpoint(url, shared.checkpoint_id, tmp_path / "private.pt")
+    with Ledger.open(url) as lg:
+        spec = plan_schedule(lg, limit=1).specs[0]
+    assert spec.slot_id == shared.slot_id and spec.checkpoint_path == str(copy)
+    with open(copy, "ab") as f:  # the file changed after it was registered
+        f.write(b"tampered")
+    res = runner.invoke(app, ["run", "--workers", "2", "-q", "--limit", "1",
+                              "--ledger", url])  # fmt: skip
+    assert res.exit_code == 2 and f"the ledger expects {spec.checkpoint_sha256[:12]}" in res.stderr
+    assert Path(shared.checkpoint_path).read_bytes() == shared_bytes  # never touched
     with Ledger.open(url) as lg:
         assert lg.count() == 0
         assert lg.slot_start_counts(locked.id) == {} and lg.slot_claims(locked.id) == []
@@ -265,6 +271,7 @@ def nap(spec):
 """
 
 
+@pytest.mark.slow
 def test_pool_hands_out_a_trial_as_soon_as_any_worker_is_free(tmp_path, monkeypatch):
     """While a long first trial runs, the other worker goes through the short ones (results
     still in plan order), and never more trials run than there are workers."""

@@ -19,6 +19,8 @@ from mpreg.runner.plan import plan_schedule
 from mpreg.runner.session import run_plan
 from mpreg.runner.sim_trial import run_sim_trial
 
+from .conftest import private_checkpoint
+
 runner = CliRunner()
 OUTCOME = ("setting", "condition", "seed", "success", "aborted", "abort_reason",
            "executed_jerk_rms", "duration_s", "slot_id")  # fmt: skip
@@ -72,6 +74,7 @@ def test_parallel_matches_serial(study_ledger, tmp_path):
     _matches_serial(study_ledger, tmp_path, ProcessExecutor(2), limit=6)
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_without_loss_or_duplicates(study_ledger):
     cmd = [sys.executable, "-m", "mpreg.cli", "run", "--executor", "serial", "-q",
            "--ledger", study_ledger]  # fmt: skip
@@ -139,24 +142,31 @@ def test_interruption_rule_rerun(study_ledger):
         lg.mark_started([first["id"]])
         plan = plan_schedule(lg, limit=1)
         assert not plan.interrupted and plan.specs[0].slot_id == first["id"]
-        run_plan(lg, plan, SerialExecutor(), run_sim_trial)
+        summary = run_plan(lg, plan, SerialExecutor(), run_sim_trial)
         assert lg.slot_start_counts(pid)[first["id"]] == 2
+        # the rerun's trial is logged for that slot, as a trial that ran (not 'interrupted')
+        assert summary.logged == 1 and summary.interrupted_recorded == 0
+        (rec,) = lg.trials()
+        assert rec["slot_id"] == first["id"] and rec["protocol_id"] == pid
+        assert (rec["setting"], rec["condition"], rec["seed"]) == (
+            first["setting"], first["condition"], first["trial_seed"])  # fmt: skip
+        assert rec["abort_reason"] != "interrupted" and rec["duration_s"] > 0
+        assert first["id"] not in {s["id"] for s in lg.pending_slots(pid)}
+        assert lg.verify().ok
 
 
-def test_bad_checkpoint_hash_refused(study_ledger):
+def test_bad_checkpoint_hash_refused(study_ledger, tmp_path):
     with Ledger.open(study_ledger) as lg:
-        plan = plan_schedule(lg, limit=1)
-        path = plan.specs[0].checkpoint_path
-    original = open(path, "rb").read()
-    try:
-        with open(path, "ab") as f:
-            f.write(b"tampered")
-        res = runner.invoke(app, ["run", "--executor", "serial", "-q", "--limit", "1",
-                                  "--ledger", study_ledger])  # fmt: skip
-    finally:
-        with open(path, "wb") as f:  # the checkpoint is shared by the other tests
-            f.write(original)
-    assert res.exit_code == 2 and "the ledger expects" in res.stderr
+        shared = plan_schedule(lg, limit=1).specs[0]
+    copy = private_checkpoint(study_ledger, shared.checkpoint_id, tmp_path / "private.pt")
+    with Ledger.open(study_ledger) as lg:
+        spec = plan_schedule(lg, limit=1).specs[0]
+    assert spec.checkpoint_path == str(copy)  # tampered below, not the file other tests share
+    with open(copy, "ab") as f:
+        f.write(b"tampered")
+    res = runner.invoke(app, ["run", "--executor", "serial", "-q", "--limit", "1",
+                              "--ledger", study_ledger])  # fmt: skip
+    assert res.exit_code == 2 and f"the ledger expects {spec.checkpoint_sha256[:12]}" in res.stderr
     with Ledger.open(study_ledger) as lg:
         assert lg.count() == 0
 
@@ -170,6 +180,7 @@ def test_no_schedule_and_unreachable_ledger(tmp_path):
     assert res.exit_code == 2 and "no ledger at" in res.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray cluster at a time (tests/runner/test_training_ray.py)
 def test_ray_matches_serial(study_ledger, tmp_path):
     """A local Ray instance logs the same outcomes as a serial run for the same seeds."""

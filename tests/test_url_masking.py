@@ -43,6 +43,7 @@ def _mpreg(*args: str, cwd: Path):
     return res
 
 
+@pytest.mark.slow
 @pytest.mark.postgres
 def test_no_output_file_or_error_holds_the_password(tmp_path):
     if not PG_URL:

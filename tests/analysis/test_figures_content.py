@@ -145,6 +145,7 @@ def test_original_rows_in_words_one_sided_bound_and_between_studies(v3):
     assert "one-sided bound" in caption
 
 
+@pytest.mark.slow
 def test_html_verdict_first_caption_once_figures_after_tables(v3, tmp_path):
     doc, _ = v3
     R.write(doc, tmp_path)

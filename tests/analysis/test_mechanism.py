@@ -92,6 +92,7 @@ def test_a_metric_unrelated_to_success_mediates_nothing():
     print("case (b)", m["acme"])
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:cov_type not fully supported")
 def test_the_wrapper_equals_a_direct_statsmodels_mediation_call():
     metric, success, treated, groups, conds = dataset(seed=13)
@@ -154,6 +155,7 @@ def test_insufficient_data_gives_reasons_not_exceptions():
     assert m["n_trials"] == int((conds != 2).sum())
 
 
+@pytest.mark.slow
 def test_report_has_the_mechanism_section(ledger_path, tmp_path):
     ds = C.from_ledger(f"sqlite:///{ledger_path}")
     try:

@@ -124,6 +124,7 @@ def replication(tmp_path_factory):
     return st
 
 
+@pytest.mark.slow
 def test_report_puts_the_original_beside_the_replication(replication, tmp_path):
     from mpreg.analysis import counts as C
     from mpreg.analysis import figures as F
@@ -172,6 +173,7 @@ def test_report_puts_the_original_beside_the_replication(replication, tmp_path):
     assert csv[0].startswith("name,role,treatment") and len(csv) == 6
 
 
+@pytest.mark.slow
 def test_original_figure_bytes_are_identical_across_runs(replication, tmp_path):
     import subprocess
 

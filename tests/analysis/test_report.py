@@ -206,6 +206,7 @@ def test_ledger_report_applies_and_lists_corrections(ledger_path, tmp_path):
     assert "Corrections" in (out / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_report_files_are_byte_identical_across_runs(ledger_path, tmp_path):
     """Two `mpreg report` processes over the same ledger write the same bytes (a reviewer's
     rerun can be compared with `cmp`): no dates, no per-process SVG id salt."""

@@ -21,8 +21,9 @@ from typer.testing import CliRunner
 from mpreg.cli.main import app
 
 CHROMIUM = "/usr/bin/chromium"
-# one chromium at a time under pytest-xdist (`make test`): the browser tests share one worker
-pytestmark = pytest.mark.xdist_group("chromium")
+# one chromium at a time under pytest-xdist (`make test`): the browser tests share one worker;
+# `make test-fast` leaves them out (slow: a browser start per module)
+pytestmark = [pytest.mark.xdist_group("chromium"), pytest.mark.slow]
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 LOCAL_SCHEMES = {"file", "data", "about", "blob"}

@@ -13,8 +13,9 @@ from typer.testing import CliRunner
 from mpreg.cli.main import app
 
 CHROMIUM = "/usr/bin/chromium"
-# one chromium at a time under pytest-xdist (`make test`): the browser tests share one worker
-pytestmark = pytest.mark.xdist_group("chromium")
+# one chromium at a time under pytest-xdist (`make test`): the browser tests share one worker;
+# `make test-fast` leaves them out (slow: a browser start per module)
+pytestmark = [pytest.mark.xdist_group("chromium"), pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[2]
 
 LAYOUT_JS = """() => {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from mpreg.cli.main import app
@@ -19,6 +20,7 @@ def ok(*args: str):
     return res
 
 
+@pytest.mark.slow
 def test_step_by_step(tmp_path):
     url = f"sqlite:///{tmp_path / 'study.db'}"
     ok("ledger", "init", "--ledger", url)

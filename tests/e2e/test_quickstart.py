@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from mpreg.cli.main import app
@@ -15,6 +16,7 @@ from mpreg.runner.evaluate import evaluate_checkpoint
 runner = CliRunner()
 
 
+@pytest.mark.slow
 def test_quickstart_end_to_end(tmp_path):
     out = tmp_path / "qs"
     res = runner.invoke(

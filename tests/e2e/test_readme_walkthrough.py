@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from mpreg.cli.main import app
@@ -32,6 +33,7 @@ def walkthrough_commands(readme: str) -> list[str]:
     return [ln for b in blocks for ln in b.splitlines() if ln.strip() and not ln.startswith("#")]
 
 
+@pytest.mark.slow
 def test_readme_walkthrough_runs_as_written(tmp_path):
     lines = walkthrough_commands((ROOT / "README.md").read_text())
     protocol_lines = [i for i, ln in enumerate(lines) if ln.split("#")[0].strip() == FULL]

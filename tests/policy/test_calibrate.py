@@ -17,6 +17,7 @@ def pilot(demos, tmp_path_factory):
     return train(preset("smoke", iterations=30), demos, out, "neither", 0, progress=False)
 
 
+@pytest.mark.slow
 def test_pilot_terms_are_measured_and_reproducible(pilot, demos):
     a = pilot_terms(pilot.checkpoint, demos, batches=4, batch_size=32, seed=1)
     b = pilot_terms(pilot.checkpoint, demos, batches=4, batch_size=32, seed=1)

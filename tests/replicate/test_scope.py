@@ -174,6 +174,7 @@ def test_a_ledger_without_protocol_analyses_every_trial(tmp_path, make_trial):
     assert "Analysed: every trial in the ledger (3)." in R.markdown(doc)
 
 
+@pytest.mark.slow
 def test_cli_report_says_what_it_left_out(study, tmp_path):
     study.append(study.records(COUNTS))
     _free_trial(study)

@@ -26,6 +26,7 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+@pytest.mark.slow
 def test_archive_reproduces_the_study_and_refuses_any_edit(study_ledger, tmp_path):
     url = study_ledger
     res = runner.invoke(app, ["run", "--executor", "serial", "-q", "--ledger", url])

@@ -65,6 +65,7 @@ def _rows(url: str) -> list[dict]:
     return rows
 
 
+@pytest.mark.slow
 def test_foreign_policy_trials_are_logged_like_mpregs(
     study_ledger, trained_study, foreign_checkpoint, tmp_path
 ):

@@ -218,6 +218,7 @@ def test_image_policies_see_the_wrist_camera_through_the_capture_interface():
 
 
 # ---------------------------------------------------------------------- equivalence
+@pytest.mark.slow
 def test_scripted_policy_gives_identical_outcomes_on_both_paths():
     """The same deterministic policy and env seeds: sim runner and real path on the
     simulator agree trial by trial (success, abort, reason, phase)."""

@@ -82,6 +82,7 @@ def test_claims_are_exclusive_and_die_with_their_trainer(ledger_url):
     ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_three_trainers_finish_one_protocol_together(ledger_url, demos, tmp_path):
     """Three `mpreg train --locked` processes at once (SQLite: one machine; PostgreSQL: as
     on several): every (setting, seed) trained and registered exactly once."""
@@ -105,6 +106,7 @@ def test_three_trainers_finish_one_protocol_together(ledger_url, demos, tmp_path
     assert set(printed) == ids  # each prints what is registered when it ends
 
 
+@pytest.mark.slow
 def test_killed_trainer_loses_nothing_and_the_next_resumes_it(ledger_url, demos, tmp_path):
     pid = _locked(ledger_url)
     out = tmp_path / "ck"

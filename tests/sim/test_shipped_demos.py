@@ -72,6 +72,7 @@ def test_shipped_dataset_is_what_its_manifest_says(shipped):
     assert shipped_for_recipe(15, 0, disturbance=1.0).name == "seen-recovery-n15-seed0"
 
 
+@pytest.mark.slow
 def test_recording_reproduces_the_shipped_dataset(shipped, recorded):
     """Same CPU family and versions as the manifest: bit for bit; elsewhere: within tolerance."""
     stdout, stderr, ds = recorded

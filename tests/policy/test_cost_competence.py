@@ -7,8 +7,6 @@ import importlib.util
 import json
 from pathlib import Path
 
-import pytest
-
 from mpreg.data import data_path
 from mpreg.policy.checkpoint import read_checkpoint
 from mpreg.policy.config import preset
@@ -45,7 +43,6 @@ def test_newcombe_matches_the_published_examples():
     assert [round(x, 4) for x in nc(9, 10, 3, 10)] == [0.6, 0.1705, 0.809]
 
 
-@pytest.mark.slow
 def test_curve_and_ensemble_comparison_at_smoke_size(tmp_path, capsys):
     shipped = data_path("demos")
     demos = next(p.parent for p in sorted(Path(shipped).glob("*/manifest.json")))

@@ -5,11 +5,20 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from mpreg.cli.common import DEFAULT_LEDGER, LedgerOpt, emit_json, fail, note
+from mpreg.cli.common import (
+    DEFAULT_FORMAT,
+    DEFAULT_LEDGER,
+    Format,
+    FormatOpt,
+    LedgerOpt,
+    emit_output,
+    fail,
+    note,
+)
 
 
 def rehearse(
@@ -43,12 +52,13 @@ def rehearse(
     compare_sim: Annotated[
         bool, typer.Option(help="Also run the sim runner on the same slots and compare.")
     ] = True,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Rehearse a robot day: the first block through the real path against the simulator."""
     import math
 
-    from mpreg.runner.rehearsal import format_summary, rehearse
+    from mpreg.runner.rehearsal import rehearse
     from mpreg.runner.session import SessionInterrupted, stop_notice
 
     url = out if "://" in out else f"sqlite:///{out}"
@@ -84,9 +94,7 @@ def rehearse(
             if p is not None:
                 p.unlink(missing_ok=True)
         raise
-    for line in format_summary(res.summary):
-        note(line)
-    emit_json({"ledger": res.ledger_url, "block": res.block, **res.summary})
+    emit_summary(fmt, {"ledger": res.ledger_url, "block": res.block, **res.summary})
     stopped = stop_notice(res.run)
     if stopped is not None:  # as `mpreg run` stops; the scratch ledger keeps what was logged
         note(
@@ -96,6 +104,21 @@ def rehearse(
         sys.exit(stopped[0])
     if not res.passed:
         sys.exit(1)
+
+
+def emit_summary(fmt: Format, doc: dict[str, Any]) -> None:
+    """The rehearsal's summary: as a table, its pass/fail lines (blinding codes only when
+    blinded) and the scratch ledger on stdout; as JSON the whole summary, as CSV one row, with
+    the pass/fail lines on stderr for the person watching."""
+    from mpreg.runner.rehearsal import format_summary
+
+    lines = format_summary(doc)
+    if Format(fmt) is Format.table:
+        typer.echo("\n".join([*lines, f"  rehearsal ledger {doc['ledger']}, block {doc['block']}"]))
+        return
+    for line in lines:
+        note(line)
+    emit_output(fmt, doc, [doc])
 
 
 def register(app: typer.Typer) -> None:

@@ -295,7 +295,7 @@ def test_check_treats_rehearsal_trials_as_outside_the_protocol(tmp_path):
         assert any(d.kind == "missing_trials" for d in check(lg))
 
 
-def test_rehearse_command_runs_the_first_block_in_a_scratch_ledger(trained_study, tmp_path):
+def test_rehearse_command_runs_the_first_block_in_a_scratch_ledger(trained_study, tmp_path, capsys):
     study = tmp_path / "study.db"
     shutil.copy(trained_study["template"], study)
     study_url = f"sqlite:///{study}"
@@ -309,8 +309,9 @@ def test_rehearse_command_runs_the_first_block_in_a_scratch_ledger(trained_study
     scratch = tmp_path / "rehearsal.db"
     res = CliRunner().invoke(
         app,
-        ["rehearse", "--ledger", study_url, "--out", str(scratch), "--no-paced", "--limit", "2"],
-    )
+        ["rehearse", "--ledger", study_url, "--out", str(scratch), "--no-paced", "--limit", "2",
+         "-f", "json"],
+    )  # fmt: skip
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
     assert summary["passed"] and summary["trials"] == 2 and summary["block"] == first_block
@@ -319,6 +320,17 @@ def test_rehearse_command_runs_the_first_block_in_a_scratch_ledger(trained_study
     assert "PASS" in shown and "[scripted operator]" in shown
     for name, label in SETTINGS.items():  # blinded as on the robot
         assert f"setting {name}" not in shown and label.lower() not in shown.lower()
+    # the default output, a table: the same pass/fail lines on stdout, none on stderr
+    from mpreg.cli.common import DEFAULT_FORMAT
+    from mpreg.cli.rehearse_cmd import emit_summary
+
+    capsys.readouterr()
+    emit_summary(DEFAULT_FORMAT, summary)
+    table = capsys.readouterr()
+    assert table.err == "" and table.out.startswith("rehearsal against the AUBO simulator: PASS")
+    *lines, last = table.out.splitlines()
+    assert lines == [ln for ln in shown.splitlines() if ln in set(lines)]  # as on stderr
+    assert last == f"  rehearsal ledger {summary['ledger']}, block {first_block}"
     with Ledger.open(study_url) as lg:
         assert lg.count() == 0  # the study ledger is only read
     with Ledger.open(f"sqlite:///{scratch}") as lg:
@@ -398,7 +410,7 @@ def test_a_signal_stops_the_rehearsal_like_the_study_runner(
     scratch = tmp_path / "rehearsal.db"
     study = study_ledger
     res = CliRunner().invoke(app, ["rehearse", "--ledger", study, "--out", str(scratch),
-                                   "--no-paced", "--limit", "4"])  # fmt: skip
+                                   "--no-paced", "--limit", "4", "-f", "json"])  # fmt: skip
     assert res.exit_code == code, res.output
     assert message in res.stderr and "Traceback" not in res.output
     summary = json.loads(res.stdout)

@@ -335,7 +335,9 @@ def study_status(ledger: Any) -> dict[str, Any]:
         len(protocol.settings) * len(protocol.condition_names) * protocol.design.trials_per_cell
     )
     if registered < len(rows):
-        step = "train what is missing: mpreg train --locked --demos DIR --ledger URL"
+        from mpreg.runner.plan import train_hint  # --demos only where mpreg lacks the pin
+
+        step = f"train what is missing: {train_hint(protocol)}"
     elif not slots:
         step = "store the schedule: mpreg replicate schedule --ledger URL"
     elif pending:

@@ -67,7 +67,6 @@ def export_archive(url: str, path: str | Path, created_at: str | None = None) ->
     import sqlite3
     from datetime import UTC, datetime
 
-    from mpreg.ledger.engine import sqlite_path
     from mpreg.ledger.store import Ledger
     from mpreg.ledger.version import library_versions
 
@@ -80,13 +79,13 @@ def export_archive(url: str, path: str | Path, created_at: str | None = None) ->
         res = lg.verify()
         if not res.ok:
             raise ArchiveError(
-                f"ledger {display_url(lg.url)} does not verify ({res.message}); not archived"
+                f"ledger {lg.shown_url} does not verify ({res.message}); not archived"
             )
         heads = lg.head_lines()
         schema = lg.meta().get("schema_version")
-        source = display_url(lg.url)
+        source = lg.shown_url
         db = Path(tmp) / "ledger.db"
-        src = sqlite_path(lg.url)
+        src = lg.location.path  # the URL as this open parsed it
         if src is None:  # PostgreSQL: every row of every table into a fresh SQLite ledger
             _copy_into_sqlite(lg, db)
             conn_dst = sqlite3.connect(db)

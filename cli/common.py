@@ -20,7 +20,7 @@ DEFAULT_LEDGER = DEFAULT_URL  # the one default of every command's --ledger
 
 def _ledger_env_set(value: str | None) -> None:
     """Refuse a set but empty $MPREG_LEDGER (click reads it as unset: the default file), as
-    ``--ledger ''`` is refused (``ledger.engine.resolve_url``)."""
+    ``--ledger ''`` is refused (``ledger.url.resolve_url``)."""
     import os
 
     env = os.environ.get(LEDGER_ENV)

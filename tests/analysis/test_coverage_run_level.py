@@ -14,7 +14,8 @@ the time (the issue's band)?
   band; it covers about 0.76 (five setting means estimated from 15 runs make the profile too
   narrow, as ML variance components are); the test pins the measured coverage so that a fixed
   method has to change it, and docs/analysis.md reports it. A Cox-Reid adjusted profile (the
-  candidate fix, computed here only) covers 0.94-0.95 on the same studies.
+  candidate fix, computed here only) covers 0.94-0.95 on the same studies, and the ANOVA
+  estimate's F interval (analysis/icc.py) 0.950-0.951 on studies of the same shape.
 
 Fixed seeds. The binomial SE of a coverage of 0.95 over 2 000 studies is 0.005.
 """
@@ -28,6 +29,7 @@ import pytest
 from scipy.special import betaln, digamma, gammaln
 from scipy.stats import chi2
 
+from mpreg.analysis.icc import binary_icc
 from mpreg.analysis.icc_ml import icc_ml
 from mpreg.analysis.replication import between_runs, tost_runs
 
@@ -142,6 +144,21 @@ def test_ml_icc_interval_undercovers_at_study_v3s_shape(rho):
     coverage = float(_icc_covers(k, rho).mean())
     assert 0.70 <= coverage <= 0.82, coverage
     assert coverage < BAND[0]
+
+
+@pytest.mark.parametrize("rho", [0.033, 0.1])
+def test_anova_icc_interval_covers_at_study_v3s_shape(rho):
+    """The report's other ICC, the ANOVA estimate's F interval (analysis/icc.py), on studies of
+    the same shape: in the band (measured 0.950 and 0.951), so it is the one to read for rho's
+    uncertainty until the ML interval is fixed."""
+    rng = np.random.default_rng(int(rho * 1e4) + 3)
+    k = _runs(rng, V3_RATES, rho, S)
+    hits = []
+    for study in k:
+        r = binary_icc({f"s{g}": [(int(x), PER_RUN) for x in ks] for g, ks in enumerate(study)})
+        hits.append(r["low"] <= rho <= r["high"])
+    coverage = float(np.mean(hits))
+    assert BAND[0] <= coverage <= BAND[1], coverage
 
 
 @pytest.mark.parametrize("rho", [0.033, 0.1])

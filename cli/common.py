@@ -91,6 +91,29 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
+def cell_text(value: Any) -> str:
+    """A value as one table cell: as ``_cell``, and a list's or dict's items each so (numbers
+    to 6 significant digits), so a drawn vector stays readable in a terminal."""
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(cell_text(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {cell_text(v)}" for k, v in value.items()) + "}"
+    return _cell(value)
+
+
+def print_fields(fields: dict[str, Any], title: str | None = None) -> None:
+    """One record on stdout: a field / value table where it fits the terminal, otherwise
+    one ``field  value`` line each (long values wrapped at spaces), never a value cut."""
+    from rich.console import Console
+
+    rows = [[k, cell_text(v)] for k, v in fields.items()]
+    width = Console(soft_wrap=True).width
+    if sum(_longest_words(["field", "value"], rows)) + 7 <= width:
+        print_table(["field", "value"], rows, title)
+    else:
+        _print_records(list(fields), [[v for _, v in rows]], title, width, blocks=False)
+
+
 def emit_rows(
     rows: Sequence[dict[str, Any]],
     fmt: Format | str,
@@ -165,20 +188,27 @@ def _longest_words(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> lis
 
 
 def _print_records(
-    columns: Sequence[str], rows: Sequence[Sequence[str]], title: str | None, width: int
+    columns: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    title: str | None,
+    width: int,
+    blocks: bool = True,
 ) -> None:
-    """Rows as blocks of ``column  value`` lines (the narrow layout of ``print_table``)."""
+    """Rows as blocks of ``column  value`` lines (the narrow layout of ``print_table``);
+    ``blocks=False``: one record, its lines under the title alone, a long word (a hash, a
+    path) kept whole on its line."""
     import textwrap
 
     key = max((len(c) for c in columns), default=0)
     room = max(20, width - key - 2)
     out = []
     if title:
-        out.append(f"{title} ({len(columns)} columns: one block per row)")
+        out.append(f"{title} ({len(columns)} columns: one block per row)" if blocks else title)
     for i, r in enumerate(rows, start=1):
-        out.append(f"-- row {i} --")
+        if blocks:
+            out.append(f"-- row {i} --")
         for c, v in zip(columns, r, strict=False):
-            lines = textwrap.wrap(v, room, break_long_words=True) or [""]
+            lines = textwrap.wrap(v, room, break_long_words=blocks) or [""]
             out.append(f"{c:<{key}}  {lines[0]}".rstrip())
             out.extend(f"{'':<{key}}  {ln}" for ln in lines[1:])
     if not rows:

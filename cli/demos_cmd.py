@@ -13,8 +13,8 @@ from mpreg.cli.common import (
     FormatOpt,
     QuietOpt,
     emit_output,
-    emit_rows,
     note,
+    print_fields,
 )
 
 demos_app = App(help="Scripted demonstrations in the MuJoCo stand-in cell.")
@@ -94,13 +94,7 @@ def info(
         "disturbance_level": (ds.meta.get("disturbance") or {}).get("level"),
         "software": ds.meta.get("software"),
     }
-    fields = [{"field": k, "value": v} for k, v in doc.items()]
-    emit_output(
-        fmt,
-        doc,
-        [doc],
-        table=lambda: emit_rows(fields, "table", ["field", "value"], title=str(directory)),
-    )
+    emit_output(fmt, doc, [doc], table=lambda: print_fields(doc, title=str(directory)))
 
 
 def register(app: typer.Typer) -> None:

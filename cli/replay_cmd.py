@@ -12,9 +12,9 @@ from mpreg.cli.common import (
     DEFAULT_LEDGER,
     FormatOpt,
     LedgerOpt,
+    cell_text,
     emit_output,
     emit_rows,
-    flat_value,
     note,
 )
 
@@ -83,7 +83,7 @@ def _table(doc: dict[str, Any]) -> None:
     pairs += [(k, v, (replayed.get("metrics") or {}).get(k)) for k, v in logged["metrics"].items()]
     drawn = replayed.get("realised") or {}
     pairs += [(f"drawn {k}", v, drawn.get(k)) for k, v in (logged.get("realised") or {}).items()]
-    rows = [{"field": k, "logged": flat_value(a), "replayed": flat_value(b),
+    rows = [{"field": k, "logged": cell_text(a), "replayed": cell_text(b),
              "differs": "yes" if k in differing else ""} for k, a, b in pairs]  # fmt: skip
     verdict = "reproduced" if doc["reproduced"] else "NOT reproduced"
     emit_rows(rows, "table", ["field", "logged", "replayed", "differs"],

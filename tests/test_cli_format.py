@@ -153,3 +153,23 @@ def test_run_with_nothing_to_run_prints_in_every_format(tmp_path):
     assert tb.exit_code == 0, tb.output
     assert tb.stdout == f"logged 0 trials; head {head}\n"  # data only: the notes are on stderr
     assert "nothing to run" in tb.stderr
+
+
+@pytest.mark.parametrize("columns", ["200", "60"])
+def test_one_record_prints_as_fields_with_every_value_whole(monkeypatch, capsys, columns):
+    """`demos info`'s table: a field / value table where it fits, else one `field  value` line
+    each; a hash or path is never split and numbers in a list read as in any cell."""
+    from mpreg.cli.common import print_fields
+
+    monkeypatch.setenv("COLUMNS", columns)
+    sha = "ab" * 32
+    print_fields({"dataset_sha256": sha, "n_episodes": 15, "key_dir": [0.123456789, -1.0],
+                  "missing": None}, title="data/demos/x")  # fmt: skip
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].strip() == "data/demos/x" and sum(sha in ln for ln in out) == 1
+    assert any("[0.123457, -1]" in ln for ln in out)
+    if columns == "200":
+        assert any("field" in ln and "value" in ln for ln in out[1:4])
+    else:
+        assert out[1:] == [f"dataset_sha256  {sha}", "n_episodes      15",
+                           "key_dir         [0.123457, -1]", "missing"]  # fmt: skip

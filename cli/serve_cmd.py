@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from mpreg.cli.common import DEFAULT_LEDGER, LedgerOpt, note
+from mpreg.cli.common import (
+    DEFAULT_FORMAT,
+    DEFAULT_LEDGER,
+    FormatOpt,
+    LedgerOpt,
+    emit_output,
+    note,
+    print_fields,
+)
 
 
 def serve(
@@ -43,6 +50,7 @@ def serve(
             dir_okay=False,
         ),
     ] = None,
+    fmt: FormatOpt = DEFAULT_FORMAT,
     ledger: LedgerOpt = DEFAULT_LEDGER,
 ) -> None:
     """Browse a SQLite ledger in Datasette (immutable, read-only): every table and column
@@ -67,10 +75,9 @@ def serve(
         for line in served.notes:
             note(line)
         url = f"http://{host}:{port}/"
-        typer.echo(json.dumps({"url": url, "database": served.db_name,
-                               "blinded": served.blinded,
-                               "report": f"{url}report/report.html" if served.report_dir
-                               else None}), nl=True)  # fmt: skip
+        doc = {"url": url, "database": served.db_name, "blinded": served.blinded,
+               "report": f"{url}report/report.html" if served.report_dir else None}  # fmt: skip
+        emit_output(fmt, doc, [doc], table=lambda: print_fields(doc, title="serving"))
         note(f"serving {served.db_name} at {url} (Ctrl-C stops)")
         run_server(served, host, port)
 

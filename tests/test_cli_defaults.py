@@ -68,8 +68,8 @@ def test_every_format_option_has_the_one_default():
             assert "-f" in p.opts, path
             assert getattr(p.default, "value", p.default) == DEFAULT_FORMAT.value, (path, p.default)
     # the three that printed JSON by default take the one default now, with the others
-    assert {"run", "replay", "demos info", "report", "ledger trials", "quickstart"} <= seen
-    assert len(seen) >= 17
+    assert {"run", "replay", "demos info", "rehearse", "serve", "report", "quickstart"} <= seen
+    assert len(seen) >= 19
     given = {  # the default is spelled once, in cli/common.py: each command names it
         (f.name, d)
         for f in sorted(CLI_DIR.glob("*.py"))

@@ -164,3 +164,38 @@ def test_a_newer_schemas_table_is_marked_and_left_out_while_blinded(running_stud
     tables = sqlite3.connect(blind.db_path).execute(
         "SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()  # fmt: skip
     assert ("future_outcomes",) not in tables and ("trials",) in tables
+
+
+def test_serve_says_where_it_serves_in_the_one_format(finished_study):
+    """`mpreg serve` prints where it serves as every command prints data: a table by default
+    (`--format json` for a script), the notes on stderr; then it serves until stopped."""
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "mpreg.cli", "serve", "--no-report", "--port", str(port),
+           "--ledger", finished_study]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.3)
+    finally:
+        proc.terminate()
+        out, err = proc.communicate(timeout=30)
+    url = f"http://127.0.0.1:{port}/"
+    assert out.splitlines()[0] == "serving" and not out.lstrip().startswith("{"), out
+    rows = {ln.split("│")[1].strip(): ln.split("│")[2].strip()
+            for ln in out.splitlines() if ln.count("│") == 3}  # fmt: skip
+    assert rows == {"url": url, "database": "finished", "blinded": "False", "report": ""}, out
+    assert f"serving finished at {url}" in err

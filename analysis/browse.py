@@ -416,8 +416,12 @@ def run_server(served: Served, host: str = "127.0.0.1", port: int = 8001) -> Non
     """Serve until interrupted (uvicorn, as `datasette serve` does)."""
     import asyncio
 
+    import rich
     import uvicorn
 
+    # Datasette prints the traceback of every request error (bad SQL, a missing table) on
+    # rich's global console, stdout: send that console to stderr, so stdout stays data.
+    rich.reconfigure(stderr=True)
     ds = datasette_app(served)
     asyncio.run(ds.invoke_startup())
     uvicorn.run(ds.app(), host=host, port=port, log_level="warning", lifespan="on")

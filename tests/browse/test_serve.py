@@ -173,6 +173,7 @@ def test_serve_says_where_it_serves_in_the_one_format(finished_study):
     import subprocess
     import sys
     import time
+    import urllib.error
     import urllib.request
 
     with socket.socket() as s:
@@ -190,11 +191,15 @@ def test_serve_says_where_it_serves_in_the_one_format(finished_study):
                         break
             except OSError:
                 time.sleep(0.3)
+        with pytest.raises(urllib.error.HTTPError) as bad:  # a user's bad SQL in the browser
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/finished?sql=selec+1", timeout=10)
+        assert bad.value.code == 400
     finally:
         proc.terminate()
         out, err = proc.communicate(timeout=30)
     url = f"http://127.0.0.1:{port}/"
     assert out.splitlines()[0] == "serving" and not out.lstrip().startswith("{"), out
+    assert "Traceback" not in out  # Datasette's report of the bad SQL is not data: stderr
     rows = {ln.split("│")[1].strip(): ln.split("│")[2].strip()
             for ln in out.splitlines() if ln.count("│") == 3}  # fmt: skip
     assert rows == {"url": url, "database": "finished", "blinded": "False", "report": ""}, out

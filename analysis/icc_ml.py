@@ -4,10 +4,16 @@ Each run r of setting s has success probability p_r ~ Beta with mean mu_s and in
 correlation rho = 1 / (a + b + 1) shared by every setting; its successes are binomial given
 p_r, so k_r ~ BetaBinomial(n_r, mu_s, rho) (Williams 1975; Ridout, Demétrio & Firth 1999,
 Biometrics 55:137-148, who compare it with the ANOVA estimator in analysis/icc.py). rho is
-estimated by maximising the likelihood over (mu_s, rho); the interval is the profile
-likelihood interval {rho : 2 (l_max - l_p(rho)) <= chi2_1(confidence)}, where l_p maximises
-each setting's mu separately (the likelihood separates given rho). At rho = 0 the model is
-binomial; an estimate on that boundary is reported as 0 with the interval's lower end 0.
+estimated by maximising the likelihood over (mu_s, rho) (the point estimate: plain ML). The
+interval is the Cox-Reid adjusted profile likelihood interval (Cox & Reid 1987, JRSS B
+49:1-39) {rho : 2 (l_A_max - l_A(rho)) <= chi2_1(confidence)}, where
+l_A(rho) = l_p(rho) - 1/2 sum_s log I_s(mu_s(rho), rho), l_p maximises each setting's mu
+separately (the likelihood separates given rho) and I_s = R n / (mu (1 - mu) (1 + (n - 1) rho))
+is the expected (quasi-likelihood) information of setting s's mean over its R runs of n trials
+(sum_r n_r for unequal n). The plain profile interval undercovers badly with 15 runs and five
+estimated means (0.76 at study v3's shape, tests/analysis/test_coverage_run_level.py); the
+adjusted one covers 0.93-0.97. At rho = 0 the model is binomial; an ML estimate on that
+boundary is reported as 0, and the interval's lower end is 0 when l_A(0) is within the cut.
 With 15 runs the ML and ANOVA estimates can differ by a factor of 2; both are reported.
 """
 
@@ -21,7 +27,8 @@ import numpy as np
 
 METHOD = (
     "beta-binomial maximum likelihood over the runs' counts (a mean per setting, one rho), "
-    "profile-likelihood interval (Williams 1975; Ridout, Demetrio & Firth 1999)"
+    "Cox-Reid adjusted profile-likelihood interval (Williams 1975; Ridout, Demetrio & Firth "
+    "1999; Cox & Reid 1987)"
 )
 RHO_MIN = 1e-7
 
@@ -40,8 +47,11 @@ def _ll(k: np.ndarray, n: np.ndarray, mu: float, rho: float, const: Any = None) 
     return float(np.sum(const + betaln(k + a, n - k + b) - betaln(a, b)))
 
 
-def _profile(groups: Sequence[tuple[np.ndarray, np.ndarray]], rho: float) -> float:
-    """l_p(rho): each setting's mean maximised for this rho."""
+def _profile(
+    groups: Sequence[tuple[np.ndarray, np.ndarray]], rho: float, adjusted: bool = False
+) -> float:
+    """l_p(rho): each setting's mean maximised for this rho; ``adjusted``: the Cox-Reid
+    l_A(rho), less half the log expected information of each setting's mean at its maximum."""
     from scipy.optimize import minimize_scalar
 
     total = 0.0
@@ -54,12 +64,31 @@ def _profile(groups: Sequence[tuple[np.ndarray, np.ndarray]], rho: float) -> flo
             bracket=(math.log(pooled / (1 - pooled)) - 0.5, math.log(pooled / (1 - pooled)) + 0.5),
         )
         total += -float(res.fun)
+        if adjusted:
+            mu = 1 / (1 + math.exp(-float(res.x)))
+            info = float(np.sum(n / (1 + (n - 1) * max(rho, 0.0)))) / (mu * (1 - mu))
+            total -= 0.5 * math.log(info)
     return total
+
+
+def _max_over_rho(groups: Sequence[tuple[np.ndarray, np.ndarray]], adjusted: bool) -> float:
+    """logit(rho) maximising l_p (or l_A): a grid on [-12, 3], then a bounded search."""
+    from scipy.optimize import minimize_scalar
+
+    def neg(z: float) -> float:
+        return -_profile(groups, 1 / (1 + math.exp(-z)), adjusted)
+
+    grid = np.linspace(-12, 3, 16)
+    vals = [neg(z) for z in grid]
+    i = int(np.argmin(vals))
+    lo_z, hi_z = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    res = minimize_scalar(neg, bounds=(lo_z, hi_z), method="bounded", options={"xatol": 1e-6})
+    return float(res.x)
 
 
 def icc_ml(runs: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> dict[str, Any]:
     """rho by beta-binomial ML over the runs (rows with setting, successes, trials)."""
-    from scipy.optimize import brentq, minimize_scalar
+    from scipy.optimize import brentq
     from scipy.stats import chi2
 
     by: dict[str, list[tuple[int, int]]] = {}
@@ -85,29 +114,28 @@ def icc_ml(runs: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> dict[
         out["reason"] = "every trial had the same outcome"
         return out
 
-    def neg(z: float) -> float:
-        return -_profile(groups, 1 / (1 + math.exp(-z)))
-
-    grid = np.linspace(-12, 3, 16)
-    vals = [neg(z) for z in grid]
-    i = int(np.argmin(vals))
-    lo_z, hi_z = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    res = minimize_scalar(neg, bounds=(lo_z, hi_z), method="bounded", options={"xatol": 1e-6})
-    z_hat, l_max = float(res.x), -float(res.fun)
+    z_hat = _max_over_rho(groups, adjusted=False)
+    l_max = _profile(groups, 1 / (1 + math.exp(-z_hat)))
     l0 = _profile(groups, 0.0)
     if l0 >= l_max - 1e-9:  # the binomial (rho = 0) fits at least as well: boundary estimate
         z_hat, l_max = -math.inf, l0
+    rho_hat = 0.0 if z_hat == -math.inf else 1 / (1 + math.exp(-z_hat))
+    # the interval: Cox-Reid adjusted profile (continuous at rho = 0, so l_A(0) is its value
+    # on the boundary)
+    za = _max_over_rho(groups, adjusted=True)
+    la_max = _profile(groups, 1 / (1 + math.exp(-za)), adjusted=True)
+    la0 = _profile(groups, 0.0, adjusted=True)
+    if la0 >= la_max - 1e-9:
+        za, la_max = -12.0, la0
     cut = float(chi2.ppf(confidence, 1)) / 2
 
     def gap(z: float) -> float:
-        return l_max - _profile(groups, 1 / (1 + math.exp(-z))) - cut
+        return la_max - _profile(groups, 1 / (1 + math.exp(-z)), adjusted=True) - cut
 
-    rho_hat = 0.0 if z_hat == -math.inf else 1 / (1 + math.exp(-z_hat))
-    start = z_hat if z_hat != -math.inf else -12.0
     low = 0.0
-    if z_hat != -math.inf and l_max - l0 > cut:
-        low = 1 / (1 + math.exp(-brentq(gap, -16.0, start, xtol=1e-8)))
-    high_z = start
+    if la_max - la0 > cut:
+        low = 1 / (1 + math.exp(-brentq(gap, -16.0, za, xtol=1e-8)))
+    high_z = za
     while gap(high_z + 1.0) < 0 and high_z < 12:
         high_z += 1.0
     high = 1.0 if high_z >= 12 else 1 / (1 + math.exp(-brentq(gap, high_z, high_z + 1.0)))
@@ -118,6 +146,7 @@ def icc_ml(runs: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> dict[
             "low": low,
             "high": high,
             "loglik": l_max,
+            "loglik_adjusted": la_max,
             "runs": int(sum(len(k) for k, _ in groups)),
             "settings": len(groups),
             "confidence": confidence,

@@ -10,12 +10,12 @@ the time (the issue's band)?
   interval on run rates and the original's Newcombe interval), against an original of 80
   trials per arm: conservative, at or just above the band (measured 0.971 and 0.975); the test
   pins that (>= 0.95, <= 0.98) and docs/analysis.md says the band is not met.
-* the ML ICC's profile-likelihood interval (``analysis/icc_ml.py``): it does NOT reach the
-  band; it covers about 0.76 (five setting means estimated from 15 runs make the profile too
-  narrow, as ML variance components are); the test pins the measured coverage so that a fixed
-  method has to change it, and docs/analysis.md reports it. A Cox-Reid adjusted profile (the
-  candidate fix, computed here only) covers 0.94-0.95 on the same studies, and the ANOVA
-  estimate's F interval (analysis/icc.py) 0.950-0.951 on studies of the same shape.
+* the ML ICC's interval (``analysis/icc_ml.py``): the Cox-Reid adjusted profile-likelihood
+  interval, in the band (measured 0.952 at ICC 0.033, 0.941 at 0.1). The plain profile
+  interval it replaced covers only about 0.76 (five setting means estimated from 15 runs make
+  the profile too sharp, as ML variance components are); pinned below as the reason. The
+  ANOVA estimate's F interval (analysis/icc.py) covers 0.950-0.951 on studies of the same
+  shape.
 
 Fixed seeds. The binomial SE of a coverage of 0.95 over 2 000 studies is 0.005.
 """
@@ -106,8 +106,8 @@ def _l_max(k: np.ndarray, n: float, adjusted: bool = False) -> np.ndarray:
 def _icc_covers(k: np.ndarray, rho: float, confidence: float = 0.95,
                 adjusted: bool = False) -> np.ndarray:  # fmt: skip
     """Whether the profile-likelihood interval {rho: 2 (l_max - l_p(rho)) <= chi2_1} holds the
-    true rho, per study (the interval icc_ml finds by root-finding on that inequality);
-    ``adjusted``: the same with the Cox-Reid adjusted profile (not what icc_ml does)."""
+    true rho, per study; ``adjusted``: the same with the Cox-Reid adjusted profile l_A (the
+    interval icc_ml reports, found there by root-finding on that inequality)."""
     cut = chi2.ppf(confidence, 1) / 2
     l_true = _profile(k, PER_RUN, np.full(len(k), rho), adjusted)
     return _l_max(k, PER_RUN, adjusted) - l_true <= cut
@@ -118,27 +118,28 @@ def _rows(k_study: np.ndarray) -> list[dict]:
             for g, ks in enumerate(k_study) for k in ks]  # fmt: skip
 
 
-def test_vectorised_profile_is_icc_ml():
-    """The vectorised criterion gives icc_ml's maximum log-likelihood and its interval's
-    verdict on the truth, study by study (so the coverage below is icc_ml's)."""
+@pytest.mark.parametrize("rho", [0.033, 0.1])
+def test_vectorised_profile_is_icc_ml(rho):
+    """The vectorised criterion gives icc_ml's maximum log-likelihood (plain and adjusted) and
+    its interval's verdict on the truth, study by study (so the coverage below is icc_ml's)."""
     rng = np.random.default_rng(26)
-    rho = 0.033
-    k = _runs(rng, V3_RATES, rho, 4)
-    covers = _icc_covers(k, rho)
+    k = _runs(rng, V3_RATES, rho, 6)
+    covers = _icc_covers(k, rho, adjusted=True)
     l_max = _l_max(k, PER_RUN)
+    la_max = _l_max(k, PER_RUN, adjusted=True)
     for b in range(len(k)):
         res = icc_ml(_rows(k[b]))
         assert res["estimated"]
         assert l_max[b] == pytest.approx(res["loglik"], abs=1e-6)
+        assert la_max[b] == pytest.approx(res["loglik_adjusted"], abs=1e-6)
         assert bool(covers[b]) == (res["low"] <= rho <= res["high"])
 
 
 @pytest.mark.parametrize("rho", [0.033, 0.1])
-def test_ml_icc_interval_undercovers_at_study_v3s_shape(rho):
-    """Study v3's shape (5 settings x 3 runs x 64 trials) at its ANOVA ICC (0.033) and at 0.1:
-    the profile-likelihood interval covers about 0.76 (measured 0.757 and 0.752), far below
-    the issue's 0.93-0.97: NOT met, reported in docs/analysis.md. Pinned here so that a
-    corrected interval (e.g. an adjusted profile likelihood) must move this test to BAND."""
+def test_plain_profile_interval_undercovers_at_study_v3s_shape(rho):
+    """Why icc_ml adjusts: at study v3's shape (5 settings x 3 runs x 64 trials), at its ANOVA
+    ICC (0.033) and at 0.1, the PLAIN profile-likelihood interval covers only about 0.76
+    (measured 0.757 and 0.752), far below the issue's 0.93-0.97."""
     rng = np.random.default_rng(int(rho * 1e4))
     k = _runs(rng, V3_RATES, rho, S)
     coverage = float(_icc_covers(k, rho).mean())
@@ -162,11 +163,11 @@ def test_anova_icc_interval_covers_at_study_v3s_shape(rho):
 
 
 @pytest.mark.parametrize("rho", [0.033, 0.1])
-def test_a_cox_reid_adjusted_profile_would_reach_the_band(rho):
-    """The candidate fix for the ML ICC's interval (not in icc_ml yet): the Cox-Reid adjusted
-    profile l_p(rho) - 1/2 sum_s log I_s(mu_s(rho), rho) (the expected information of each
-    setting's mean) covers 0.952 (ICC 0.033) and 0.941 (0.1) on the same studies, in the
-    band (0.978 at 0.01: conservative near the boundary)."""
+def test_ml_icc_interval_covers_at_study_v3s_shape(rho):
+    """icc_ml's interval, the Cox-Reid adjusted profile l_p(rho) - 1/2 sum_s log
+    I_s(mu_s(rho), rho) (the expected information of each setting's mean), covers 0.952 (ICC
+    0.033) and 0.941 (0.1) on the same studies as the plain profile above: in the issue's band
+    (0.978 at 0.01: conservative near the boundary)."""
     rng = np.random.default_rng(int(rho * 1e4))
     k = _runs(rng, V3_RATES, rho, S)
     coverage = float(_icc_covers(k, rho, adjusted=True).mean())

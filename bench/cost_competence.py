@@ -53,6 +53,15 @@ def _evaluate(path: Path, a: argparse.Namespace) -> dict[str, list[int]]:
     return {r.condition: [r.successes, r.n] for r in evals}
 
 
+def _coarse_first(path: Path, final: Path, keep_every: int) -> tuple[int, int]:
+    """Roll-out order: the final checkpoint, then every second kept one, then the rest, so
+    that an interrupted curve already spans the whole budget (``--log`` resumes the rest)."""
+    if path == final:
+        return (0, 0)
+    its = int(path.stem.split("it")[1])
+    return (1 + (its // keep_every) % 2, its)
+
+
 def _total(success: dict[str, list[int]]) -> list[int]:
     return [sum(v[0] for v in success.values()), sum(v[1] for v in success.values())]
 
@@ -116,7 +125,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         res = train(cfg, demos, out / f"seed{seed}", "neither", seed, weights, progress=False,
                     keep_every=a.keep_every)  # fmt: skip
         kept = sorted((out / f"seed{seed}" / KEPT).glob("policy-it*.pt"))
-        for path in [*kept, res.checkpoint]:
+        for path in sorted(
+            [*kept, res.checkpoint], key=lambda p: _coarse_first(p, res.checkpoint, a.keep_every)
+        ):
             its = cfg.iterations if path == res.checkpoint else int(path.stem.split("it")[1])
             if (seed, its) in done:
                 success = done[(seed, its)]["success"]

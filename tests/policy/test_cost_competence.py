@@ -55,7 +55,7 @@ def test_curve_and_ensemble_comparison_at_smoke_size(tmp_path, capsys):
     printed = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert printed == lines
     runs = [(r["seed"], r["iterations"]) for r in lines if "seed" in r]
-    assert runs == [(0, 2), (0, 4), (1, 2), (1, 4)]
+    assert runs == [(0, 4), (0, 2), (1, 4), (1, 2)]  # the final checkpoint first
     assert all(r["env_seed0"] == 1_000_000 and r["total"][1] == 1 for r in lines if "seed" in r)
     pooled = {r["iterations"]: r["pooled_over_seeds"] for r in lines if "pooled_over_seeds" in r}
     assert set(pooled) == {2, 4} and all(v[1] == 2 for v in pooled.values())

@@ -11,15 +11,33 @@ from typing import Any
 
 from mpreg.analysis.figure_base import CAPTION_GID
 
-
-def save(fig, out_dir: str | Path, stem: str) -> list[Path]:
-    """Write ``stem``.png/.pdf/.svg into out_dir; returns the paths."""
-    return save_with_svg(fig, out_dir, stem)[0]
+FORMATS = ("png", "pdf", "svg")  # every figure file format, in the order they are written
+PNG_DPI = 150
 
 
-def save_with_svg(fig, out_dir: str | Path, stem: str) -> tuple[list[Path], str]:
-    """Write ``stem``.png/.pdf/.svg and return the paths and the inline SVG (`svg_text`),
-    rendering the SVG once for both (each render of a figure costs as much as a file)."""
+def figure_formats(text: str) -> tuple[str, ...]:
+    """The formats of a comma list such as "png,pdf,svg" (in FORMATS order, duplicates once);
+    ValueError naming the first unknown one."""
+    asked = [t.strip().lower() for t in text.split(",") if t.strip()]
+    for t in asked:
+        if t not in FORMATS:
+            raise ValueError(f"unknown figure format {t!r} (choose from {', '.join(FORMATS)})")
+    if not asked:
+        raise ValueError(f"no figure format given (choose from {', '.join(FORMATS)})")
+    return tuple(f for f in FORMATS if f in asked)
+
+
+def save(fig, out_dir: str | Path, stem: str, formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """Write ``stem``.png/.pdf/.svg (those in ``formats``) into out_dir; returns the paths."""
+    return save_with_svg(fig, out_dir, stem, formats)[0]
+
+
+def save_with_svg(
+    fig, out_dir: str | Path, stem: str, formats: tuple[str, ...] = FORMATS
+) -> tuple[list[Path], str]:
+    """Write ``stem``.<ext> for each of ``formats`` and return the paths and the inline SVG
+    (`svg_text`), rendering the SVG once for both (each render of a figure costs as much as a
+    file); the SVG is rendered for the page even when no .svg file is asked for."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -27,15 +45,18 @@ def save_with_svg(fig, out_dir: str | Path, stem: str) -> tuple[list[Path], str]
 
     with matplotlib.rc_context(_REPRODUCIBLE):
         for ext in ("png", "pdf"):
+            if ext not in formats:
+                continue
             p = out_dir / f"{stem}.{ext}"
-            fig.savefig(p, dpi=150 if ext == "png" else None, metadata=_metadata(ext))
+            fig.savefig(p, dpi=PNG_DPI if ext == "png" else None, metadata=_metadata(ext))
             paths.append(p)
         buf = io.StringIO()
         fig.savefig(buf, format="svg", metadata=_metadata("svg"))
     text = buf.getvalue()
-    p = out_dir / f"{stem}.svg"
-    p.write_bytes(text.encode("utf-8"))
-    paths.append(p)
+    if "svg" in formats:
+        p = out_dir / f"{stem}.svg"
+        p.write_bytes(text.encode("utf-8"))
+        paths.append(p)
     if getattr(fig, "_mpreg_caption_artist", None) is not None:
         # the HTML report prints the caption once, as text under the figure
         cut = _without_group(text, CAPTION_GID)

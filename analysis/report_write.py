@@ -80,10 +80,23 @@ def build_figures(doc: Mapping[str, Any]) -> list[tuple[str, str, Any]]:
     return out
 
 
-def write(doc: Mapping[str, Any], out_dir: str | Path, figures: bool = True) -> list[Path]:
+def write(
+    doc: Mapping[str, Any],
+    out_dir: str | Path,
+    figures: bool = True,
+    figure_formats: Sequence[str] = ("png", "pdf", "svg"),
+) -> list[Path]:
     """Write report.md, report.html, report.json, the CSV tables and (unless ``figures`` is
-    False: the golden tests' fast path) the figures, which the pages then leave out."""
+    False: the golden tests' fast path) the figures, which the pages then leave out. Figure
+    files are written in ``figure_formats`` (png, pdf, svg); report.html inlines the SVG in
+    any case and report.md links the PNGs where written, else the SVG files (then written
+    too, so that its links resolve)."""
     from mpreg.analysis import figures as F
+
+    formats = tuple(f for f in ("png", "pdf", "svg") if f in figure_formats)
+    link = "png" if "png" in formats else "svg"
+    if link == "svg" and "svg" not in formats:
+        formats += ("svg",)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -91,12 +104,12 @@ def write(doc: Mapping[str, Any], out_dir: str | Path, figures: bool = True) -> 
     figs = build_figures(doc) if figures else []
     svgs = []
     for stem, caption, fig in figs:
-        paths, svg = F.save_with_svg(fig, out, stem)
+        paths, svg = F.save_with_svg(fig, out, stem, formats)
         written += paths
         svgs.append((caption, svg))
         F.close(fig)
     (out / "report.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    (out / "report.md").write_text(markdown(doc, [f"{s}.png" for s, _, _ in figs]))
+    (out / "report.md").write_text(markdown(doc, [f"{s}.{link}" for s, _, _ in figs]))
     (out / "report.html").write_text(html_report(doc, svgs, [s for s, _, _ in figs]))
     written += [out / "report.json", out / "report.md", out / "report.html"]
     tables = [("settings.csv", doc["settings"], SETTING_COLUMNS),

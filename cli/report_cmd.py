@@ -70,6 +70,17 @@ ArchiveOpt = Annotated[
         dir_okay=False,
     ),
 ]
+DEFAULT_FIGURE_FORMATS = "svg"
+FigureFormatsOpt = Annotated[
+    str,
+    typer.Option(
+        "--figure-formats",
+        help="With --out: the figure files to write, a comma list of png, pdf, svg. The "
+        "default writes the SVG files only: report.html inlines them and report.md links "
+        "them (it links the PNGs when png is asked for); png,pdf,svg writes all three, "
+        "as docs/results does (PNG at 150 dpi).",
+    ),
+]
 MediationOpt = Annotated[
     bool,
     typer.Option(
@@ -95,17 +106,25 @@ def register(app: App) -> None:
         archive: ArchiveOpt = None,
         quiet: QuietOpt = False,
         mediation: MediationOpt = False,
+        figure_formats: FigureFormatsOpt = DEFAULT_FIGURE_FORMATS,
     ) -> None:
         """Analyse success counts: Wilson intervals, 2 x 2 decomposition, pairwise, Fig. 2."""
         run_report(ledger, all_trials, counts, paper, out, fmt, confidence, archive, quiet,
-                   mediation)  # fmt: skip
+                   mediation, figure_formats)  # fmt: skip
 
 
 def run_report(
     ledger: str | None, all_trials: bool, counts: Path | None, paper: bool, out: Path | None,
     fmt: ReportFormat, confidence: float, archive: Path | None, quiet: bool, mediation: bool,
+    figure_formats: str = DEFAULT_FIGURE_FORMATS,
 ) -> None:  # fmt: skip
     """`mpreg report`: read one input, build the report, write its files, print it."""
+    from mpreg.analysis.figure_files import figure_formats as parse_formats
+
+    try:
+        formats = parse_formats(figure_formats)
+    except ValueError as exc:
+        raise MpregError(f"--figure-formats: {exc}") from None
     if sum((ledger is not None, counts is not None, paper, archive is not None)) > 1:
         raise MpregError("give one input: --ledger, --archive, --counts or --paper")
     if all_trials and (counts is not None or paper):
@@ -126,7 +145,7 @@ def run_report(
         stack.close()
     if out is not None:
         stage(f"writing tables and figures to {out}")
-        written = R.write(doc, out)
+        written = R.write(doc, out, figure_formats=formats)
         note(f"wrote {len(written)} files to {out}")
     stage("done")
     _emit(doc, fmt)

@@ -14,7 +14,7 @@ mkdir -p "$OUT"
 rm -f -- "$OUT/ledger.db" "$OUT/ledger.db-wal" "$OUT/ledger.db-shm"
 $PYTHON docs/results/reconstruct_ledger.py "$OUT/ledger.db"
 $MPREG ledger verify --ledger "$LEDGER"
-$MPREG report --ledger "$LEDGER" --out "$RESULTS"
+$MPREG report --ledger "$LEDGER" --out "$RESULTS" --figure-formats png,pdf,svg
 $MPREG replicate verdict --ledger "$LEDGER" --format json > "$RESULTS/verdict.json"
 COLUMNS=160 $MPREG replicate verdict --ledger "$LEDGER" > "$RESULTS/verdict.txt"
 $MPREG replicate power --protocol data/protocols/sim-replication-v3.toml --icc-from-ledger \

@@ -40,7 +40,7 @@ $MPREG run --runner sim --workers 2 -q --format json --ledger "$LEDGER" > "$OUT/
 # 6. audit, report, verdict, power
 $MPREG ledger verify --ledger "$LEDGER"
 $MPREG replicate check --ledger "$LEDGER" --format json > "$RESULTS/check.json" || true
-$MPREG report --ledger "$LEDGER" --out "$RESULTS"
+$MPREG report --ledger "$LEDGER" --out "$RESULTS" --figure-formats png,pdf,svg
 $MPREG replicate verdict --ledger "$LEDGER" --format json > "$RESULTS/verdict.json"
 $MPREG replicate verdict --ledger "$LEDGER" > "$RESULTS/verdict.txt"
 $MPREG replicate power --protocol "$PROTOCOL" --icc-from-ledger --ledger "$LEDGER" \

@@ -154,7 +154,7 @@ def test_ledger_report_applies_and_lists_corrections(ledger_path, tmp_path):
                    new_success=False)  # fmt: skip
     ledger.close()
     out = tmp_path / "out"
-    doc = run_json("--ledger", url, "--out", str(out))
+    doc = run_json("--ledger", url, "--out", str(out), "--figure-formats", "png,pdf,svg")
     full = doc["settings"][0]
     assert full["setting"] == "full" and full["trials"] == before["trials"] - 1
     expected_k = before["successes"] - int(first["success"]) - 1

@@ -47,31 +47,101 @@ def _ll(k: np.ndarray, n: np.ndarray, mu: float, rho: float, const: Any = None) 
     return float(np.sum(const + betaln(k + a, n - k + b) - betaln(a, b)))
 
 
-def _profile(
-    groups: Sequence[tuple[np.ndarray, np.ndarray]], rho: float, adjusted: bool = False
-) -> float:
+class _Runs:
+    """The informative settings' runs, concatenated (a setting with one outcome carries no
+    information on rho and is left out), with what every profile evaluation reuses."""
+
+    def __init__(self, groups: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        from scipy.special import gammaln
+
+        keep = [(k, n) for k, n in groups if 0.0 < k.sum() / n.sum() < 1.0]
+        self.k = np.concatenate([k for k, _ in keep]) if keep else np.zeros(0)
+        self.n = np.concatenate([n for _, n in keep]) if keep else np.zeros(0)
+        self.idx = (
+            np.concatenate([np.full(len(k), i) for i, (k, _) in enumerate(keep)])
+            if keep
+            else np.zeros(0, int)
+        )
+        self.g = len(keep)
+        self.pooled = np.array([k.sum() / n.sum() for k, n in keep])
+        self.const = float(
+            np.sum(gammaln(self.n + 1) - gammaln(self.k + 1) - gammaln(self.n - self.k + 1))
+        )
+
+    def sums(self, x: np.ndarray) -> np.ndarray:
+        """Per-setting sums of a per-run array."""
+        return np.bincount(self.idx, weights=x, minlength=self.g)
+
+
+def _ll_runs(r: _Runs, mu: np.ndarray, rho: float) -> np.ndarray:
+    """Each setting's beta-binomial log-likelihood at its mean mu (binomial coefficients left
+    out: they are a constant, r.const)."""
+    from scipy.special import betaln
+
+    m = mu[r.idx]
+    if rho <= RHO_MIN:
+        return r.sums(r.k * np.log(m) + (r.n - r.k) * np.log1p(-m))
+    s = (1 - rho) / rho
+    a, b = m * s, (1 - m) * s
+    return r.sums(betaln(r.k + a, r.n - r.k + b) - betaln(a, b))
+
+
+def _mu_hat(r: _Runs, rho: float) -> np.ndarray:
+    """Each setting's ML mean for this rho: Newton's method on the score in mu from the
+    pooled rate (the binomial MLE, exact at rho = 0), every setting at once, with step
+    halving wherever a step would lower that setting's likelihood."""
+    from scipy.special import digamma, polygamma
+
+    mu = r.pooled.copy()
+    if rho <= RHO_MIN:
+        return mu
+    s = (1 - rho) / rho
+    k, nk = r.k, r.n - r.k
+    cur = _ll_runs(r, mu, rho)
+    for _ in range(50):
+        m = mu[r.idx]
+        a, b = m * s, (1 - m) * s
+        g = s * r.sums(digamma(k + a) - digamma(a) - digamma(nk + b) + digamma(b))
+        h = (
+            s
+            * s
+            * r.sums(polygamma(1, k + a) - polygamma(1, a) + polygamma(1, nk + b) - polygamma(1, b))
+        )
+        step = np.where(h < 0, -g / np.where(h < 0, h, -1.0), g * mu * (1 - mu))
+        new = mu + step
+        for _ in range(40):
+            bad = (new <= 0) | (new >= 1)
+            new = np.where(bad, mu + (new - mu) / 2, new)
+            if not bad.any():
+                break
+        val = _ll_runs(r, new, rho)
+        for _ in range(40):
+            worse = val < cur - 1e-13
+            if not worse.any():
+                break
+            new = np.where(worse, mu + (new - mu) / 2, new)
+            val = _ll_runs(r, new, rho)
+        done = np.all(np.abs(new - mu) < 1e-12)
+        mu, cur = new, val
+        if done:
+            break
+    return mu
+
+
+def _profile(r: _Runs, rho: float, adjusted: bool = False) -> float:
     """l_p(rho): each setting's mean maximised for this rho; ``adjusted``: the Cox-Reid
     l_A(rho), less half the log expected information of each setting's mean at its maximum."""
-    from scipy.optimize import minimize_scalar
-
-    total = 0.0
-    for k, n in groups:
-        pooled = k.sum() / n.sum()
-        if pooled in (0.0, 1.0):
-            continue  # a setting with one outcome carries no information on rho
-        res = minimize_scalar(
-            lambda z, k=k, n=n: -_ll(k, n, 1 / (1 + math.exp(-z)), rho),
-            bracket=(math.log(pooled / (1 - pooled)) - 0.5, math.log(pooled / (1 - pooled)) + 0.5),
-        )
-        total += -float(res.fun)
-        if adjusted:
-            mu = 1 / (1 + math.exp(-float(res.x)))
-            info = float(np.sum(n / (1 + (n - 1) * max(rho, 0.0)))) / (mu * (1 - mu))
-            total -= 0.5 * math.log(info)
+    if r.g == 0:
+        return 0.0
+    mu = _mu_hat(r, rho)
+    total = r.const + float(np.sum(_ll_runs(r, mu, rho)))
+    if adjusted:
+        info = r.sums(r.n / (1 + (r.n - 1) * max(rho, 0.0))) / (mu * (1 - mu))
+        total -= 0.5 * float(np.sum(np.log(info)))
     return total
 
 
-def _max_over_rho(groups: Sequence[tuple[np.ndarray, np.ndarray]], adjusted: bool) -> float:
+def _max_over_rho(groups: _Runs, adjusted: bool) -> float:
     """logit(rho) maximising l_p (or l_A): a grid on [-12, 3], then a bounded search."""
     from scipy.optimize import minimize_scalar
 
@@ -114,6 +184,8 @@ def icc_ml(runs: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> dict[
         out["reason"] = "every trial had the same outcome"
         return out
 
+    runs_n, settings_n = int(sum(len(k) for k, _ in groups)), len(groups)
+    groups = _Runs(groups)
     z_hat = _max_over_rho(groups, adjusted=False)
     l_max = _profile(groups, 1 / (1 + math.exp(-z_hat)))
     l0 = _profile(groups, 0.0)
@@ -147,8 +219,8 @@ def icc_ml(runs: Sequence[Mapping[str, Any]], confidence: float = 0.95) -> dict[
             "high": high,
             "loglik": l_max,
             "loglik_adjusted": la_max,
-            "runs": int(sum(len(k) for k, _ in groups)),
-            "settings": len(groups),
+            "runs": runs_n,
+            "settings": settings_n,
             "confidence": confidence,
         }
     )

@@ -47,3 +47,28 @@ def test_study_v3_runs():
     out = icc_ml(runs)
     assert out["icc"] == pytest.approx(0.0171, abs=5e-4)  # the issue's 0.017 (ANOVA: 0.033)
     assert out["low"] < out["icc"] < out["high"] < 0.2
+
+
+def test_profile_means_maximise_scipys_betabinom():
+    """The profile's per-setting means (Newton, every setting at once) are the maxima of
+    scipy's betabinom likelihood, with unequal runs and a setting of one outcome left out."""
+    from scipy.optimize import minimize_scalar
+
+    from mpreg.analysis.icc_ml import _mu_hat, _Runs
+
+    groups = [
+        (np.array([3.0, 9.0, 5.0]), np.array([10.0, 12.0, 10.0])),
+        (np.array([0.0, 0.0]), np.array([8.0, 9.0])),
+        (np.array([30.0, 41.0, 20.0, 35.0]), np.array([64.0, 64.0, 40.0, 70.0])),
+    ]
+    r = _Runs(groups)
+    assert r.g == 2
+    for rho in (0.02, 0.3):
+        s = (1 - rho) / rho
+        mu = _mu_hat(r, rho)
+        for got, (k, n) in zip(mu, (groups[0], groups[2]), strict=True):
+            res = minimize_scalar(
+                lambda m, k=k, n=n, s=s: -betabinom.logpmf(k, n, m * s, (1 - m) * s).sum(),
+                bounds=(1e-6, 1 - 1e-6), method="bounded", options={"xatol": 1e-10},
+            )  # fmt: skip
+            assert got == pytest.approx(res.x, abs=1e-6)

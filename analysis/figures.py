@@ -83,6 +83,7 @@ def _interval_panel(ax, rows, confidence, icc=None, m_per_run=None, runs=None,
     n = len(rows)
     ys = list(range(n))[::-1]  # first row at the top
     used: dict[str, float] = {}
+    bars: list[tuple[float, float, float, float]] = []
     for y, r in zip(ys, rows, strict=True):
         m = (m_per_run or {}).get(r["setting"])
         deff = 1.0
@@ -96,16 +97,19 @@ def _interval_panel(ax, rows, confidence, icc=None, m_per_run=None, runs=None,
         else:
             lo, hi = r["wilson_low"], r["wilson_high"]
         rate = 100 * r["rate"]
-        ax.errorbar(
-            rate, y, xerr=[[rate - 100 * lo], [100 * hi - rate]], fmt="D", color="#1f4e79",
-            ecolor="#1f4e79", elinewidth=1.8, capsize=4, markersize=6, zorder=3,
-        )  # fmt: skip
+        bars.append((rate, y, rate - 100 * lo, 100 * hi - rate))
         mine = [x for x in (runs or []) if x["setting"] == r["setting"]]
         for i, x in enumerate(mine):
             dy = 0.22 * ((i + 0.5) / len(mine) - 0.5) - 0.25
             ax.plot(100 * x["rate"], y + dy, "o", color="#d95f02", markersize=4.5, alpha=0.9,
                     zorder=4)  # fmt: skip
         _margin_text(ax, y, rate_label(r["successes"], r["trials"]), fontsize=label_size)
+    if bars:  # one errorbar call for every row (a call per row cost a third of the figure)
+        x, yb, el, eh = (list(c) for c in zip(*bars, strict=True))
+        ax.errorbar(
+            x, yb, xerr=[el, eh], fmt="D", color="#1f4e79", ecolor="#1f4e79",
+            elinewidth=1.8, capsize=4, markersize=6, zorder=3,
+        )  # fmt: skip
     from mpreg.ledger.vocabulary import setting_label
 
     ax.set_yticks(ys)
@@ -233,19 +237,24 @@ def metrics_figure(motion: Mapping[str, Any], context: str = ""):
                                         for r in motion["per_setting"])])  # fmt: skip
         ys = list(range(len(rows)))[::-1]
         labels = []
+        points: dict[str, list[tuple[float, float, float, float]]] = {k[0]: [] for k in styles}
         for y, r in zip(ys, rows, strict=True):
             a = assoc.get((m, r["setting"])) or {}
-            for key, mk, col, mfc, dy in styles:
+            for key, _mk, _col, _mfc, dy in styles:
                 med = a.get(f"median_{key}")
                 if med is None:
                     continue
                 q1, q3 = a.get(f"q1_{key}", med), a.get(f"q3_{key}", med)
-                ax.errorbar(med, y + dy, xerr=[[med - q1], [q3 - med]], fmt=mk, color=col,
-                            mfc=mfc, capsize=3, markersize=5, elinewidth=1.4)  # fmt: skip
+                points[key].append((med, y + dy, med - q1, q3 - med))
             labels.append(
                 f"{setting_label(r['setting'])}\n"
                 f"n = {a.get('n_success', 0)} succ. / {a.get('n_failure', 0)} fail."
             )
+        for key, mk, col, mfc, _dy in styles:  # one errorbar call per outcome and panel
+            if points[key]:
+                x, yb, el, eh = (list(c) for c in zip(*points[key], strict=True))
+                ax.errorbar(x, yb, xerr=[el, eh], fmt=mk, color=col, mfc=mfc, capsize=3,
+                            markersize=5, elinewidth=1.4)  # fmt: skip
         ax.set_yticks(ys)
         ax.set_yticklabels(labels, fontsize=7.5)
         _group_lines(ax, rows, ys)

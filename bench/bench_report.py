@@ -32,7 +32,9 @@ reconstructed ledger (docs/results/reconstruct_ledger.py) in CPU seconds (user +
 child), this code against ``--baseline-src DIR`` or ``--baseline-rev REV`` (that commit's files,
 exported with `git archive` into a temporary folder), the runs interleaved (this, baseline,
 this, ...) so that the machine's load falls on both; it prints each run and the ratio of the
-medians. ``--format json`` (no figures) is timed beside it. Target: <= 5 s CPU.
+medians. ``--format json`` (no figures) is timed beside it, and this code's report with
+``--figure-formats png,pdf,svg`` (the files every figure was written in before the default
+became SVG only). Target: <= 5 s CPU.
 """
 
 from __future__ import annotations
@@ -179,11 +181,16 @@ def bench_v3(args: argparse.Namespace) -> dict:
     url = f"sqlite:///{db}"
     codes = {"this": None} if src is None else {"this": None, "baseline": baseline_env(src)}
     runs: dict[str, list[dict]] = {f"{k}_{m}": [] for k in codes for m in ("out", "json")}
+    runs["this_out_all_formats"] = []
     for i in range(args.repeat):
         for key, env in codes.items():
             out = tmp / f"{key}-{i}"
             runs[f"{key}_out"].append(cpu_run([*mpreg, "report", "-q", "--ledger", url,
                                                "--out", str(out)], env))  # fmt: skip
+            if key == "this":  # the files the baseline's default wrote (PNG, PDF and SVG)
+                runs["this_out_all_formats"].append(cpu_run(
+                    [*mpreg, "report", "-q", "--ledger", url, "--out", str(tmp / f"all-{i}"),
+                     "--figure-formats", "png,pdf,svg"], env))  # fmt: skip
             runs[f"{key}_json"].append(cpu_run([*mpreg, "report", "-q", "--format", "json",
                                                 "--ledger", url], env))  # fmt: skip
     med = {k: median(r["cpu_s"] for r in v) for k, v in runs.items()}

@@ -48,6 +48,14 @@ def pg_url() -> str | None:
     return os.environ.get(PG_ENV)
 
 
+def __getattr__(name: str) -> str | None:
+    """``from tests.conftest import PG_URL``: read when imported, so a test module gets its
+    worker's database (set by ``pytest_configure``), not the one the run started with."""
+    if name == "PG_URL":
+        return pg_url()
+    raise AttributeError(name)
+
+
 def _reset_postgres(url: str) -> None:
     from sqlalchemy import create_engine, text
 

@@ -95,12 +95,7 @@ def record_demos(
     that level (`sim/scripted_recovery.py`): the labels stay the demonstrator's commands.
     """
     from mpreg.sim.env import EnvConfig, InsertionEnv
-    from mpreg.sim.scripted import ScriptedDemonstrator, run_episode
-    from mpreg.sim.scripted_recovery import (
-        Disturbance,
-        RecoveryDemonstrator,
-        run_disturbed_episode,
-    )
+    from mpreg.sim.scripted_recovery import Disturbance
 
     if n < 1:
         raise MpregError("n must be >= 1")
@@ -136,32 +131,10 @@ def record_demos(
                 raise MpregError(f"only {len(episodes)} successes in {k} attempts")
             ep_seed = seed * 100_000 + k
             k += 1
-            if spec is None:
-                demo = ScriptedDemonstrator(ep_seed, policy_hz=cfg.policy_hz)
-                outcome, states, actions, images = run_episode(env, ep_seed, demo, record=True)
-            else:
-                demo = RecoveryDemonstrator(ep_seed, policy_hz=cfg.policy_hz)
-                outcome, states, actions, images = run_disturbed_episode(
-                    env, ep_seed, spec, demo, record=True
-                )
-            attempt = {
-                "seed": ep_seed,
-                "success": outcome.success,
-                "abort_reason": outcome.abort_reason,
-                "phase_reached": outcome.phase_reached,
-                "steps": len(actions),
-            }
-            if spec is not None:
-                attempt["recoveries"] = demo.recoveries
+            attempt, arrays = _record_attempt(env, ep_seed, spec, cfg.policy_hz)
             attempts.append(attempt)
-            if not outcome.success:
+            if arrays is None:
                 continue
-            arrays = {
-                "state": np.asarray(states, dtype=np.float32),
-                "action": np.asarray(actions, dtype=np.float32),
-            }
-            if images:
-                arrays["image"] = np.asarray(images, dtype=np.uint8)
             _write_npz(out / f"episode_{len(episodes):03d}.npz", arrays)
             episodes.append(arrays)
             if bar is not None:
@@ -170,17 +143,70 @@ def record_demos(
         if bar is not None:
             bar.stop()
         env.close()
+    meta = _dataset_meta(out, env, cfg, seed, episodes, attempts, spec)
+    (out / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    return DemoDataset(
+        episodes=episodes, meta=meta, sha256=meta["dataset_sha256"], path=out, attempts=attempts
+    )
+
+
+def _record_attempt(
+    env: Any, ep_seed: int, spec: Any, policy_hz: float
+) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """One demonstration attempt: its ledger of what happened, and its arrays if it succeeded
+    (the scripted teleoperator, or the recovery demonstrator under ``spec``'s disturbances)."""
+    from mpreg.sim.scripted import ScriptedDemonstrator, run_episode
+    from mpreg.sim.scripted_recovery import RecoveryDemonstrator, run_disturbed_episode
+
+    if spec is None:
+        demo = ScriptedDemonstrator(ep_seed, policy_hz=policy_hz)
+        outcome, states, actions, images = run_episode(env, ep_seed, demo, record=True)
+    else:
+        demo = RecoveryDemonstrator(ep_seed, policy_hz=policy_hz)
+        outcome, states, actions, images = run_disturbed_episode(
+            env, ep_seed, spec, demo, record=True
+        )
+    attempt = {
+        "seed": ep_seed,
+        "success": outcome.success,
+        "abort_reason": outcome.abort_reason,
+        "phase_reached": outcome.phase_reached,
+        "steps": len(actions),
+    }
+    if spec is not None:
+        attempt["recoveries"] = demo.recoveries
+    if not outcome.success:
+        return attempt, None
+    arrays = {
+        "state": np.asarray(states, dtype=np.float32),
+        "action": np.asarray(actions, dtype=np.float32),
+    }
+    if images:
+        arrays["image"] = np.asarray(images, dtype=np.uint8)
+    return attempt, arrays
+
+
+def _dataset_meta(
+    out: Path,
+    env: Any,
+    cfg: Any,
+    seed: int,
+    episodes: list[dict[str, np.ndarray]],
+    attempts: list[dict[str, Any]],
+    spec: Any,
+) -> dict[str, Any]:
+    """The dataset's meta.json content, its sha256 over the episodes written to ``out``."""
     sha = dataset_hash(out)
     meta = {
         "format": "mpreg-demos/1",
         "n_episodes": len(episodes),
         "state_names": list(env.state_names),
         "action_names": list(env.action_names),
-        "obs_mode": obs_mode,
+        "obs_mode": cfg.obs_mode,
         "privileged_state": env.metadata["privileged_state"],
         "policy_hz": cfg.policy_hz,
-        "image_size": image_size if obs_mode == "image" else None,
-        "condition": condition,
+        "image_size": cfg.image_size if cfg.obs_mode == "image" else None,
+        "condition": cfg.condition,
         "condition_magnitudes": env.metadata["condition_magnitudes"],
         "env_config": asdict(cfg),
         "seed": seed,
@@ -195,8 +221,7 @@ def record_demos(
         meta["demonstrator"] = "recovery"
         meta["disturbance"] = asdict(spec)
         meta["episode_recoveries"] = [a["recoveries"] for a in attempts if a["success"]]
-    (out / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
-    return DemoDataset(episodes=episodes, meta=meta, sha256=sha, path=out, attempts=attempts)
+    return meta
 
 
 def _read_episode(path: Path) -> dict[str, np.ndarray]:

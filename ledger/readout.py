@@ -208,6 +208,23 @@ def present_metrics(ledger: Any) -> list[str]:
     return [m for m, n in zip(METRICS, row, strict=True) if n]
 
 
+def _float_rows(rows: Sequence[Sequence[Any]], width: int):
+    """DB-API rows as a float array (n, width): flattened through ``np.fromiter`` (a quarter
+    faster than ``np.array`` over a million tuples); rows holding a NULL go through
+    ``np.array``, which reads None as NaN."""
+    import itertools
+
+    import numpy as np
+
+    try:
+        flat = np.fromiter(
+            itertools.chain.from_iterable(rows), dtype=float, count=len(rows) * width
+        )
+    except TypeError:  # a None (SQL NULL) among the values
+        return np.array(rows, dtype=float).reshape(-1, width)
+    return flat.reshape(-1, width)
+
+
 def metric_rows(
     ledger: Any,
     sel: Selection | None,
@@ -261,7 +278,7 @@ def metric_rows(
                 " AND id NOT IN (SELECT trial_id FROM corrections)" if any_corrected else ""
             )
             cur.execute(f"SELECT {packed}, {cols} FROM trials WHERE ({any_metric}){not_corrected}")
-            main = np.array(cur.fetchall(), dtype=float).reshape(-1, width)
+            main = _float_rows(cur.fetchall(), width)
             fixed: list[Any] = []
             if any_corrected:
                 cur.execute(
@@ -272,7 +289,7 @@ def metric_rows(
         finally:
             cur.close()
     if fixed:
-        main = np.vstack([main, np.array(fixed, dtype=float).reshape(-1, width)])
+        main = np.vstack([main, _float_rows(fixed, width)])
     main = main[main[:, 0] >= 0]
     packed_codes = main[:, 0].astype(np.int64)
     return packed_codes // 2, packed_codes % 2, main[:, 1:], metrics

@@ -212,3 +212,14 @@ def test_the_sql_scan_sees_sql():
         "TightLayoutEngine(rect=rect).execute(fig)",  # matplotlib's, not a database's
     ):
         assert not _SQL.search(line)
+
+
+def test_float_rows_reads_null_as_nan_as_np_array_does():
+    """metric_rows' bulk conversion equals np.array's, NULLs (None) included."""
+    import numpy as np
+
+    from mpreg.ledger.readout import _float_rows
+
+    for rows in ([(3, 0.5, 1.0), (4, 2.0, 7.0)], [(3, None, 1.0), (4, 2.0, None)], []):
+        want = np.array(rows, dtype=float).reshape(-1, 3)
+        np.testing.assert_array_equal(_float_rows(rows, 3), want)

@@ -182,7 +182,7 @@ def test_original_figure_bytes_are_identical_across_runs(replication, tmp_path):
         out = tmp_path / f"r{k}"
         subprocess.run(
             [sys.executable, "-m", "mpreg.cli", "report", "--ledger", replication.url,
-             "--out", str(out), "--format", "json"],
+             "--out", str(out), "--format", "json", "--figure-formats", "png,pdf,svg"],
             check=True, capture_output=True,
         )  # fmt: skip
         outs.append(out)

@@ -66,6 +66,44 @@ def _total(success: dict[str, list[int]]) -> list[int]:
     return [sum(v[0] for v in success.values()), sum(v[1] for v in success.values())]
 
 
+def summarize(logs: list[Path]) -> str:
+    """The curve in the logs as a Markdown table: per iterations, each seed's k/n per class and
+    pooled, and the pooled k/n over seeds with its Wilson 95 % interval (the unit is the run:
+    the seeds' spread is shown beside the pooled figure, not folded into it)."""
+    from mpreg.analysis.intervals import wilson
+
+    rows: dict[int, dict[int, dict]] = {}
+    for log in logs:
+        if not log.is_file():
+            sys.exit(f"cost_competence: no such log: {log}")
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            if "seed" in r:
+                rows.setdefault(r["iterations"], {})[r["seed"]] = r
+    seeds = sorted({s for v in rows.values() for s in v})
+    classes = sorted({c for v in rows.values() for r in v.values() for c in r["success"]})
+    head = ["iterations", *(f"seed {s}" for s in seeds), "pooled over seeds [Wilson 95 %]"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for its in sorted(rows):
+        cells = [f"{its:,}".replace(",", " ")]
+        k_all = n_all = 0
+        for s in seeds:
+            r = rows[its].get(s)
+            if r is None:
+                cells.append("–")
+                continue
+            k, n = r["total"]
+            k_all, n_all = k_all + k, n_all + n
+            per = ", ".join(f"{c} {r['success'][c][0]}/{r['success'][c][1]}" for c in classes)
+            cells.append(f"{k}/{n} ({per})")
+        lo, hi = wilson(k_all, n_all)
+        cells.append(
+            f"{k_all}/{n_all} = {100 * k_all / n_all:.1f} % [{100 * lo:.0f}–{100 * hi:.0f}]"
+        )
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     """Train, keep, roll out; returns (and prints) the JSON lines."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -74,7 +112,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--keep-every", type=int, default=4000)
     ap.add_argument("--iterations", type=int, default=None, help="default: the preset's")
     ap.add_argument("--n", type=int, default=40)
-    ap.add_argument("--protocol", default="data/protocols/sim-replication-v3.toml")
+    ap.add_argument(
+        "--protocol",
+        default="data/protocols/walkthrough-cpu.toml",
+        help="its `neither` weights, criteria and conditions (default: the protocol that pins "
+        "the shipped demonstrations, seen-n15-seed0)",
+    )
     ap.add_argument("--demos", default=None, help="default: the shipped pinned dataset")
     ap.add_argument("--out", default="runs/curve")
     ap.add_argument("--workers", type=int, default=1)
@@ -87,7 +130,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
         help="JSON-lines file of measured points: those in it are reused, new ones appended "
         "(an interrupted curve resumes without rolling anything out twice)",
     )
+    ap.add_argument(
+        "--summarize",
+        nargs="+",
+        metavar="LOG",
+        default=None,
+        help="train nothing: print the curve measured in these logs as a Markdown table",
+    )
     a = ap.parse_args(argv)
+    if a.summarize:
+        text = summarize([Path(x) for x in a.summarize])
+        print(text, end="")
+        return [{"summary": text}]
 
     import torch
 

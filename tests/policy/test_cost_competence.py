@@ -87,3 +87,8 @@ def test_an_interrupted_curve_resumes_from_its_log_without_rolling_out_twice(tmp
     second = mod.main(argv)
     assert calls == [] and second == first and log.read_text() == logged
     capsys.readouterr()
+    table = mod.summarize([log]).splitlines()
+    k = sum(r["total"][0] for r in first if "seed" in r and r["iterations"] == 4)
+    assert table[0] == "| iterations | seed 0 | pooled over seeds [Wilson 95 %] |"
+    assert [x.split(" | ")[0] for x in table[2:]] == ["| 2", "| 4"]
+    assert table[3].split(" | ")[1] == f"{k}/1 (seen {k}/1)"

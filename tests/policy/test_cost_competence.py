@@ -7,6 +7,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 from mpreg.data import data_path
 from mpreg.policy.checkpoint import read_checkpoint
 from mpreg.policy.config import preset
@@ -43,6 +45,7 @@ def test_newcombe_matches_the_published_examples():
     assert [round(x, 4) for x in nc(9, 10, 3, 10)] == [0.6, 0.1705, 0.809]
 
 
+@pytest.mark.slow
 def test_curve_and_ensemble_comparison_at_smoke_size(tmp_path, capsys):
     shipped = data_path("demos")
     demos = next(p.parent for p in sorted(Path(shipped).glob("*/manifest.json")))
@@ -68,6 +71,7 @@ def test_curve_and_ensemble_comparison_at_smoke_size(tmp_path, capsys):
     assert meta["training_mode"] == {"kind": "ensemble", "size": 2, "member": 1}
 
 
+@pytest.mark.slow
 def test_an_interrupted_curve_resumes_from_its_log_without_rolling_out_twice(tmp_path, capsys):
     mod = _script()
     shipped = data_path("demos")

@@ -63,17 +63,22 @@ def rpy_to_matrix(rpy: Sequence[float]) -> np.ndarray:
 
 
 def matrix_to_rpy(r: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`rpy_to_matrix` (``ry`` in [-pi/2, pi/2]; at gimbal lock ``rx = 0``)."""
-    import warnings
+    """Inverse of :func:`rpy_to_matrix` (``ry`` in [-pi/2, pi/2]; at gimbal lock ``rx = 0``).
 
+    ``ry`` from the last row, ``rx`` from it too, then ``rz`` from what is left once ``Rx`` and
+    ``Ry`` are taken off, so ``rz`` absorbs any error of ``rx`` near gimbal lock: the round
+    trip holds to ~1e-12 everywhere, including 1e-8 rad from the lock, where scipy's
+    ``as_euler`` warns and forcing ``ry = ±pi/2`` lost 9e-8.
+    """
     m = np.asarray(r, dtype=float).reshape(3, 3)
-    rot = _rotation().from_matrix(m)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        rx, ry, rz = rot.as_euler("xyz")
-    if caught:  # gimbal lock (|ry| = pi/2): scipy zeroes one angle; keep rx = 0, all in rz
-        rz = math.atan2(-m[0, 1], m[1, 1])
-        rx, ry = 0.0, math.copysign(math.pi / 2, ry)
+    c = math.hypot(m[2, 1], m[2, 2])  # |cos ry|
+    ry = math.atan2(-m[2, 0], c)
+    rx = math.atan2(m[2, 1], m[2, 2]) if c > 1e-12 else 0.0
+    cx, sx, cy, sy = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry)
+    rx_m = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    ry_m = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    z = m @ rx_m.T @ ry_m.T  # Rz(rz), up to rounding
+    rz = math.atan2(z[1, 0] - z[0, 1], z[0, 0] + z[1, 1])
     return np.array([rx, ry, rz])
 
 

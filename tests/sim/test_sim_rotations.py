@@ -139,6 +139,17 @@ def test_aubo_matrix_to_rpy_round_trips(r):
     np.testing.assert_allclose(rpy_to_matrix(rpy), r, atol=1e-9)
 
 
+def test_aubo_matrix_to_rpy_near_gimbal_lock():
+    # hypothesis found rodrigues([1, 0, 1] / sqrt 2, 3.14159252908678): 8.8e-8 rad from the
+    # lock, where forcing ry = ±pi/2 lost 8.8e-8; every distance from the lock round-trips
+    cases = [rodrigues(np.array([1.0, 0.0, 1.0]) / math.sqrt(2), 3.14159252908678)]
+    for e in 10.0 ** -np.arange(2, 18):
+        for sign in (1, -1):
+            cases.append(rz_ry_rx(0.7, sign * (math.pi / 2 - e), -2.3))
+    for r in cases:
+        np.testing.assert_allclose(rpy_to_matrix(matrix_to_rpy(r)), r, atol=1e-11)
+
+
 def test_aubo_rpy_at_gimbal_lock():
     for ry in (math.pi / 2, -math.pi / 2):
         r = rz_ry_rx(0.3, ry, -1.1)

@@ -124,6 +124,7 @@ def _vector_outcomes(vec, cases) -> list:
     raise AssertionError("a vector episode never ended")
 
 
+@pytest.mark.slow
 def test_async_vector_env_runs_demonstrations_like_the_runner():
     from gymnasium.vector import AsyncVectorEnv
 

@@ -129,6 +129,7 @@ def recorded(shipped, tmp_path_factory):
     return res.stdout, res.stderr, load_demos(out)
 
 
+@pytest.mark.slow
 def test_demos_record_with_disturbance_reproduces_the_shipped_bytes(shipped, recorded):
     stdout, stderr, ds = recorded
     man = shipped.manifest
@@ -156,6 +157,7 @@ def test_demos_record_with_disturbance_reproduces_the_shipped_bytes(shipped, rec
     assert doc["dataset_sha256"] == shipped.sha256
 
 
+@pytest.mark.slow
 def test_every_demonstration_succeeds_under_the_unchanged_criteria(shipped, recorded):
     _, _, ds = recorded
     meta = load_demos(shipped.path).meta
@@ -173,6 +175,7 @@ def test_every_demonstration_succeeds_under_the_unchanged_criteria(shipped, reco
     }
 
 
+@pytest.mark.slow
 def test_recording_is_deterministic(tmp_path, recorded):
     _, _, full = recorded
     a = record_demos(tmp_path / "a", n=1, seed=0, disturbance=1.0)

@@ -173,7 +173,11 @@ class ScriptedDemonstrator:
             goal = np.array([*pv["target_pos"][:2], strip_top - pin - 0.006]) + offset
             goal[:2] = self.p_cmd[:2] + 0.3 * (goal[:2] - self.p_cmd[:2])
             dp, _ = self._move(goal, st.insert_speed_mps, False)
-        # Tremor (band-limited), smaller in contact.
+        return self._emit(dp, dyaw, compliance, free)
+
+    def _emit(self, dp: np.ndarray, dyaw: float, compliance: float, free: bool) -> np.ndarray:
+        """Tremor (band-limited, smaller in contact), command bookkeeping and the 11-D action."""
+        st = self.style
         self.tremor = 0.7 * self.tremor + self.rng.normal(0, st.tremor_m, 3)
         dp = dp + self.tremor * (1.0 if free else 0.3)
         self.p_cmd = self.p_cmd + dp

@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 
-from mpreg.sim import spaces
 from mpreg.sim.scripted import ScriptedDemonstrator
 
 # Stages in contact with the strip or the plug (the disturbance and tremor are smaller there).
@@ -105,17 +104,6 @@ class RecoveryDemonstrator(ScriptedDemonstrator):
         self.blocked = 0
         self.last_tip_z: float | None = None
         self.search = np.zeros(3)
-
-    def _emit(self, dp: np.ndarray, dyaw: float, compliance: float, free: bool) -> np.ndarray:
-        """Tremor, command bookkeeping and the 11-D action (the base class's tail)."""
-        st = self.style
-        self.tremor = 0.7 * self.tremor + self.rng.normal(0, st.tremor_m, 3)
-        dp = dp + self.tremor * (1.0 if free else 0.3)
-        self.p_cmd = self.p_cmd + dp
-        self.yaw_cmd += dyaw
-        c, sn = math.cos(dyaw), math.sin(dyaw)
-        drot = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-        return spaces.make_action(dp, drot, self.gripper, compliance)
 
     def _stalled(self, info: dict, tip_z: float, strip_top: float) -> bool:
         """The pin rests on the strip beside the bore: above the rim and no longer descending."""

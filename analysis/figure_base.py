@@ -6,6 +6,7 @@ Heavy imports (matplotlib) are inside the functions, so importing this module co
 
 from __future__ import annotations
 
+import contextlib
 import re
 from collections.abc import Mapping, Sequence
 from decimal import ROUND_HALF_UP, Decimal
@@ -176,4 +177,35 @@ def _layout(fig, top_in: float, bottom_in: float, w_pad: float = 3.0) -> None:
     fig._mpreg_caption_band_in = bottom_in  # what the page's inline copy crops (no caption)
     if fig._suptitle is not None:
         fig._suptitle.set_in_layout(False)
-    TightLayoutEngine(rect=(0, bottom_in / h, 1, 1 - top_in / h), w_pad=w_pad).execute(fig)
+    with _measured_once():
+        TightLayoutEngine(rect=(0, bottom_in / h, 1, 1 - top_in / h), w_pad=w_pad).execute(fig)
+
+
+@contextlib.contextmanager
+def _measured_once():
+    """Within one layout, measure each artist's layout box once. With a ``rect``, matplotlib's
+    tight layout runs its adjustment twice over the same, unmoved axes (so the same boxes);
+    measuring them is most of a figure's cost (text extents). The cache is keyed on the
+    artist and renderer, lives only inside the ``with``, and changes no output byte
+    (test_figures_content). Without the (private) hook it does nothing."""
+    from matplotlib import artist as martist
+
+    original = getattr(martist, "_get_tightbbox_for_layout_only", None)
+    if original is None:
+        yield
+        return
+    seen: dict[tuple[int, int], Any] = {}
+
+    def once(obj, *args, **kwargs):
+        if kwargs or len(args) != 1:
+            return original(obj, *args, **kwargs)
+        key = (id(obj), id(args[0]))
+        if key not in seen:
+            seen[key] = (obj, original(obj, *args))
+        return seen[key][1]
+
+    martist._get_tightbbox_for_layout_only = once
+    try:
+        yield
+    finally:
+        martist._get_tightbbox_for_layout_only = original

@@ -100,7 +100,7 @@ def _without_group(svg: str, gid: str) -> str | None:
 
 # A fixed salt for the SVG element ids (random per process otherwise), so the same figure
 # gives the same bytes on every run and a reviewer's rerun can be compared with `cmp`.
-_REPRODUCIBLE = {"svg.hashsalt": "mpreg"}
+_REPRODUCIBLE = {"svg.hashsalt": "mpreg", "svg.fonttype": "none"}
 
 
 def _metadata(ext: str) -> dict[str, Any] | None:

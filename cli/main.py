@@ -84,4 +84,16 @@ def main() -> None:
     reconfigure = getattr(sys.stdout, "reconfigure", None)
     if reconfigure is not None:
         reconfigure(line_buffering=True)
+    _fewer_collections()
     app()
+
+
+def _fewer_collections() -> None:
+    """Run Python's cyclic collector less often than its default (700, 10, 10): a command
+    imports scipy, statsmodels and matplotlib (about 10^6 objects), and each full collection
+    walks all of them. On study v3's report that was 0.2-0.4 s of about 5 s of CPU, with no
+    change in peak memory (bench/bench_report.py --v3). Young cycles are still collected
+    every 5 000 allocations."""
+    import gc
+
+    gc.set_threshold(5000, 20, 20)

@@ -48,6 +48,9 @@ class Dataset:
     scope: Any = None  # ledger input: the analysed trials (`mpreg.analysis.scope.Scope`)
     # the ledger as the report names it (masked URL); an archive's copy names its original
     ledger_display: str | None = None
+    # ledger input: the analysed trials as arrays (`mpreg.ledger.readout_scan.TrialRows`),
+    # read once for the cells above and the report's metric sections
+    trial_rows: Any = None
 
     def close(self) -> None:
         """Release the ledger this Dataset reads (ledger input; nothing otherwise)."""
@@ -216,8 +219,15 @@ def _from_ledger(ledger: Any, all_trials: bool, shown: str | None) -> Dataset:
 
     where = ledger.shown_url  # the URL as messages show it (masked)
     shown = where if shown is None else shown  # as the report names it
-    scope = trial_scope(ledger, all_trials=all_trials)
-    cells = readout.cells(ledger, scope.selection)
+    read: dict[str, Any] = {}
+
+    def counted(selection: Any) -> Any:  # the one read of the trials: scope, cells, metrics
+        read["rows"] = readout.trial_rows(ledger, selection)
+        return read["rows"].scope_counts()
+
+    scope = trial_scope(ledger, all_trials=all_trials, counts=counted)
+    rows = read["rows"]
+    cells = rows.cells()
     recorded = sum(c["recorded"] for c in cells)
     if recorded == 0:
         if scope.recorded == 0:
@@ -274,7 +284,8 @@ def _from_ledger(ledger: Any, all_trials: bool, shown: str | None) -> Dataset:
         excluded=excluded,
         notes=notes,
         ledger=ledger,
-        metric_counts={m: sum(c.get(f"n_{m}", 0) for c in cells) for m in METRICS},
+        metric_counts={m: rows.metric_counts.get(m, 0) for m in METRICS},
+        trial_rows=rows,
         scope=scope,
         ledger_display=shown,
     )

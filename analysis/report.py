@@ -242,9 +242,12 @@ def _motion(
     present = [m for m, n in ds.metric_counts.items() if n]
     names = [r["setting"] for r in doc["settings"]]
     conds = [str(c["condition"]) for c in ds.conditions]
-    # read once for the motion summary and the mechanism (10^6 trials: seconds each)
-    loaded = load_metrics(ds.ledger, ds.scope, names, present,
-                          conditions=list(dict.fromkeys(conds)))  # fmt: skip
+    # read once, with the cells, for the motion summary and the mechanism
+    if ds.trial_rows is not None and set(present) <= set(ds.trial_rows.metrics):
+        loaded = ds.trial_rows.metric_view(names, present, list(dict.fromkeys(conds)))
+    else:
+        loaded = load_metrics(ds.ledger, ds.scope, names, present,
+                              conditions=list(dict.fromkeys(conds)))  # fmt: skip
     doc["motion"] = motion_summary(ds.ledger, ds.scope, names, present, loaded=loaded)
     doc["mechanism"] = _mechanism(
         ds, doc, present, pairs, pairs_from, confidence, mediation, loaded

@@ -56,6 +56,8 @@ class Scope:
     protocol: dict[str, Any] | None = None  # id, title, version, sha256 (mode "protocol")
     selection: Selection | None = None  # the rule's input (None: every trial, rehearsals too)
     excluded_by_correction: int = 0  # trials in scope that an exclude correction removes
+    # non-null values per metric column over the trials in scope (exclusions included)
+    metric_counts: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The scope as the report's and the verdict's JSON give it."""
@@ -118,28 +120,33 @@ def describe(scope: dict[str, Any], hint: str | None = None) -> list[str]:
     return lines
 
 
-def trial_scope(ledger: Any, protocol_id: int | None = None, all_trials: bool = False) -> Scope:
+def trial_scope(
+    ledger: Any, protocol_id: int | None = None, all_trials: bool = False, counts: Any = None
+) -> Scope:
     """The analysed trials of this ledger: its locked protocol's (the one in force, or
     ``protocol_id``), or every trial but the rehearsals when it has none or ``all_trials`` is
-    given."""
+    given. ``counts``: a function of the `Selection` giving its `readout.ScopeCounts`
+    (default `readout.scope_counts`; the report passes the pass that also reads its cells)."""
+    count = counts or (lambda sel: readout.scope_counts(ledger, sel))
     if all_trials or not ledger.protocols():
         if protocol_id is not None and not all_trials:
             raise MpregError(f"no locked protocol with id {protocol_id}")
-        recorded, counts, gone = readout.scope_counts(ledger, EVERY_TRIAL)
-        left = {k: n for k, n in counts.items() if k != ANALYSED}
+        recorded, labels, gone, metrics = count(EVERY_TRIAL)
+        left = {k: n for k, n in labels.items() if k != ANALYSED}
         return Scope("all", recorded, recorded - sum(left.values()) - gone, left, None,
-                     EVERY_TRIAL, gone)  # fmt: skip
+                     EVERY_TRIAL, gone, metrics)  # fmt: skip
     from mpreg.ledger.protocol import locked_protocol
 
     lp = locked_protocol(ledger, protocol_id)
     p = lp.protocol
     selection = protocol_selection(lp)
-    recorded, counts, gone = readout.scope_counts(ledger, selection)
-    analysed = counts.pop(ANALYSED, 0) - gone
+    recorded, labels, gone, metrics = count(selection)
+    labels = dict(labels)
+    analysed = labels.pop(ANALYSED, 0) - gone
     info = {"id": lp.id, "title": p.title, "version": p.version, "sha256": lp.sha256}
     if p.identity.registration:  # only when stated: reports of other protocols unchanged
         info["registration"] = p.identity.registration
-    return Scope("protocol", recorded, analysed, counts, info, selection, gone)
+    return Scope("protocol", recorded, analysed, labels, info, selection, gone, metrics)
 
 
 def protocol_selection(lp: Any) -> Selection:

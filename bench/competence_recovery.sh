@@ -22,7 +22,7 @@ set -euo pipefail
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-runs/competence}
 SEEDS=${SEEDS:-"0 1 2"}
-CONFIGS=${CONFIGS:-"recovery contact recovery-contact"}
+CONFIGS=${CONFIGS:-"recovery recovery-contact contact"}
 JOBS=${JOBS:-2}
 N=${N:-40}
 SEED0=${SEED0:-2400000}
@@ -46,7 +46,11 @@ one() {  # tag preset demos seed
     --jsonl "$OUT/competence_recovery.jsonl" > /dev/null
 }
 export -f one
-for seed in $SEEDS; do jobs_list | sed "s/\$/ $seed/"; done \
+# Configuration-major: a run stopped early leaves whole configurations (all seeds) measured,
+# in the order (recovery first), not one seed of each.
+jobs_list | while read -r tag preset demos; do
+  for seed in $SEEDS; do echo "$tag $preset $demos $seed"; done
+done \
   | xargs -P "$JOBS" -L 1 bash -c 'one "$@"' _
 "$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" \
   | tee "$OUT/competence_recovery_summary.jsonl"

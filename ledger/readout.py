@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from sqlalchemy import case, column, func, select, table, true
 from sqlalchemy.engine import Connection
@@ -31,6 +31,8 @@ from mpreg.ledger.vocabulary import METRICS
 ANALYSED = "analysed"  # a trial's scope label when the analysis covers it
 REHEARSAL_RUNNER = "rehearsal"  # the runner of a trial run on the AUBO simulator
 SOURCE_SUFFIX = "(trial-level; corrections applied)"
+# every scope label `_label_sql` gives, the covered one first
+LABELS = (ANALYSED, "rehearsal", "undeclared_cell", "other_protocol", "before_lock", "unattached")
 
 
 @dataclass(frozen=True)
@@ -54,14 +56,17 @@ def _lit(value: Any) -> str:
     return "'" + str(value).replace("'", "''") + "'"
 
 
-_REHEARSAL_WHEN = f"WHEN runner = {_lit(REHEARSAL_RUNNER)} THEN 'rehearsal'"
-
-
-def _label_sql(sel: Selection, dialect: str) -> str:
+def _label_sql(sel: Selection, dialect: str, codes: bool = False) -> str:
     """The SQL expression (over an unqualified ``trials`` row) naming each trial's scope label:
-    ``'analysed'`` or the reason it is left out."""
+    ``'analysed'`` or the reason it is left out (``codes``: its index in `LABELS` instead,
+    which a scan packs without comparing strings)."""
+
+    def out(label: str) -> str:
+        return str(LABELS.index(label)) if codes else _lit(label)
+
+    rehearsal = f"WHEN runner = {_lit(REHEARSAL_RUNNER)} THEN {out('rehearsal')}"
     if sel.protocol_id is None:
-        return f"CASE {_REHEARSAL_WHEN} ELSE '{ANALYSED}' END"
+        return f"CASE {rehearsal} ELSE {out(ANALYSED)} END"
     pid = int(sel.protocol_id)
     # Timestamps are fixed-format text: compare them byte for byte on every backend.
     recorded = 'recorded_at COLLATE "C"' if dialect == "postgresql" else "recorded_at"
@@ -71,12 +76,13 @@ def _label_sql(sel: Selection, dialect: str) -> str:
         f"(protocol_id = {pid} OR slot_id IN (SELECT id FROM slots WHERE protocol_id = {pid}))"
     )
     return (
-        f"CASE {_REHEARSAL_WHEN}"
+        f"CASE {rehearsal}"
         f" WHEN {attached} THEN CASE WHEN setting IN ({in_settings})"
-        f" AND condition IN ({in_conditions}) THEN '{ANALYSED}' ELSE 'undeclared_cell' END"
-        " WHEN protocol_id IS NOT NULL THEN 'other_protocol'"
-        f" WHEN {recorded} < {_lit(sel.locked_at)} THEN 'before_lock'"
-        " ELSE 'unattached' END"
+        f" AND condition IN ({in_conditions}) THEN {out(ANALYSED)}"
+        f" ELSE {out('undeclared_cell')} END"
+        f" WHEN protocol_id IS NOT NULL THEN {out('other_protocol')}"
+        f" WHEN {recorded} < {_lit(sel.locked_at)} THEN {out('before_lock')}"
+        f" ELSE {out('unattached')} END"
     )
 
 
@@ -96,24 +102,33 @@ def _scalar(conn: Any, sql: str) -> int:
 
 
 # ------------------------------------------------------------------------ scope reads
-def scope_counts(ledger: Any, sel: Selection) -> tuple[int, dict[str, int], int]:
-    """(trials recorded, trials per scope label, trials covered that an ``exclude``
-    correction removes): what `mpreg.analysis.scope.trial_scope` reports."""
+class ScopeCounts(NamedTuple):
+    """What `mpreg.analysis.scope.trial_scope` reports, from one pass over ``trials``."""
+
+    recorded: int  # trials in the ledger
+    labels: dict[str, int]  # trials per scope label (`ANALYSED` or why a trial is left out)
+    gone: int  # covered trials that an ``exclude`` correction removes
+    metrics: dict[str, int]  # non-null values per metric column over the covered trials
+
+
+def scope_counts(ledger: Any, sel: Selection) -> ScopeCounts:
+    """Trials per scope label and the covered trials' metric counts (one GROUP BY, which
+    `trial_rows` then need not repeat), and the covered trials an exclusion removes."""
     label = _label_sql(sel, ledger.engine.dialect.name)
+    metric_counts = "".join(f", COUNT({m})" for m in METRICS)
     with ledger.engine.connect() as conn:
-        recorded = _scalar(conn, "SELECT COUNT(*) FROM trials")
-        counts = {
-            str(k): int(n)
-            for k, n in conn.exec_driver_sql(
-                f"SELECT {label} AS scope, COUNT(*) FROM trials GROUP BY 1"
-            )
-        }
+        rows = conn.exec_driver_sql(
+            f"SELECT {label} AS scope, COUNT(*){metric_counts} FROM trials GROUP BY 1"
+        ).fetchall()
         gone = _scalar(
             conn,
             "SELECT COUNT(*) FROM trials WHERE id IN (SELECT trial_id FROM corrections "
             f"WHERE action = 'exclude') AND ({label}) = '{ANALYSED}'",
         )
-    return recorded, counts, gone
+    labels = {str(r[0]): int(r[1]) for r in rows}
+    covered = [r for r in rows if r[0] == ANALYSED]
+    metrics = {m: int(covered[0][2 + i] or 0) if covered else 0 for i, m in enumerate(METRICS)}
+    return ScopeCounts(sum(labels.values()), labels, gone, metrics)
 
 
 def trial_labels(ledger: Any, sel: Selection | None) -> dict[int, str]:
@@ -132,52 +147,20 @@ def cells(ledger: Any, sel: Selection | None = None) -> list[dict[str, Any]]:
     """Setting x condition x checkpoint counts over the covered trials, corrections applied:
     ``setting, condition, checkpoint_id, recorded, aborts, trials, successes, excluded,
     relabelled`` and ``n_<metric>`` (each metric column's non-null values), all ints but the
-    names. One pass over ``trials`` grouped by cell (SQLite: ``NOT INDEXED``, a sequential
-    scan with a sorter beats walking the setting/condition index at 10^6 rows), then the
-    corrected trials read through ``trials_effective`` and folded into their cells."""
-    dialect = ledger.engine.dialect.name
-    where = _where_sql(sel, dialect)
-    clause = f" WHERE {where}" if where else ""
-    metric_counts = "".join(f", COUNT({m}) AS n_{m}" for m in METRICS)
-    base = (
-        "SELECT setting, condition, checkpoint_id, COUNT(*) AS recorded, "
-        "SUM(CASE WHEN aborted THEN 1 ELSE 0 END) AS aborts, "
-        f"SUM(CASE WHEN success THEN 1 ELSE 0 END) AS won{metric_counts} "
-        f"FROM trials{' NOT INDEXED' if dialect == 'sqlite' else ''}{clause} "
-        "GROUP BY setting, condition, checkpoint_id"
-    )
-    corrected = (
-        f"SELECT setting, condition, checkpoint_id, success, excluded, effective_success "
-        f"FROM {S.EFFECTIVE_VIEW} WHERE id IN (SELECT trial_id FROM corrections)"
-        + (f" AND {where}" if where else "")
-    )
-    with ledger.engine.connect() as conn:
-        rows = [dict(r._mapping) for r in conn.exec_driver_sql(base)]
-        fixes = conn.exec_driver_sql(corrected).fetchall()
-    delta: dict[tuple[Any, ...], list[int]] = {}  # n excluded, k excluded, k relabel, n relab.
-    for setting, condition, ckpt, success, excluded, effective in fixes:
-        d = delta.setdefault((setting, condition, ckpt), [0, 0, 0, 0])
-        won = int(bool(success))
-        if excluded:
-            d[0] += 1
-            d[1] += won
-        else:
-            now = int(bool(effective))
-            d[2] += now - won
-            d[3] += int(now != won)
-    out = []
-    for r in rows:
-        n_x, k_x, k_r, n_r = delta.get(tuple(r[k] for k in CELL_KEY), (0, 0, 0, 0))
-        recorded, won = int(r["recorded"]), int(r["won"] or 0)
-        cell = {
-            "setting": r["setting"], "condition": r["condition"],
-            "checkpoint_id": int(r["checkpoint_id"]), "recorded": recorded,
-            "aborts": int(r["aborts"] or 0), "trials": recorded - n_x,
-            "successes": won - k_x + k_r, "excluded": n_x, "relabelled": n_r,
-        }  # fmt: skip
-        cell.update({f"n_{m}": int(r[f"n_{m}"] or 0) for m in METRICS})
-        out.append(cell)
-    return out
+    names, sorted by setting, condition, checkpoint id: from one pass over the trials
+    (`mpreg.ledger.readout_scan`)."""
+    return trial_rows(ledger, sel).cells()
+
+
+def trial_rows(ledger: Any, sel: Selection | None = None, metrics: Sequence[str] | None = None):
+    """The covered trials as arrays (`mpreg.ledger.readout_scan.TrialRows`), with the metric
+    columns ``metrics`` (default: those holding a value in a covered trial): the cells
+    (``.cells()``), the metric arrays (``.metric_view(...)``) and the scope's counts
+    (``.scope_counts()``, as `scope_counts` gives them) of one read."""
+    from mpreg.ledger.readout_scan import load
+
+    code = None if sel is None else _label_sql(sel, ledger.engine.dialect.name, codes=True)
+    return load(ledger, code, LABELS, metrics)
 
 
 def corrections(ledger: Any, sel: Selection | None = None) -> list[dict[str, Any]]:
@@ -208,23 +191,6 @@ def present_metrics(ledger: Any) -> list[str]:
     return [m for m, n in zip(METRICS, row, strict=True) if n]
 
 
-def _float_rows(rows: Sequence[Sequence[Any]], width: int):
-    """DB-API rows as a float array (n, width): flattened through ``np.fromiter`` (a quarter
-    faster than ``np.array`` over a million tuples); rows holding a NULL go through
-    ``np.array``, which reads None as NaN."""
-    import itertools
-
-    import numpy as np
-
-    try:
-        flat = np.fromiter(
-            itertools.chain.from_iterable(rows), dtype=float, count=len(rows) * width
-        )
-    except TypeError:  # a None (SQL NULL) among the values
-        return np.array(rows, dtype=float).reshape(-1, width)
-    return flat.reshape(-1, width)
-
-
 def metric_rows(
     ledger: Any,
     sel: Selection | None,
@@ -238,61 +204,12 @@ def metric_rows(
 
     Setting codes index ``settings``. With ``conditions``, two columns follow the metrics in
     ``values``: the trial's checkpoint id and its condition's index in ``conditions``
-    (``len(conditions)`` for another). Uncorrected trials come in one query through the DB-API
-    cursor (no per-row ORM work), setting and outcome packed into one integer in SQL; the
-    corrected ones, by id, from ``trials_effective``.
-    """
-    import numpy as np
-
+    (``len(conditions)`` for another). Uncorrected trials first, in rowid order, then the
+    corrected ones by id (`trial_rows`, one read)."""
     metrics = list(metrics) if metrics is not None else present_metrics(ledger)
     if not metrics or not settings:
         return None
-    code = (
-        "CASE setting "
-        + " ".join(f"WHEN {_lit(s)} THEN {i}" for i, s in enumerate(settings))
-        + " ELSE -1 END"
-    )
-    extra: list[str] = []
-    if conditions is not None:
-        conds = list(conditions)
-        extra = [
-            "checkpoint_id",
-            "CASE condition "
-            + " ".join(f"WHEN {_lit(c)} THEN {i}" for i, c in enumerate(conds))
-            + f" ELSE {len(conds)} END",
-        ]
-    packed = f"({code}) * 2 + CASE WHEN success THEN 1 ELSE 0 END"
-    packed_now = f"({code}) * 2 + CASE WHEN effective_success THEN 1 ELSE 0 END"
-    any_metric = " OR ".join(f"{m} IS NOT NULL" for m in metrics)
-    where = _where_sql(sel, ledger.engine.dialect.name)
-    if where:
-        any_metric = f"{any_metric}) AND ({where}"
-    cols = ", ".join([*metrics, *extra])
-    width = 1 + len(metrics) + len(extra)
-    with ledger.engine.connect() as conn:
-        cur = conn.connection.driver_connection.cursor()
-        try:
-            cur.execute("SELECT COUNT(*) FROM corrections")
-            any_corrected = bool(cur.fetchone()[0])
-            not_corrected = (
-                " AND id NOT IN (SELECT trial_id FROM corrections)" if any_corrected else ""
-            )
-            cur.execute(f"SELECT {packed}, {cols} FROM trials WHERE ({any_metric}){not_corrected}")
-            main = _float_rows(cur.fetchall(), width)
-            fixed: list[Any] = []
-            if any_corrected:
-                cur.execute(
-                    f"SELECT {packed_now}, {cols} FROM {S.EFFECTIVE_VIEW} WHERE ({any_metric}) "
-                    "AND id IN (SELECT trial_id FROM corrections) AND excluded = 0 ORDER BY id"
-                )
-                fixed = cur.fetchall()
-        finally:
-            cur.close()
-    if fixed:
-        main = np.vstack([main, _float_rows(fixed, width)])
-    main = main[main[:, 0] >= 0]
-    packed_codes = main[:, 0].astype(np.int64)
-    return packed_codes // 2, packed_codes % 2, main[:, 1:], metrics
+    return trial_rows(ledger, sel, metrics).metric_view(settings, metrics, conditions)
 
 
 # -------------------------------------------------------------------------- trial rows

@@ -10,12 +10,13 @@ from __future__ import annotations
 import re
 from collections import Counter
 from pathlib import Path
+from unittest import mock
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mpreg.ledger import readout
+from mpreg.ledger import readout, readout_scan
 from mpreg.ledger.errors import LedgerError
 from mpreg.ledger.store import Ledger
 
@@ -113,6 +114,20 @@ def _check(lg: Ledger, fixes: list[tuple[int, str, bool]]) -> None:
             for k in ("recorded", "aborts", "excluded", "trials", "successes", "relabelled"):
                 assert got[key][k] == c[k], (key, k)
             assert got[key]["n_executed_jerk_rms"] == c["n_executed_jerk_rms"]
+        # the same cells when the scan cannot pack a trial's cell into one number
+        with mock.patch.object(readout_scan, "_EXACT", 1):
+            assert readout.cells(lg, sel) == sorted(got.values(), key=lambda c: (
+                c["setting"], c["condition"], c["checkpoint_id"]))  # fmt: skip
+
+    # the scope's pass counts the covered trials' metric values (exclusions included)
+    covered_rows = [t for t in rows.values() if t["runner"] != "rehearsal"]
+    sc = readout.scope_counts(lg, readout.EVERY_TRIAL)
+    assert sc.recorded == len(rows) and sc.labels.get("analysed", 0) == len(covered_rows)
+    assert sc.metrics["executed_jerk_rms"] == sum(
+        t["executed_jerk_rms"] is not None for t in covered_rows
+    )
+    assert sc.metrics["duration_s"] == len(covered_rows) and sc.metrics["sc_r2"] == 0
+    assert readout.trial_rows(lg, readout.EVERY_TRIAL).scope_counts() == sc  # one pass, same
 
     summary = {r["setting"]: r for r in lg.summary()}
     for s in SETTINGS:
@@ -132,6 +147,22 @@ def _check(lg: Ledger, fixes: list[tuple[int, str, bool]]) -> None:
         and t["executed_jerk_rms"] is not None
     )
     assert got_pairs == exp_pairs
+    # with conditions: each trial's checkpoint id and condition index follow its metrics
+    conds = ["pose"]  # "seen" is another condition: index len(conds)
+    codes, success, values, _ = readout.metric_rows(
+        lg, readout.EVERY_TRIAL, SETTINGS, ["executed_jerk_rms"], conds
+    )
+    got_rows = Counter(zip(codes.tolist(), success.tolist(), *values.T.tolist(), strict=True))
+    exp_rows = Counter(
+        (SETTINGS.index(t["setting"]), int(want[t["id"]][1]), t["executed_jerk_rms"],
+         float(t["checkpoint_id"]), float(conds.index(t["condition"]) if t["condition"] in conds
+                                          else len(conds)))
+        for t in rows.values()
+        if not want[t["id"]][0]
+        and t["runner"] != "rehearsal"
+        and t["executed_jerk_rms"] is not None
+    )  # fmt: skip
+    assert got_rows == exp_rows
 
     # corrections of covered trials only (rehearsals' corrections left out under the scope)
     covered = {i for i, t in rows.items() if t["runner"] != "rehearsal"}
@@ -173,8 +204,10 @@ def test_a_protocol_scope_reads_only_its_trials(tmp_path):
         labels = readout.trial_labels(lg, sel)
         assert set(labels.values()) == {"rehearsal", "unattached"}  # no trial has its id
         assert readout.cells(lg, sel) == []
-        recorded, counts, gone = readout.scope_counts(lg, sel)
+        recorded, counts, gone, metrics = readout.scope_counts(lg, sel)
         assert recorded == N_TRIALS and sum(counts.values()) == N_TRIALS and gone == 0
+        assert metrics == {m: 0 for m in metrics} and "executed_jerk_rms" in metrics
+        assert readout.trial_rows(lg, sel).scope_counts() == (recorded, counts, gone, metrics)
 
 
 # SQL in Python source: a statement keyword followed by SQL, a CASE WHEN, a driver call
@@ -218,8 +251,16 @@ def test_float_rows_reads_null_as_nan_as_np_array_does():
     """metric_rows' bulk conversion equals np.array's, NULLs (None) included."""
     import numpy as np
 
-    from mpreg.ledger.readout import _float_rows
+    from mpreg.ledger.readout_scan import _float_rows
 
     for rows in ([(3, 0.5, 1.0), (4, 2.0, 7.0)], [(3, None, 1.0), (4, 2.0, None)], []):
         want = np.array(rows, dtype=float).reshape(-1, 3)
         np.testing.assert_array_equal(_float_rows(rows, 3), want)
+
+
+def test_the_scan_labels_are_the_scope_reasons():
+    """The label codes a scan packs (`readout.LABELS`) name the analysed trials, then exactly
+    the reasons `mpreg.analysis.scope` explains."""
+    from mpreg.analysis.scope import REASONS
+
+    assert readout.LABELS[0] == readout.ANALYSED and set(readout.LABELS[1:]) == set(REASONS)

@@ -179,3 +179,28 @@ def test_inline_svg_is_the_file_without_its_caption_group(tmp_path):
     assert inline.count("<g") == inline.count("</g>")
     assert inline == F.svg_text(fig)
     F.close(fig)
+
+
+def test_layout_measured_once_writes_the_same_bytes(v3, tmp_path, monkeypatch):
+    """`figure_base._measured_once` (each layout box measured once per tight layout) changes
+    no byte of any figure file: the figures built without it write the same PNG and SVG; and
+    the SVG keeps its text as text (searchable), not glyph outlines."""
+    import contextlib
+
+    from mpreg.analysis import figure_base
+
+    doc, _ = v3
+
+    def files(where):
+        out = {}
+        for stem, _, fig in R.build_figures(doc):
+            for p in F.save(fig, tmp_path / where, stem, ("png", "svg")):
+                out[p.name] = p.read_bytes()
+            F.close(fig)
+        return out
+
+    once = files("once")
+    monkeypatch.setattr(figure_base, "_measured_once", contextlib.nullcontext)
+    assert files("plain") == once and len(once) == 8
+    svg = once["fig2_success.svg"].decode()
+    assert "<text" in svg and "Insertion success rate (%)" in svg and 'id="glyph' not in svg

@@ -107,10 +107,13 @@ def write(
         paths, svg = F.save_with_svg(fig, out, stem, formats)
         written += paths
         svgs.append((caption, svg))
-        F.close(fig)
+    # no F.close: no pyplot holds these figures, so they go with this list (clearing each
+    # one first cost about 0.1 s of the v3 report)
+    stems = [s for s, _, _ in figs]
+    del figs
     (out / "report.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    (out / "report.md").write_text(markdown(doc, [f"{s}.{link}" for s, _, _ in figs]))
-    (out / "report.html").write_text(html_report(doc, svgs, [s for s, _, _ in figs]))
+    (out / "report.md").write_text(markdown(doc, [f"{s}.{link}" for s in stems]))
+    (out / "report.html").write_text(html_report(doc, svgs, stems))
     written += [out / "report.json", out / "report.md", out / "report.html"]
     tables = [("settings.csv", doc["settings"], SETTING_COLUMNS),
               ("pairwise.csv", doc["pairwise"], PAIR_COLUMNS)]  # fmt: skip

@@ -150,13 +150,19 @@ def _load(
     import numpy as np
 
     scan = "trials NOT INDEXED" if dialect == "sqlite" else "trials"
-    covered = f" WHERE ({code_sql}) = 0" if code_sql else ""
-    counts_row = conn.exec_driver_sql(  # no GROUP BY: SQLite's sorter is the costly part
-        "SELECT " + ", ".join(f"COUNT({m})" for m in METRICS) + f" FROM {scan}{covered}"
-    ).first()
-    metric_counts = {m: int(n or 0) for m, n in zip(METRICS, counts_row, strict=True)}
+    # Which metric columns to read: those asked for, else every one holding a value in any
+    # trial (counted over the whole table, no scope predicate: cheaper, and a column that
+    # only uncovered trials fill is read as NULLs); the covered trials' counts are then
+    # taken from the values read.
+    covered_counts: dict[str, int] | None = None  # None: from the values read, below
     if metrics is None:
-        metrics = [m for m, n in metric_counts.items() if n]
+        anywhere = _metric_counts(conn, scan, "")
+        metrics = [m for m, n in anywhere.items() if n]
+        if code_sql is None:  # every trial is covered
+            covered_counts = anywhere
+    else:
+        where = f" WHERE ({code_sql}) = 0" if code_sql else ""
+        covered_counts = _metric_counts(conn, scan, where)
     metrics = list(metrics)
     # every trial's names (the setting/condition index covers this: no table scan)
     pairs = conn.exec_driver_sql("SELECT DISTINCT setting, condition FROM trials").fetchall()
@@ -219,12 +225,27 @@ def _load(
         checkpoint, setting, condition, bits = (head_all[:, i].astype(np.int64) for i in range(4))
     success = (bits >> 1) & 1
     effective = np.concatenate([success[: len(plain)], fixed[:, n_head + 1].astype(np.int64)])
+    metric_counts = {m: 0 for m in METRICS}  # every other column is NULL in every trial
+    if covered_counts is not None:
+        metric_counts.update(covered_counts)
+    else:
+        read = (~np.isnan(values)).sum(axis=0).tolist() if metrics else []
+        metric_counts.update(zip(metrics, (int(n) for n in read), strict=True))
     return TrialRows(
         settings, conditions, tuple(metrics), setting, condition, checkpoint, success,
         bits & 1, excluded, effective, values, metric_counts,
         {lab: n for lab, n in zip(labels, label_counts, strict=True) if n},
         int(excluded.sum()),
     )  # fmt: skip
+
+
+def _metric_counts(conn: Any, scan: str, where: str) -> dict[str, int]:
+    """Non-null values per metric column over ``trials`` rows matching ``where`` (no GROUP
+    BY: SQLite's sorter is the costly part of a grouped count)."""
+    row = conn.exec_driver_sql(
+        "SELECT " + ", ".join(f"COUNT({m})" for m in METRICS) + f" FROM {scan}{where}"
+    ).first()
+    return {m: int(n or 0) for m, n in zip(METRICS, row, strict=True)}
 
 
 def _label_of(rows: Any, packed: bool, n_labels: int) -> Any:

@@ -7,12 +7,15 @@ Per preregistered hypothesis (treatment minus control), at two units, labelled:
   interval AND the between-studies interval of d_replication - d_original contains 0;
   *inconsistent* when the between-studies interval excludes 0 AND the original's estimate lies
   outside the replication's interval; *inconclusive* otherwise (the two signals disagree).
-  The between-studies interval is a MOVER interval (Zou & Donner 2008) built from each study's
-  own interval for its difference, so it never collapses at 0/n or n/n as Wald variances do:
-  at the trial level from the four arms' Wilson intervals (the Newcombe-style contrast
-  (p1 - p2) - (p3 - p4), ``factorial.contrast``), at the run level from the replication's
-  Welch interval on run rates and the original's Newcombe interval; its p is the largest
-  alpha at which the interval still excludes 0 (found by bisection on the level).
+  The between-studies interval is built from each study's own interval for its difference,
+  so it never collapses at 0/n or n/n as Wald variances do: at the trial level a MOVER
+  interval (Zou & Donner 2008) from the four arms' Wilson intervals (the Newcombe-style contrast
+  (p1 - p2) - (p3 - p4), ``factorial.contrast``); at the run level the replication's Welch
+  SE on run rates and the original's Newcombe half-width (read as a normal SE, per side) are
+  added in quadrature and referred to t on the Welch-Satterthwaite df of the sum (Satterthwaite
+  1946; the original's df infinite), since the MOVER quadrature of a t(~4) half-width and a
+  normal one over-covered (0.971-0.975); its p is the largest alpha at which the interval
+  still excludes 0 (found by bisection on the level).
 * **TOST** of the primary hypothesis against the original's effect: equivalence bounds
   +-margin (``analysis.equivalence_margin``, else |original effect|), trial level with
   statsmodels ``tost_proportions_2indep`` (score method), run level with statsmodels
@@ -38,15 +41,16 @@ from typing import Any
 
 RULE = (
     "consistent: the original's estimate inside the replication's interval and the "
-    "between-studies interval (MOVER, d_replication - d_original) containing 0; inconsistent: "
+    "between-studies interval (d_replication - d_original) containing 0; inconsistent: "
     "the between-studies interval excluding 0 and the original outside the replication's "
     "interval; inconclusive: otherwise"
 )
 BETWEEN_METHOD = {
     "trial": "MOVER interval for (p1 - p2)_replication - (p1 - p2)_original from the four "
     "arms' Wilson intervals (Zou & Donner 2008); p by inverting it",
-    "run": "MOVER interval from the replication's Welch interval on run rates and the "
-    "original's Newcombe interval; p by inverting it",
+    "run": "the replication's Welch SE on run rates and the original's Newcombe half-widths "
+    "(as normal SEs) combined per side, t on the Welch-Satterthwaite df of their sum; p by "
+    "inverting it",
 }
 
 
@@ -141,8 +145,9 @@ def _welch_parts(t: Sequence[float], c: Sequence[float]) -> tuple[float, float, 
 def between_runs(
     t_rates: Sequence[float], c_rates: Sequence[float], orig: Sequence[int], confidence: float
 ) -> dict[str, Any] | None:
-    """MOVER interval and p of (mean run difference) - d_orig (Welch x Newcombe)."""
-    from scipy.special import stdtrit
+    """Interval and p of (mean run difference) - d_orig: Welch SE and the original's
+    Newcombe half-widths combined per side, t on the Welch-Satterthwaite df."""
+    from scipy.special import ndtri, stdtrit
 
     if len(t_rates) < 2 or len(c_rates) < 2:
         return None
@@ -153,14 +158,22 @@ def between_runs(
     d_o = orig[0] / orig[1] - orig[2] / orig[3]
 
     def interval(conf: float) -> tuple[float, float]:
-        q = float(stdtrit(df, 0.5 + conf / 2))
+        z = float(ndtri(0.5 + conf / 2))
         _, l_o, u_o = _mover(
             [
                 (1.0, orig[0] / orig[1], *_wilson(orig[0], orig[1], conf)),
                 (-1.0, orig[2] / orig[3], *_wilson(orig[2], orig[3], conf)),
             ]
         )
-        return _mover([(1.0, d_r, d_r - q * se, d_r + q * se), (-1.0, d_o, l_o, u_o)])[1:]
+        # each side: the original's Newcombe half-width as a normal SE beside the Welch SE,
+        # referred to t on the Welch-Satterthwaite df of their sum (the original's df: inf)
+        out = []
+        for half_o, sign in ((u_o - d_o, -1.0), (d_o - l_o, 1.0)):  # low end, high end
+            se_o = half_o / z if z > 0 else 0.0
+            total = se**2 + se_o**2
+            df_sum = total**2 / (se**4 / df)
+            out.append(d_r - d_o + sign * float(stdtrit(df_sum, 0.5 + conf / 2)) * math.sqrt(total))
+        return out[0], out[1]
 
     lo, hi = interval(confidence)
     return {

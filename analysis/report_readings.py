@@ -71,7 +71,7 @@ def readings_table(doc: Mapping[str, Any]) -> Table | None:
     if not rep or not rep["hypotheses"]:
         return None
     cols = ["hypothesis", "unit", "replication pp (CI)", "original pp",
-            f"replication - original pp ({100 * (1 - rep['alpha']):g}% MOVER CI), p",
+            f"replication - original pp ({100 * (1 - rep['alpha']):g}% CI), p",
             "original inside replication CI", "reading (one rule)"]  # fmt: skip
     rows = []
     for h in rep["hypotheses"]:

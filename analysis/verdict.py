@@ -240,8 +240,10 @@ VERDICT_NOTES = (
     "Intervals are two-sided at each hypothesis's confidence; `bound` is the one-sided "
     "1 - alpha bound of a one-sided hypothesis.",
     f"Reading against the original, one rule: {RULE}. The between-studies interval is "
-    "MOVER (Zou & Donner 2008) from each study's own intervals, so it does not "
-    "collapse at 0/n or n/n; both readings (trial, training run) are given, the "
+    "built from each study's own intervals, so it does not collapse at 0/n or n/n (trial "
+    "level: MOVER, Zou & Donner 2008, from the four arms' Wilson intervals; run level: the "
+    "Welch SE on run rates and the original's Newcombe half-widths, t on the "
+    "Welch-Satterthwaite df); both readings (trial, training run) are given, the "
     "protocol's declared unit (analysis.unit, default trial) first.",
     "A non-significant difference is not evidence of no effect; a tie is not equivalence.",
 )

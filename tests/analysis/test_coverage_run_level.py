@@ -6,10 +6,10 @@ the time (the issue's band)?
 * each one-sided part of the run-level TOST (``replication.tost_runs``: Welch on run rates), at
   an equivalence bound equal to the true difference: its 95 % one-sided bound covers the truth
   unless that part rejects. In the band (measured 0.954-0.968).
-* the run-level between-studies interval (``replication.between_runs``: MOVER from the Welch
-  interval on run rates and the original's Newcombe interval), against an original of 80
-  trials per arm: conservative, at or just above the band (measured 0.971 and 0.975); the test
-  pins that (>= 0.95, <= 0.98) and docs/analysis.md says the band is not met.
+* the run-level between-studies interval (``replication.between_runs``: the Welch SE on run
+  rates and the original's Newcombe half-widths, t on the Welch-Satterthwaite df), against an
+  original of 80 trials per arm: in the band (measured 0.944 and 0.958; the MOVER quadrature
+  it replaced over-covered, 0.971 and 0.975).
 * the ML ICC's interval (``analysis/icc_ml.py``): the Cox-Reid adjusted profile-likelihood
   interval, in the band (measured 0.952 at ICC 0.033, 0.941 at 0.1). The plain profile
   interval it replaced covers only about 0.76 (five setting means estimated from 15 runs make
@@ -200,11 +200,10 @@ def test_run_level_tost_parts_cover_at_the_bound(rho):
 @pytest.mark.parametrize("rho", [0.033, 0.1])
 def test_run_level_between_studies_interval_coverage(rho):
     """Replication of study v3's shape (52 % vs 42 %, 3 + 3 runs) against an original of 80
-    trials per arm (87.5 % vs 82.5 %, the paper's H1 arms): the 95 % MOVER interval of
-    d_replication - d_original covers the true difference of differences at least 0.95 of
-    the time, and conservatively: measured 0.971 (ICC 0.033) and 0.975 (0.1), at or above the
-    issue's upper end 0.97 (the quadrature of a t(~4) and a normal half-width is wider than
-    the sum's own quantile); reported as not met in docs/analysis.md."""
+    trials per arm (87.5 % vs 82.5 %, the paper's H1 arms): the 95 % interval of
+    d_replication - d_original (Welch SE and Newcombe half-widths, t on the Satterthwaite df)
+    covers the true difference of differences 0.93-0.97 of the time: measured 0.944 (ICC
+    0.033) and 0.958 (0.1); the former MOVER quadrature gave 0.971 and 0.975."""
     rng = np.random.default_rng(int(rho * 1e4) + 2)
     rates = _arm_rates(rng, 0.52, 0.42, rho)
     po_t, po_c = 0.875, 0.825
@@ -217,4 +216,4 @@ def test_run_level_between_studies_interval_coverage(rho):
             hits.append(res["low"] <= truth <= res["high"])
     assert len(hits) > 0.99 * S
     coverage = float(np.mean(hits))
-    assert 0.95 <= coverage <= 0.98, coverage
+    assert BAND[0] <= coverage <= BAND[1], coverage

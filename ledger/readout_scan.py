@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mpreg.ledger import schema as S
+from mpreg.ledger.readout import ScopeCounts, _lit
 from mpreg.ledger.vocabulary import METRICS
 
 _CHUNK = 200_000  # rows per fetch: the DB-API tuples of one chunk at a time
@@ -46,10 +47,8 @@ class TrialRows:
     labels: dict[str, int]  # every trial in the ledger per scope label (non-zero only)
     gone: int  # covered trials that an exclude correction removes
 
-    def scope_counts(self) -> Any:
+    def scope_counts(self) -> ScopeCounts:
         """The pass's `mpreg.ledger.readout.ScopeCounts` (no second read)."""
-        from mpreg.ledger.readout import ScopeCounts
-
         return ScopeCounts(sum(self.labels.values()), dict(self.labels), self.gone,
                            dict(self.metric_counts))  # fmt: skip
 
@@ -255,11 +254,6 @@ def _label_of(rows: Any, packed: bool, n_labels: int) -> Any:
     if packed:
         return rows[:, 0].astype(np.int64) % n_labels
     return rows[:, 4].astype(np.int64)
-
-
-def _lit(value: Any) -> str:
-    """A SQL string literal (the values come from the ledger's own rows)."""
-    return "'" + str(value).replace("'", "''") + "'"
 
 
 def _float_rows(rows: Sequence[Sequence[Any]], width: int):

@@ -206,10 +206,12 @@ def metric_rows(
     ``values``: the trial's checkpoint id and its condition's index in ``conditions``
     (``len(conditions)`` for another). Uncorrected trials first, in rowid order, then the
     corrected ones by id (`trial_rows`, one read)."""
-    metrics = list(metrics) if metrics is not None else present_metrics(ledger)
-    if not metrics or not settings:
+    if not settings or (metrics is not None and not list(metrics)):
         return None
-    return trial_rows(ledger, sel, metrics).metric_view(settings, metrics, conditions)
+    rows = trial_rows(ledger, sel, metrics)  # None: the columns holding a value (one count)
+    if not rows.metrics:
+        return None
+    return rows.metric_view(settings, list(rows.metrics), conditions)
 
 
 # -------------------------------------------------------------------------- trial rows

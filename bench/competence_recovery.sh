@@ -9,6 +9,11 @@
 #   recovery-contact  cpu-object-contact  on data/demos/seen-recovery-n15-seed0  (both)
 #   baseline          cpu-object          on data/demos/seen-n15-seed0 (CONFIGS=... to add it:
 #                     the issue-12 figure, 253/480, was measured on other env seeds)
+# and item 3 (less spread between seeds, same cost: same iterations and batch), each on
+# recovery-contact (cpu-object-contact, recovery demonstrations) with one change, chosen
+# before measuring (docs/policy.md, "Competence, second attempt"):
+#   rc-noise          obs_noise_m=0.0005: 0.5 mm Gaussian offsets on the observed points
+#   rc-lr3e-4         lr=0.0003: a third of the preset's peak learning rate (same cosine)
 # Resumable: each (configuration, seed) is one JSON line in $OUT/competence_recovery.jsonl and
 # is skipped when already there; an interrupted training resumes from its last.pt. The summary
 # (pooled per class with Wilson 95 %, per-seed rates, worst seed, between-seed chi-square) is
@@ -32,24 +37,28 @@ export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl} PY OUT N SEED0 PROTOCOL
 jobs_list() {
   for cfg in $CONFIGS; do
     case $cfg in
-      recovery) echo "recovery cpu-object seen-recovery-n15-seed0" ;;
-      contact) echo "contact cpu-object-contact seen-n15-seed0" ;;
-      recovery-contact) echo "recovery-contact cpu-object-contact seen-recovery-n15-seed0" ;;
-      baseline) echo "baseline cpu-object seen-n15-seed0" ;;
+      recovery) echo "recovery cpu-object seen-recovery-n15-seed0 -" ;;
+      contact) echo "contact cpu-object-contact seen-n15-seed0 -" ;;
+      recovery-contact) echo "recovery-contact cpu-object-contact seen-recovery-n15-seed0 -" ;;
+      baseline) echo "baseline cpu-object seen-n15-seed0 -" ;;
+      rc-noise) echo "rc-noise cpu-object-contact seen-recovery-n15-seed0 obs_noise_m=0.0005" ;;
+      rc-lr3e-4) echo "rc-lr3e-4 cpu-object-contact seen-recovery-n15-seed0 lr=0.0003" ;;
       *) echo "competence_recovery: unknown configuration $cfg" >&2; exit 2 ;;
     esac
   done
 }
-one() {  # tag preset demos seed
-  "$PY" bench/competence.py --tag "$1" --preset "$2" --demos "$3" --seeds "$4" --n "$N" \
-    --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
+one() {  # tag preset demos override(- for none) seed
+  local over=()
+  [ "$4" = - ] || over=(--override "$4")
+  "$PY" bench/competence.py --tag "$1" --preset "$2" --demos "$3" "${over[@]}" --seeds "$5" \
+    --n "$N" --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
     --jsonl "$OUT/competence_recovery.jsonl" > /dev/null
 }
 export -f one
 # Configuration-major: a run stopped early leaves whole configurations (all seeds) measured,
 # in the issue's order (recovery first), not one seed of each.
-jobs_list | while read -r tag preset demos; do
-  for seed in $SEEDS; do echo "$tag $preset $demos $seed"; done
+jobs_list | while read -r tag preset demos over; do
+  for seed in $SEEDS; do echo "$tag $preset $demos $over $seed"; done
 done \
   | xargs -P "$JOBS" -L 1 bash -c 'one "$@"' _
 "$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" \

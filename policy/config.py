@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -216,6 +217,11 @@ class TrainConfig:
     checkpoint_every: int = 500
     log_every: int = 50
     grad_clip: float = 0.0  # 0: no clipping
+    # Input noise (issue 23 item 3): std in metres of a Gaussian offset added to each observed
+    # point (end effector, plug, sockets) of a training window, one offset per point and window
+    # (its motion over the window unchanged), drawn from the run's generator; labels unchanged.
+    # Input-noise regularisation (Bishop 1995), not a label-consistent augmentation. 0: off.
+    obs_noise_m: float = 0.0
     device: str = "cpu"
     num_threads: int = 0  # 0: leave torch's default
 
@@ -229,11 +235,23 @@ class TrainConfig:
             raise MpregError("iterations must be >= 1")
         if self.batch_size < 1:
             raise MpregError("batch_size must be >= 1")
+        noise = self.obs_noise_m
+        if (
+            isinstance(noise, bool)
+            or not isinstance(noise, int | float)
+            or not (math.isfinite(noise) and noise >= 0.0)
+        ):
+            raise MpregError("obs_noise_m must be a finite number >= 0 (metres)")
+        self.obs_noise_m = float(noise)
+        if self.obs_noise_m > 0 and self.policy.obs_mode != "state":
+            raise MpregError("obs_noise_m needs state observations (images would not follow)")
 
     def to_dict(self) -> dict[str, Any]:
         d = _lists(asdict(self))
         if not d["policy"]["contact_scales"]:  # options added later: absent when off
             del d["policy"]["contact_scales"]
+        if not d["obs_noise_m"]:
+            del d["obs_noise_m"]
         return d
 
     @classmethod

@@ -331,8 +331,24 @@ def draw_batch(prep: Prepared, cfg: TrainConfig, gen: Any) -> Any:
     if images is not None:
         fi = win.frame_index[idx.numpy()]
         img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
-    return Batch(prep.nw.obs[idx], prep.nw.action[idx], prep.nw.p0[idx], img,
+    obs = prep.nw.obs[idx]
+    if cfg.obs_noise_m > 0:
+        obs = noisy_points(obs, prep.layout.groups, cfg.obs_noise_m, gen)
+    return Batch(obs, prep.nw.action[idx], prep.nw.p0[idx], img,
                  bool(cfg.policy.task_frame))  # fmt: skip
+
+
+def noisy_points(obs: Any, groups: list[tuple[str, list[int]]], std_m: float, gen: Any) -> Any:
+    """``obs`` (B, To, S) with each ``point`` group offset by N(0, std_m²) per coordinate, one
+    offset per window and point (shared by its To steps), drawn from ``gen``; a new tensor."""
+    import torch
+
+    out = obs.clone()
+    for kind, ix in groups:
+        if kind == "point":
+            off = torch.randn(obs.shape[0], 1, len(ix), generator=gen, dtype=obs.dtype)
+            out[..., ix] = obs[..., ix] + std_m * off
+    return out
 
 
 def resume_state(last: Path, key: dict[str, Any], out: Path, what: str) -> TrainingState | None:

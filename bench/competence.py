@@ -66,9 +66,10 @@ def _append(path: Path, row: dict) -> None:
         fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def summarize(path: Path) -> list[dict]:
+def summarize(path: Path, classes: list[str] | None = None) -> list[dict]:
     """Per tag: pooled success per class over seeds (Wilson 95 %), per-seed pooled rates, the
-    worst seed and the between-seed spread (Pearson χ² of seeds x success, scipy)."""
+    worst seed and the between-seed spread (Pearson χ² of seeds x success, scipy), over the
+    condition classes ``classes`` (default: every class in the lines)."""
     from scipy.stats import chi2_contingency
 
     from mpreg.analysis.intervals import wilson
@@ -77,21 +78,25 @@ def summarize(path: Path) -> list[dict]:
     out = []
     for tag in sorted({r["tag"] for r in rows if "seed" in r}):
         mine = [r for r in rows if r.get("tag") == tag and "seed" in r]
-        classes: dict[str, list[int]] = {}
+        per_class: dict[str, list[int]] = {}
         seeds = []
         for r in sorted(mine, key=lambda r: r["seed"]):
-            k = sum(v[0] for v in r["success"].values())
-            n = sum(v[1] for v in r["success"].values())
+            got = {c: v for c, v in r["success"].items() if classes is None or c in classes}
+            if classes is not None and set(got) != set(classes):
+                missing = ", ".join(sorted(set(classes) - set(got)))
+                raise SystemExit(f"competence: {tag} seed {r['seed']} has no {missing}")
+            k = sum(v[0] for v in got.values())
+            n = sum(v[1] for v in got.values())
             seeds.append({"seed": r["seed"], "k": k, "n": n, "rate": round(k / n, 3)})
-            for c, v in r["success"].items():
-                acc = classes.setdefault(c, [0, 0])
+            for c, v in got.items():
+                acc = per_class.setdefault(c, [0, 0])
                 acc[0], acc[1] = acc[0] + v[0], acc[1] + v[1]
         tot = [sum(s["k"] for s in seeds), sum(s["n"] for s in seeds)]
         row = {
             "tag": tag,
             "seeds": len(seeds),
             "per_class": {
-                c: [k, n, *(round(x, 3) for x in wilson(k, n))] for c, (k, n) in classes.items()
+                c: [k, n, *(round(x, 3) for x in wilson(k, n))] for c, (k, n) in per_class.items()
             },
             "pooled": [*tot, *(round(x, 3) for x in wilson(*tot))],
             "per_seed": seeds,
@@ -105,6 +110,31 @@ def summarize(path: Path) -> list[dict]:
             row["between_seeds_chi2"] = [round(float(chi2), 2), int(dof), float(f"{p:.3g}")]
         out.append(row)
     return out
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The summary as docs/policy.md's table: per class and pooled k/n = % (Wilson 95 %), each
+    seed's pooled rate, the worst seed, and the between-seed χ²."""
+    classes = list(rows[0]["per_class"]) if rows else []
+    head = ["configuration", *classes, "pooled", "per seed (pooled)", "worst seed", "between seeds"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [f"`{r['tag']}` ({r['seeds']} seeds)"]
+        for c in classes:
+            k, n, lo, hi = r["per_class"][c]
+            cells.append(f"{k}/{n} = {_pct(k / n)} % ({_pct(lo)}–{_pct(hi)})")
+        k, n, lo, hi = r["pooled"]
+        cells.append(f"**{k}/{n} = {_pct(k / n)} %** ({_pct(lo)}–{_pct(hi)})")
+        cells.append(", ".join(f"{_pct(s['rate'])} %" for s in r["per_seed"]))
+        cells.append(f"{_pct(r['worst_seed_rate'])} %")
+        chi = r.get("between_seeds_chi2")
+        cells.append(f"χ² {chi[0]}, {chi[1]} df, p {chi[2]:.2g}" if chi else "–")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _demos_dir(name: str) -> Path:
@@ -138,9 +168,14 @@ def main() -> None:
     ap.add_argument("--tag", default="")
     ap.add_argument("--jsonl", default="", help="append lines here; skip measurements in it")
     ap.add_argument("--summarize", default="", help="summarize a JSONL file and exit")
+    ap.add_argument("--classes", default="", help="summary over these classes (default: all)")
+    ap.add_argument("--table", action="store_true", help="the summary as a markdown table")
     a = ap.parse_args()
     if a.summarize:
-        for row in summarize(Path(a.summarize)):
+        rows = summarize(Path(a.summarize), [c for c in a.classes.split(",") if c] or None)
+        if a.table:
+            print(markdown_table(rows))
+        for row in [] if a.table else rows:
             print(json.dumps(row), flush=True)
         return
 

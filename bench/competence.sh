@@ -26,3 +26,7 @@ $PY bench/competence.py --preset cpu-image --seeds 0 --n 40 --conditions seen,li
 # 3. training cost per iteration of every preset, side by side in one process
 $PY bench/bench_policy.py --skip-paper --train-iters 100 --rounds 3 > "$OUT/bench_policy.json"
 cat "$OUT"/*.jsonl
+# 4. issue 23's ablation table (docs/policy.md, "Competence, second attempt"): every
+# configuration x training seed, resumable (lines already in $OUT/competence_recovery.jsonl are
+# kept; copy docs/competence-recovery.jsonl there to print the committed table without training)
+OUT="$OUT" bash bench/competence_recovery.sh

@@ -17,7 +17,8 @@
 # Resumable: each (configuration, seed) is one JSON line in $OUT/competence_recovery.jsonl and
 # is skipped when already there; an interrupted training resumes from its last.pt. The summary
 # (pooled per class with Wilson 95 %, per-seed rates, worst seed, between-seed chi-square) is
-# written to $OUT/competence_recovery_summary.jsonl, then the training cost of the presets side
+# written to $OUT/competence_recovery_summary.jsonl and as docs/policy.md's markdown table to
+# $OUT/competence_recovery_table.md, then the training cost of the presets side
 # by side (bench_policy.py, one process, interleaved rounds).
 # Usage: bash bench/competence_recovery.sh   (from the repository root)
 # Cost on this 2-core machine (two jobs side by side, one thread each): one 24 000-iteration
@@ -61,8 +62,14 @@ jobs_list | while read -r tag preset demos over; do
   for seed in $SEEDS; do echo "$tag $preset $demos $over $seed"; done
 done \
   | xargs -P "$JOBS" -L 1 bash -c 'one "$@"' _
-"$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" \
-  | tee "$OUT/competence_recovery_summary.jsonl"
+# Pooled over seen, geometry and pose: under state observations `lighting` repeats `seen`
+# exactly (the same env seeds; the state policy does not see the light), so counting it
+# would count those rollouts twice. The markdown table is docs/policy.md's.
+CLASSES=${CLASSES:-seen,geometry,pose}
+"$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" --classes "$CLASSES" \
+  > "$OUT/competence_recovery_summary.jsonl"
+"$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" --classes "$CLASSES" \
+  --table | tee "$OUT/competence_recovery_table.md"
 "$PY" bench/bench_policy.py --presets cpu cpu-object cpu-object-contact --train-iters 100 \
   --rounds 3 \
   > "$OUT/bench_policy_recovery.json"

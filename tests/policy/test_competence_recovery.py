@@ -10,6 +10,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -45,3 +47,33 @@ def test_competence_lines_resume_and_summarize(tmp_path, monkeypatch, capsys):
     assert summary["worst_seed_rate"] == min(ks)
     assert summary["spread"] == max(ks) - min(ks)
     assert summary["per_class"]["seen"][:2] == [sum(ks), 2]
+
+
+def _line(tag: str, seed: int, success: dict) -> dict:
+    return {"tag": tag, "seed": seed, "env_seed0": 1, "n": 4, "its_per_s": 1.0,
+            "success": {c: [k, 4, 0.0, 1.0] for c, k in success.items()}}  # fmt: skip
+
+
+def test_summary_over_chosen_classes_and_its_table(tmp_path):
+    """`--classes` pools only the named classes (lighting repeats seen under state
+    observations), its χ² is over those counts, and `--table` prints the same numbers."""
+    mod = _script()
+    jsonl = tmp_path / "m.jsonl"
+    lines = [_line("a", 0, {"seen": 4, "pose": 1, "lighting": 4}),
+             _line("a", 1, {"seen": 1, "pose": 0, "lighting": 1})]  # fmt: skip
+    jsonl.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    (every,) = mod.summarize(jsonl)
+    (two,) = mod.summarize(jsonl, ["seen", "pose"])
+    assert every["pooled"][:2] == [11, 24] and two["pooled"][:2] == [6, 16]
+    assert set(two["per_class"]) == {"seen", "pose"}
+    assert [s["k"] for s in two["per_seed"]] == [5, 1] and two["worst_seed_rate"] == 0.125
+    from scipy.stats import chi2_contingency
+
+    chi2 = chi2_contingency([[5, 3], [1, 7]], correction=False)[0]
+    assert two["between_seeds_chi2"][0] == round(float(chi2), 2)
+    assert every["between_seeds_chi2"][0] != two["between_seeds_chi2"][0]
+    table = mod.markdown_table([two]).splitlines()
+    assert table[0].startswith("| configuration | seen | pose | pooled")
+    assert "**6/16 = 37.5 %**" in table[2] and "62.5 %, 12.5 %" in table[2]
+    with pytest.raises(SystemExit, match="a seed 0 has no geometry"):
+        mod.summarize(jsonl, ["seen", "geometry"])

@@ -28,7 +28,7 @@ set -euo pipefail
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-runs/competence}
 SEEDS=${SEEDS:-"0 1 2"}
-CONFIGS=${CONFIGS:-"recovery recovery-contact contact"}
+CONFIGS=${CONFIGS:-"recovery recovery-contact contact rc-noise rc-lr3e-4"}
 JOBS=${JOBS:-2}
 N=${N:-40}
 SEED0=${SEED0:-2400000}

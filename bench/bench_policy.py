@@ -43,13 +43,26 @@ def _demos(image: bool, size: int):
     return _DEMOS[key]
 
 
-def _model(name: str, device: str):
+def _config(name: str, **extra):
+    """The TrainConfig of ``name``: a preset, or ``PRESET+key=value[+key=value]`` for a
+    preset with top-level TrainConfig overrides (values read as JSON), e.g.
+    ``cpu-object-contact+obs_noise_m=0.0005`` (issue 23's `rc-noise`)."""
     from mpreg.policy.config import preset
+
+    base, *pairs = name.split("+")
+    over = {}
+    for kv in pairs:
+        k, v = kv.split("=", 1)
+        over[k] = json.loads(v)
+    return preset(base, **over, **extra)
+
+
+def _model(name: str, device: str):
     from mpreg.policy.data import ACTION_MIN_HALF_RANGE, STATE_MIN_HALF_RANGE, MinMax
     from mpreg.policy.model import DiffusionPolicy
     from mpreg.policy.train import network_windows
 
-    cfg = preset(name, device=device)
+    cfg = _config(name, device=device)
     ds = _demos(cfg.policy.obs_mode == "image", cfg.policy.image_size[0])
     nw = network_windows(ds, cfg)
     win, lay, obs, act, p0 = nw.windows, nw.layout, nw.obs, nw.action, nw.p0
@@ -94,6 +107,7 @@ def trainer(name: str, device: str, terms: str = "full"):
     """A function that runs ``n`` training iterations of a preset and returns the seconds."""
     from mpreg.policy.config import LossWeights, setting_weights
     from mpreg.policy.model import Batch
+    from mpreg.policy.train import noisy_points
 
     cfg, ds, win, model, (obs, act, p0) = _model(name, device)
     model.train()
@@ -104,6 +118,7 @@ def trainer(name: str, device: str, terms: str = "full"):
     if cfg.policy.obs_mode == "image":
         images = [torch.from_numpy(ep["image"]) for ep in ds.episodes]
     bs = cfg.batch_size
+    groups = model.layout.groups
     in_frame = bool(cfg.policy.task_frame)  # windows already as the network sees them
 
     def step():
@@ -112,7 +127,10 @@ def trainer(name: str, device: str, terms: str = "full"):
         if images is not None:
             fi = win.frame_index[idx.numpy()]
             img = torch.stack([torch.stack([images[e][s] for e, s in row]) for row in fi])
-        b = Batch(obs[idx], act[idx], p0[idx], img, in_frame)
+        o = obs[idx]
+        if cfg.obs_noise_m > 0:  # as policy.train.draw_batch does
+            o = noisy_points(o, groups, cfg.obs_noise_m, gen)
+        b = Batch(o, act[idx], p0[idx], img, in_frame)
         loss, _ = model.compute_loss(b, w, gen)
         opt.zero_grad()
         loss.backward()
@@ -159,9 +177,7 @@ def train_speeds(
 
 
 def preset_iterations(name: str) -> int:
-    from mpreg.policy.config import preset
-
-    return preset(name).iterations
+    return _config(name).iterations
 
 
 def main() -> None:

@@ -70,6 +70,6 @@ CLASSES=${CLASSES:-seen,geometry,pose}
   > "$OUT/competence_recovery_summary.jsonl"
 "$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" --classes "$CLASSES" \
   --table | tee "$OUT/competence_recovery_table.md"
-"$PY" bench/bench_policy.py --presets cpu cpu-object cpu-object-contact --train-iters 100 \
-  --rounds 3 \
+"$PY" bench/bench_policy.py --presets cpu cpu-object cpu-object-contact \
+  cpu-object-contact+obs_noise_m=0.0005 --train-iters 100 --rounds 3 \
   > "$OUT/bench_policy_recovery.json"

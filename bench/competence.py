@@ -175,8 +175,9 @@ def main() -> None:
         rows = summarize(Path(a.summarize), [c for c in a.classes.split(",") if c] or None)
         if a.table:
             print(markdown_table(rows))
-        for row in [] if a.table else rows:
-            print(json.dumps(row), flush=True)
+        else:
+            for row in rows:
+                print(json.dumps(row), flush=True)
         return
 
     import torch

@@ -14,6 +14,10 @@
 # before measuring (docs/policy.md, "Competence, second attempt"):
 #   rc-noise          obs_noise_m=0.0005: 0.5 mm Gaussian offsets on the observed points
 #   rc-lr3e-4         lr=0.0003: a third of the preset's peak learning rate (same cosine)
+# and, since the cost-competence curve shows no evidence that 24 000 iterations saturate
+# `cpu-object` and the target allows twice its training cost:
+#   rc-noise-48k      rc-noise with iterations=48000 (2x cpu-object; same warm-up, cosine
+#                     over the whole budget)
 # Resumable: each (configuration, seed) is one JSON line in $OUT/competence_recovery.jsonl and
 # is skipped when already there; an interrupted training resumes from its last.pt. The summary
 # (pooled per class with Wilson 95 %, per-seed rates, worst seed, between-seed chi-square) is
@@ -44,13 +48,16 @@ jobs_list() {
       baseline) echo "baseline cpu-object seen-n15-seed0 -" ;;
       rc-noise) echo "rc-noise cpu-object-contact seen-recovery-n15-seed0 obs_noise_m=0.0005" ;;
       rc-lr3e-4) echo "rc-lr3e-4 cpu-object-contact seen-recovery-n15-seed0 lr=0.0003" ;;
+      rc-noise-48k) echo "rc-noise-48k cpu-object-contact seen-recovery-n15-seed0 obs_noise_m=0.0005,iterations=48000" ;;
       *) echo "competence_recovery: unknown configuration $cfg" >&2; exit 2 ;;
     esac
   done
 }
-one() {  # tag preset demos override(- for none) seed
-  local over=()
-  [ "$4" = - ] || over=(--override "$4")
+one() {  # tag preset demos overrides(comma-separated key=value, - for none) seed
+  local over=() kv
+  if [ "$4" != - ]; then
+    for kv in ${4//,/ }; do over+=(--override "$kv"); done
+  fi
   "$PY" bench/competence.py --tag "$1" --preset "$2" --demos "$3" "${over[@]}" --seeds "$5" \
     --n "$N" --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
     --jsonl "$OUT/competence_recovery.jsonl" > /dev/null

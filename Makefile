@@ -25,8 +25,11 @@ demo: $(STAMP)
 # `make test`: the whole suite, in TEST_WORKERS pytest-xdist workers (tests/conftest.py: one
 # PostgreSQL database per worker, one worker per test module, the Ray and chromium tests on one
 # worker each). `make test-fast`: the same without the tests marked `slow` (the inner loop).
-TEST_WORKERS ?= 2
-PYTEST_XDIST = -n $(TEST_WORKERS) --dist loadgroup
+# Three workers on two cores: the suite spends much of its time waiting on the subprocesses,
+# servers and fsyncs it starts (2026-12-17, this 2-core AMD EPYC: 731 s with -n 2, 554 s
+# with -n 3, 564 s with -n 4); --no-loadscope-reorder keeps conftest's order, slow groups first.
+TEST_WORKERS ?= 3
+PYTEST_XDIST = -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 
 test: $(STAMP)
 	$(BIN)/ruff check .

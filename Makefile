@@ -26,10 +26,11 @@ demo: $(STAMP)
 # PostgreSQL database per worker, one worker per test module, the Ray and chromium tests on one
 # worker each). `make test-fast`: the same without the tests marked `slow` (the inner loop).
 # Three workers on two cores: the suite spends much of its time waiting on the subprocesses,
-# servers and fsyncs it starts (2026-12-17, this 2-core AMD EPYC: 731 s with -n 2, 554 s
-# with -n 3, 564 s with -n 4); --no-loadscope-reorder keeps conftest's order, slow groups first.
+# servers and fsyncs it starts (2026-12-17, this 2-core AMD EPYC, the same load each time:
+# 731 s with -n 2, 554 s with -n 3, 564 s with -n 4; queueing the slow groups first instead
+# of xdist's largest-group-first order gave 622 s with -n 3, so xdist's order stays).
 TEST_WORKERS ?= 3
-PYTEST_XDIST = -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
+PYTEST_XDIST = -n $(TEST_WORKERS) --dist loadgroup
 
 test: $(STAMP)
 	$(BIN)/ruff check .

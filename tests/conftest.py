@@ -136,25 +136,12 @@ def behind_the_triggers():
     return edit_behind_triggers
 
 
-def _group(item) -> str:
-    """The xdist group a test runs in: its own ``xdist_group`` mark, else its module."""
-    mark = item.get_closest_marker("xdist_group")
-    return str(mark.kwargs.get("name", mark.args[0] if mark.args else "")) if mark else ""
-
-
 def pytest_collection_modifyitems(config, items) -> None:
     """Under pytest-xdist (``make test``: ``--dist loadgroup``) each test module runs on one
     worker, so its module-scoped fixtures are built once; a test that names its own
-    ``xdist_group`` (a Ray cluster, chromium: one at a time) joins that group instead.
-
-    Groups holding a test marked ``slow`` are queued first (``make test`` passes
-    ``--no-loadscope-reorder``, so xdist hands groups out in this order): the long end-to-end
-    groups then start while the many short ones fill the other workers, instead of one of
-    them starting last and running alone at the end."""
+    ``xdist_group`` (a Ray cluster, chromium: one at a time) joins that group instead."""
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
-    slow = {_group(i) for i in items if i.get_closest_marker("slow") is not None}
-    items.sort(key=lambda i: _group(i) not in slow)  # stable: collection order within each

@@ -388,6 +388,9 @@ def datasette_app(served: Served) -> Any:
     mounted at /report/."""
     from datasette.app import Datasette
 
+    from mpreg.analysis.browse_errors import use_one_line_errors
+
+    use_one_line_errors()  # a missing table or bad SQL: one line on stderr, not a traceback
     mounts = [("report", str(served.report_dir))] if served.report_dir else []
     return Datasette(
         immutables=[str(served.db_path)],
@@ -419,8 +422,8 @@ def run_server(served: Served, host: str = "127.0.0.1", port: int = 8001) -> Non
     import rich
     import uvicorn
 
-    # Datasette prints the traceback of every request error (bad SQL, a missing table) on
-    # rich's global console, stdout: send that console to stderr, so stdout stays data.
+    # Request errors print one line (analysis/browse_errors.py); anything else Datasette
+    # writes on rich's global console goes to stderr, so stdout stays data.
     rich.reconfigure(stderr=True)
     ds = datasette_app(served)
     asyncio.run(ds.invoke_startup())

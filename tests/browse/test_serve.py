@@ -191,15 +191,31 @@ def test_serve_says_where_it_serves_in_the_one_format(finished_study):
                         break
             except OSError:
                 time.sleep(0.3)
-        with pytest.raises(urllib.error.HTTPError) as bad:  # a user's bad SQL in the browser
-            urllib.request.urlopen(f"http://127.0.0.1:{port}/finished?sql=selec+1", timeout=10)
-        assert bad.value.code == 400
+        bad_requests = {  # a user's bad SQL, a table that is not there (page and JSON)
+            "/finished?sql=selec+1": 400,
+            "/finished/no_such_table": 404,
+            "/finished/no_such_table.json": 404,
+        }
+        for path, code in bad_requests.items():
+            with pytest.raises(urllib.error.HTTPError) as bad:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=10)
+            assert bad.value.code == code, path
+            body = bad.value.read().decode()
+            assert ("Table not found" in body) == ("no_such_table" in path), body[:500]
     finally:
         proc.terminate()
         out, err = proc.communicate(timeout=30)
     url = f"http://127.0.0.1:{port}/"
     assert out.splitlines()[0] == "serving" and not out.lstrip().startswith("{"), out
-    assert "Traceback" not in out  # Datasette's report of the bad SQL is not data: stderr
+    # each bad request is one line on stderr (Datasette's default prints a traceback with its
+    # locals for every one): nothing of it on stdout, no traceback anywhere
+    assert "Traceback" not in out + err and "mpreg serve:" not in out, err
+    said = [ln for ln in err.splitlines() if ln.startswith("mpreg serve: ")]
+    assert [ln.split(": ")[1].split(" ") for ln in said] == [
+        ["400", "GET", "/finished"], ["404", "GET", "/finished/no_such_table"],
+        ["404", "GET", "/finished/no_such_table.json"],
+    ], err  # fmt: skip
+    assert said[1].endswith(": Table not found"), said
     rows = {ln.split("│")[1].strip(): ln.split("│")[2].strip()
             for ln in out.splitlines() if ln.count("│") == 3}  # fmt: skip
     assert rows == {"url": url, "database": "finished", "blinded": "False", "report": ""}, out

@@ -33,7 +33,8 @@ from mpreg.sim.observation import build_state
 if TYPE_CHECKING:
     from mpreg.runner.real import Calibration
 
-# Defaults of the criteria when a spec does not carry them (those of mpreg.sim.env.EnvConfig).
+# Defaults of the criteria when a spec does not carry them: those of mpreg.sim.env.EnvConfig,
+# copied so a real-robot trial never imports MuJoCo (tests/runner/test_real_robot.py pins them).
 DEFAULT_CRITERIA: dict[str, Any] = {
     "task_budget_s": 25.0, "seat_tolerance_m": 0.003, "dwell_s": 0.5, "force_limit_n": 60.0,
     "workspace_low": (0.15, -0.45, -0.01), "workspace_high": (0.85, 0.45, 0.60),

@@ -328,3 +328,17 @@ def test_sdk_error_mid_trial_stops_the_arm_and_the_operator_decides(ledger, cali
     assert fake.stopped == 1 and "rpc timeout" in out.getvalue()
     assert json.loads(trial["run_params"])["realised"]["real"]["error"].startswith("RuntimeError")
     fn.close()
+
+
+def test_real_criteria_defaults_are_the_simulators():
+    """The real runner keeps its own copy of the criteria's defaults (it must not import
+    MuJoCo); this pins the copy to `EnvConfig`'s, so a changed default cannot drift apart."""
+    from dataclasses import fields
+
+    from mpreg.runner import real_rollout as rr
+    from mpreg.sim.env import EnvConfig
+
+    sim = {f.name: f.default for f in fields(EnvConfig)}
+    assert rr.DEFAULT_CRITERIA == {k: sim[k] for k in rr.DEFAULT_CRITERIA}
+    assert (rr.MAX_TARGET_LEAD_M, rr.MAX_TARGET_LEAD_RAD) == (
+        sim["max_target_lead_m"], sim["max_target_lead_rad"])  # fmt: skip

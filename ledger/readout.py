@@ -183,14 +183,6 @@ def corrections(ledger: Any, sel: Selection | None = None) -> list[dict[str, Any
 
 
 # ----------------------------------------------------------------------- metric arrays
-def present_metrics(ledger: Any) -> list[str]:
-    """Metric columns with at least one non-null value in the ledger (one aggregate query)."""
-    sql = "SELECT " + ", ".join(f"COUNT({m})" for m in METRICS) + " FROM trials"
-    with ledger.engine.connect() as conn:
-        row = conn.exec_driver_sql(sql).first()
-    return [m for m, n in zip(METRICS, row, strict=True) if n]
-
-
 def metric_rows(
     ledger: Any,
     sel: Selection | None,
@@ -200,7 +192,7 @@ def metric_rows(
 ):
     """Kept covered trials' metrics as arrays: ``(setting codes, effective success 0/1,
     values[n, k], metrics)`` (None when no metric or setting), trials of other settings and
-    trials without any of ``metrics`` (default: `present_metrics`) left out.
+    trials without any of ``metrics`` (default: the metric columns holding a value) left out.
 
     Setting codes index ``settings``. With ``conditions``, two columns follow the metrics in
     ``values``: the trial's checkpoint id and its condition's index in ``conditions``

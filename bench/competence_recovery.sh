@@ -27,12 +27,13 @@
 # Usage: bash bench/competence_recovery.sh   (from the repository root)
 # Cost on this 2-core machine (two jobs side by side, one thread each): one 24 000-iteration
 # training is 14 core-minutes idle (29 it/s), 25-40 under load, plus about 5 min of rollouts
-# (160) per checkpoint: 9 measurements are about 2.5-4 h with JOBS=2 on an idle machine.
+# (160) per checkpoint (rc-noise-48k's trainings twice that): the 18 measurements of the six
+# configurations are about 6-9 h with JOBS=2 on an idle machine.
 set -euo pipefail
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-runs/competence}
 SEEDS=${SEEDS:-"0 1 2"}
-CONFIGS=${CONFIGS:-"recovery recovery-contact contact rc-noise rc-lr3e-4"}
+CONFIGS=${CONFIGS:-"recovery recovery-contact contact rc-noise rc-lr3e-4 rc-noise-48k"}
 JOBS=${JOBS:-2}
 N=${N:-40}
 SEED0=${SEED0:-2400000}

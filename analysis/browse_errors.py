@@ -31,9 +31,8 @@ def _status(exception: BaseException) -> tuple[int, dict[str, Any], Any, str | N
     return 500, {}, str(exception), None
 
 
-def one_line(status: int, method: str, path: str, exception: BaseException) -> str:
+def one_line(status: int, method: str, path: str, message: Any, exception: BaseException) -> str:
     """The stderr line for one failed request (the exception's type where the server failed)."""
-    _s, _i, message, _t = _status(exception)
     text = " ".join(str(message).split())
     if status >= 500:
         text = f"{type(exception).__name__}: {text}"
@@ -46,7 +45,7 @@ def handle_exception(datasette: Any, request: Any, exception: BaseException) -> 
 
     async def inner() -> Any:
         status, info, message, title = _status(exception)
-        print(one_line(status, request.method, request.path, exception), file=sys.stderr)
+        print(one_line(status, request.method, request.path, message, exception), file=sys.stderr)
         info.update({"ok": False, "error": message, "status": status, "title": title})
         headers: dict[str, str] = {}
         if datasette.cors:

@@ -4,6 +4,11 @@ Under pytest-xdist (``make test`` runs ``-n 3``) each worker gets a database of 
 the one server: ``pytest_configure`` creates ``<database>_<worker>`` and points
 ``MPREG_TEST_POSTGRES_URL`` (which the tests and the CLI subprocesses they start read) at it,
 so the workers' schema resets never touch each other's tables.
+
+The suite runs on the reference kernels (``mpreg.runner.kernels``: numpy and torch capped at
+AVX2), set here before either is imported and inherited by the xdist workers and every
+subprocess a test starts: its byte pins (the solo smoke checkpoint, study v3's golden report)
+were taken on an AVX2 machine, and AVX-512 kernels round differently in the last digits.
 """
 
 from __future__ import annotations
@@ -11,6 +16,10 @@ from __future__ import annotations
 import os
 
 import pytest
+
+from mpreg.runner.kernels import apply_reference_kernels
+
+apply_reference_kernels()
 
 PG_ENV = "MPREG_TEST_POSTGRES_URL"
 

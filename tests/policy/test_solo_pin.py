@@ -1,6 +1,7 @@
 """A solo training stays byte-for-byte what it was before ensembles existed.
 
-Pinned on this project's torch build (CPU, one thread): the sha256 of the smoke run's final
+Pinned on this project's torch build (CPU, one thread, on the reference kernels that
+tests/conftest.py sets: AVX-512 kernels train other bytes): the sha256 of the smoke run's final
 EMA tensors and of its meta (without the software and library version fields, which change
 with every release). Pinned before `policy/ensemble.py` was written; if a torch upgrade moves
 these, the upgrade re-pins them in its own commit, never a change to training.

@@ -40,6 +40,9 @@ SEED0=${SEED0:-2400000}
 PROTOCOL=${PROTOCOL:-data/protocols/recovery-cpu.toml}
 mkdir -p "$OUT"
 export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl} PY OUT N SEED0 PROTOCOL
+# numpy and torch on their AVX2 kernels (mpreg.runner.kernels): the measured lines were trained
+# on an AVX2 machine, and an AVX-512 one trains other weights unless capped (docs/policy.md)
+eval "$("$PY" -m mpreg.runner.kernels --export)"
 jobs_list() {
   for cfg in $CONFIGS; do
     case $cfg in

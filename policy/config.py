@@ -6,7 +6,8 @@ Nothing here imports torch, so the CLI can validate a preset or a setting before
   L = L_diff + λ_BC·L_BC + λ_J·L_J + λ_C·L_C + λ_eqv·L_eqv + λ_G·L_generic.
 * `setting_weights(name)` gives this project's default weights for each Table I setting; a
   protocol that declares its own weights passes a `LossWeights` to `train` explicitly.
-* `PRESETS` holds the three presets (`smoke`, `cpu`, `paper`) as plain nested dicts;
+* `PRESETS` holds the presets (`smoke`, `cpu`, `cpu-object` and its variants, `cpu-image`,
+  `paper`) as plain nested dicts;
   `preset(name)` turns one into a `TrainConfig`.
 """
 
@@ -417,6 +418,17 @@ PRESETS["cpu-object"] = _variant(
 # its distance from the bore axis: the regime where "beside the bore" and "entering it" differ.
 PRESETS["cpu-object-contact"] = _variant(
     PRESETS["cpu-object"], policy={"contact_scales": [1.0, 0.003, 0.002]}
+)
+
+
+# Issue 23's best state configuration (docs/policy.md, "Competence, second attempt",
+# `rc-noise-48k`): cpu-object-contact trained on the recovery demonstrations
+# (data/demos/seen-recovery-n15-seed0) with 0.5 mm Gaussian input noise on the observed points,
+# for twice cpu-object's iterations (twice its training cost: the target's limit); the warm-up
+# as before, the cosine over the whole budget. The demonstrations are the protocol's pin, not
+# the preset's: trained on seen-n15-seed0 it is another configuration, never measured.
+PRESETS["cpu-recovery"] = _variant(
+    PRESETS["cpu-object-contact"], obs_noise_m=0.0005, iterations=48000
 )
 
 

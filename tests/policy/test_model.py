@@ -86,6 +86,7 @@ def test_presets_are_data_and_round_trip():
         "cpu",
         "cpu-object",
         "cpu-object-contact",
+        "cpu-recovery",
         "cpu-image",
         "paper",
     }
@@ -100,6 +101,9 @@ def test_presets_are_data_and_round_trip():
     assert contact.policy.contact_scales and contact.replace(
         policy={"contact_scales": []}
     ).to_dict() == preset("cpu-object").to_dict() | {"preset": "cpu-object-contact"}
+    # issue 23's rc-noise-48k, as measured (cpu-object-contact with two overrides), by name
+    measured = preset("cpu-object-contact", obs_noise_m=0.0005, iterations=48000)
+    assert preset("cpu-recovery").to_dict() == measured.to_dict() | {"preset": "cpu-recovery"}
     assert preset("cpu-image").policy.obs_mode == "image"
     assert preset("cpu-image").policy.image_trunk == "small"
     assert preset("smoke", iterations=7).iterations == 7

@@ -18,12 +18,15 @@
 # `cpu-object` and the target allows twice its training cost:
 #   rc-noise-48k      rc-noise with iterations=48000 (2x cpu-object; same warm-up, cosine
 #                     over the whole budget)
+# and item 4, the image preset (cpu-image, 32 000 iterations = 6x cpu's cost) on the recovery
+# demonstrations rendered at 64 px, training seeds $IMAGE_SEEDS (default 0; empty skips it),
+# rolled out on seen and lighting (its own JSON lines: $OUT/competence_image.jsonl).
 # Resumable: each (configuration, seed) is one JSON line in $OUT/competence_recovery.jsonl and
 # is skipped when already there; an interrupted training resumes from its last.pt. The summary
 # (pooled per class with Wilson 95 %, per-seed rates, worst seed, between-seed chi-square) is
 # written to $OUT/competence_recovery_summary.jsonl and as docs/policy.md's markdown table to
-# $OUT/competence_recovery_table.md, then the training cost of the presets side
-# by side (bench_policy.py, one process, interleaved rounds).
+# $OUT/competence_recovery_table.md (the image preset's: competence_image_table.md), then the
+# training cost of the presets side by side (bench_policy.py, one process, interleaved rounds).
 # Usage: bash bench/competence_recovery.sh   (from the repository root)
 # Cost on this 2-core machine (two jobs side by side, one thread each): one 24 000-iteration
 # training is 14 core-minutes idle (29 it/s), 25-40 under load, plus about 5 min of rollouts
@@ -81,6 +84,28 @@ CLASSES=${CLASSES:-seen,geometry,pose}
   > "$OUT/competence_recovery_summary.jsonl"
 "$PY" bench/competence.py --summarize "$OUT/competence_recovery.jsonl" --classes "$CLASSES" \
   --table | tee "$OUT/competence_recovery_table.md"
-"$PY" bench/bench_policy.py --presets cpu cpu-object cpu-object-contact \
-  cpu-object-contact+obs_noise_m=0.0005 --train-iters 100 --rounds 3 \
-  > "$OUT/bench_policy_recovery.json"
+# Item 4, the image preset with what (1)-(3) established that an image policy may use: the
+# recovery demonstrations, rendered at 64 px from the pinned trajectories (actions and
+# proprioception bit-identical to seen-recovery-n15-seed0); not the contact features (pin depth
+# and bore offset are privileged state) nor the input noise (state only). 32 000 iterations:
+# 6x the cpu preset's training cost at an image iteration's 2.2x (bench_policy.py). Rolled out
+# on seen and lighting (lighting is live for an image policy), same env seeds.
+IMAGE_SEEDS=${IMAGE_SEEDS:-0}
+IMAGE_DEMOS="$OUT/demos-recovery-image64"
+if [ -n "$IMAGE_SEEDS" ]; then
+  if ! ls "$IMAGE_DEMOS"/*.npz >/dev/null 2>&1; then
+    "$PY" -m mpreg.cli demos record --n 15 --seed 0 --disturbance 1 --obs-mode image \
+      --image-size 64 --out "$IMAGE_DEMOS" -q > /dev/null
+  fi
+  for seed in $IMAGE_SEEDS; do
+    "$PY" bench/competence.py --tag image-recovery-32k --preset cpu-image --demos "$IMAGE_DEMOS" \
+      --override iterations=32000 --seeds "$seed" --n "$N" --conditions seen,lighting \
+      --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
+      --jsonl "$OUT/competence_image.jsonl" > /dev/null
+  done
+  "$PY" bench/competence.py --summarize "$OUT/competence_image.jsonl" --classes seen,lighting \
+    --table | tee "$OUT/competence_image_table.md"
+fi
+# The training cost of the presets side by side (one process, interleaved rounds)
+"$PY" bench/bench_policy.py --presets cpu cpu-object cpu-object-contact cpu-recovery cpu-image \
+  --train-iters 100 --rounds 3 > "$OUT/bench_policy_recovery.json"

@@ -135,7 +135,7 @@ def markdown_table(rows: list[dict]) -> str:
     head = ["configuration", *classes, "pooled", "per seed (pooled)", "worst seed", "between seeds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [f"`{r['tag']}` ({r['seeds']} seeds)"]
+        cells = [f"`{r['tag']}` ({r['seeds']} seed{'s' if r['seeds'] != 1 else ''})"]
         for c in classes:
             k, n, lo, hi = r["per_class"][c]
             cells.append(f"{k}/{n} = {_pct(k / n)} % ({_pct(lo)}–{_pct(hi)})")

@@ -37,19 +37,20 @@ _NUMPY_GROUPS = ("AVX512_ICL", "AVX512_SPR")
 def apply_reference_kernels(environ: MutableMapping[str, str] | None = None) -> None:
     """Set the reference-kernel variables (those not already set) in ``environ``.
 
-    Raises RuntimeError when numpy or torch is already imported in this process and
-    ``environ`` is this process's: they read the variables at import, so setting them later
-    would claim kernels that are not in use.
+    Raises RuntimeError when one must be set, ``environ`` is this process's and numpy or
+    torch is already imported: they read the variables at import, so setting them later
+    would claim kernels that are not in use (nothing is set then).
     """
     env = os.environ if environ is None else environ
-    if env is os.environ:
+    missing = [k for k in REFERENCE_KERNELS if k not in env]
+    if missing and env is os.environ:
         late = [m for m in ("numpy", "torch") if m in sys.modules]
         if late:
             raise RuntimeError(
                 f"reference kernels must be set before {' and '.join(late)} is imported"
             )
-    for key, value in REFERENCE_KERNELS.items():
-        env.setdefault(key, value)
+    for key in missing:
+        env[key] = REFERENCE_KERNELS[key]
 
 
 def kernels_in_use() -> dict[str, Any]:

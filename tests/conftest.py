@@ -19,7 +19,12 @@ import pytest
 
 from mpreg.runner.kernels import apply_reference_kernels
 
-apply_reference_kernels()
+try:
+    apply_reference_kernels()
+except RuntimeError as exc:  # a plugin imported numpy or torch first: say how to run instead
+    raise pytest.UsageError(
+        f'{exc}; export them first: eval "$(python -m mpreg.runner.kernels --export)"'
+    ) from None
 
 PG_ENV = "MPREG_TEST_POSTGRES_URL"
 

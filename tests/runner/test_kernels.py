@@ -20,9 +20,12 @@ def test_the_suite_runs_on_the_reference_kernels():
     assert k["env"] == {key: os.environ[key] for key in REFERENCE_KERNELS}
 
 
-def test_applying_after_import_is_refused_and_a_given_mapping_keeps_its_values():
+def test_applying_after_import_is_refused_and_a_given_mapping_keeps_its_values(monkeypatch):
+    apply_reference_kernels()  # all set already (conftest): nothing to do, nothing refused
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
     with pytest.raises(RuntimeError, match="before numpy and torch is imported"):
         apply_reference_kernels()
+    assert "ONEDNN_MAX_CPU_ISA" not in os.environ  # nothing set after the fact
     env = {"ATEN_CPU_CAPABILITY": "default"}
     apply_reference_kernels(env)
     assert env["ATEN_CPU_CAPABILITY"] == "default"

@@ -43,18 +43,6 @@ def _pairs(items: list[str]) -> dict:
     return out
 
 
-def _kernels() -> dict:
-    """Which kernels torch dispatches to, and the ISA caps set in the environment: the
-    checkpoint bytes depend on them (AVX-512 and AVX2 machines differ; docs/policy.md)."""
-    import torch
-
-    caps = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS")
-    return {
-        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "isa_env": {k: os.environ[k] for k in caps if k in os.environ},
-    }
-
-
 def _key(row: dict) -> tuple:
     """What identifies one measurement in a JSONL file (for resuming)."""
     return (row["tag"], row["seed"], row["env_seed0"], row["n"], tuple(sorted(row["success"])))
@@ -198,6 +186,7 @@ def main() -> None:
     from mpreg.policy.config import LossWeights, preset
     from mpreg.policy.train import train
     from mpreg.runner.evaluate import evaluate_checkpoint
+    from mpreg.runner.kernels import kernels_in_use
     from mpreg.sim.demos import machine_family
 
     torch.set_num_threads(1)
@@ -255,8 +244,8 @@ def main() -> None:
             "resumed_from": res.resumed_from,
             "wall_seconds": round(time.perf_counter() - t0, 1),
             "sha256": res.sha256,
-            # bit-identical training and physics hold per CPU family (docs/sim.md): say which
-            "machine": {**machine_family(), **_kernels()},
+            # bit-identical training holds per kernel set (docs/sim.md): say which
+            "machine": {**machine_family(), "kernels": kernels_in_use()},
             "success": {
                 r.condition: [r.successes, r.n, round(r.wilson[0], 3), round(r.wilson[1], 3)]
                 for r in evals

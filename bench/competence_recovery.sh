@@ -18,7 +18,7 @@
 # `cpu-object` and the target allows twice its training cost:
 #   rc-noise-48k      rc-noise with iterations=48000 (2x cpu-object; same warm-up, cosine
 #                     over the whole budget)
-# and item 4, the image preset (cpu-image, 32 000 iterations = 6x cpu's cost) on the recovery
+# and item 4, the image preset (cpu-image, 32 000 iterations: 5.5x cpu's cost) on the recovery
 # demonstrations rendered at 64 px, training seeds $IMAGE_SEEDS (default 0; empty skips it),
 # rolled out on seen and lighting (its own JSON lines: $OUT/competence_image.jsonl).
 # Resumable: each (configuration, seed) is one JSON line in $OUT/competence_recovery.jsonl and
@@ -88,7 +88,8 @@ CLASSES=${CLASSES:-seen,geometry,pose}
 # recovery demonstrations, rendered at 64 px from the pinned trajectories (actions and
 # proprioception bit-identical to seen-recovery-n15-seed0); not the contact features (pin depth
 # and bore offset are privileged state) nor the input noise (state only). 32 000 iterations:
-# 6x the cpu preset's training cost at an image iteration's 2.2x (bench_policy.py). Rolled out
+# 5.5x the cpu preset's training cost at an image iteration's 2.07x (bench_policy.py,
+# 2026-12-25), inside the 6x. Rolled out
 # on seen and lighting (lighting is live for an image policy), same env seeds.
 IMAGE_SEEDS=${IMAGE_SEEDS:-0}
 IMAGE_DEMOS="$OUT/demos-recovery-image64"

@@ -35,6 +35,9 @@ def test_competence_lines_resume_and_summarize(tmp_path, monkeypatch, capsys):
     assert [r["seed"] for r in rows] == [0, 1]
     assert rows[0]["demos_sha256"].startswith("5951f1f74f00")
     assert all(set(r["success"]) == {"seen"} and r["n"] == 1 for r in rows)
+    # each line says what it ran on: the CPU and the kernels (the suite's reference kernels)
+    assert rows[0]["machine"]["vendor"] and rows[0]["machine"]["kernels"]["env"]
+    assert rows[0]["machine"]["kernels"]["torch_cpu_capability"] == "AVX2"
     capsys.readouterr()
     monkeypatch.setattr(sys, "argv", [*args, "--seeds", "1"])
     mod.main()  # already measured: nothing trained, nothing appended

@@ -86,8 +86,11 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[0] * b[1] - a[1] * b[0]])  # fmt: skip
 
 
-# Within this angle (rad) of a half turn the rotation vector comes from scipy (see below).
-NEAR_HALF_TURN = 1e-3
+# Within this angle (rad) of a half turn the rotation vector comes from scipy (see below). The
+# closed form's angle (acos of the trace) loses accuracy as the angle nears pi: a round trip is
+# off by 7e-10 at 1e-3 from it (a case hypothesis found), 8e-11 at 2e-3 and 1e-11 at 1e-2.
+# The sim's calls take per-step rotations, far from a half turn, so their bytes are unchanged.
+NEAR_HALF_TURN = 1e-2
 
 
 def rotvec_from_matrix(r: np.ndarray) -> np.ndarray:

@@ -55,6 +55,14 @@ angles = st.one_of(st.floats(0.0, math.pi - 1e-12), near_pi)
 rotations = st.tuples(axes, st.one_of(angles, st.just(math.pi))).map(lambda t: rodrigues(*t))
 
 
+def test_a_rotation_just_outside_the_old_half_turn_band_round_trips():
+    """Hypothesis's find: 1.6 mrad short of a half turn the closed form was off by 5e-10."""
+    r = rodrigues(np.array([0.0, 1.0, 1.0]) / math.sqrt(2.0), 3.1399995416513793)
+    np.testing.assert_allclose(
+        spaces.matrix_from_rotvec(spaces.rotvec_from_matrix(r)), r, atol=1e-10
+    )
+
+
 def test_half_turn_keeps_the_axis_signs():
     """The issue's case: a near half turn about (1, -1, 0) came back about (1, 1, 0)."""
     for delta in (0.0, 1e-9, 1e-7, 5e-7, 1e-6):

@@ -30,10 +30,6 @@ REFERENCE_KERNELS: dict[str, str] = {
 }
 
 
-# numpy's AVX-512 dispatch groups named above (its single AVX512* flags stay set when disabled)
-_NUMPY_GROUPS = ("AVX512_ICL", "AVX512_SPR")
-
-
 def apply_reference_kernels(environ: MutableMapping[str, str] | None = None) -> None:
     """Set the reference-kernel variables (those not already set) in ``environ``.
 
@@ -55,15 +51,14 @@ def apply_reference_kernels(environ: MutableMapping[str, str] | None = None) -> 
 
 def kernels_in_use() -> dict[str, Any]:
     """What this process computes with: torch's ATen capability, numpy's enabled x86 targets
-    and the reference-kernel variables as set (recorded beside measurements)."""
+    (as `sim.demos.machine_family` reads them) and the reference-kernel variables as set."""
     import torch
-    from numpy._core._multiarray_umath import __cpu_features__ as feats
+
+    from mpreg.sim.demos import machine_family
 
     return {
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "numpy_simd": sorted(
-            k for k, v in feats.items() if v and (k.startswith("X86_V") or k in _NUMPY_GROUPS)
-        ),
+        "numpy_simd": machine_family()["numpy_simd"],
         "env": {k: os.environ[k] for k in REFERENCE_KERNELS if k in os.environ},
     }
 

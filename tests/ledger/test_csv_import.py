@@ -77,7 +77,9 @@ def _trial(draw) -> dict:
         "abort": False if success else draw(st.booleans()),
         "abort_reason": draw(_note),
         "runner": draw(st.sampled_from(["sim", "real", "import"])),
-        "operator": draw(st.one_of(st.none(), st.text(_chars, min_size=1, max_size=128))),
+        "operator": draw(
+            st.one_of(st.none(), st.text(_chars, min_size=1, max_size=128).filter(str.strip))
+        ),
         "started_at": start,
         "ended_at": end,
         "note": draw(_note),

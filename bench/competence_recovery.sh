@@ -19,7 +19,8 @@
 #   rc-noise-48k      rc-noise with iterations=48000 (2x cpu-object; same warm-up, cosine
 #                     over the whole budget)
 # and item 4, the image preset (cpu-image, 32 000 iterations: 5.5x cpu's cost) on the recovery
-# demonstrations rendered at 64 px, training seeds $IMAGE_SEEDS (default 0; empty skips it),
+# demonstrations rendered at 64 px, training seeds $IMAGE_SEEDS (default "0 1 2", JOBS side by
+# side; empty skips it),
 # rolled out on seen and lighting (its own JSON lines: $OUT/competence_image.jsonl).
 # Resumable: each (configuration, seed) is one JSON line in $OUT/competence_recovery.jsonl and
 # is skipped when already there; an interrupted training resumes from its last.pt. The summary
@@ -91,19 +92,24 @@ CLASSES=${CLASSES:-seen,geometry,pose}
 # 5.5x the cpu preset's training cost at an image iteration's 2.07x (bench_policy.py,
 # 2026-12-25), inside the 6x. Rolled out
 # on seen and lighting (lighting is live for an image policy), same env seeds.
-IMAGE_SEEDS=${IMAGE_SEEDS:-0}
+IMAGE_SEEDS=${IMAGE_SEEDS:-"0 1 2"}
 IMAGE_DEMOS="$OUT/demos-recovery-image64"
 if [ -n "$IMAGE_SEEDS" ]; then
   if ! ls "$IMAGE_DEMOS"/*.npz >/dev/null 2>&1; then
     "$PY" -m mpreg.cli demos record --n 15 --seed 0 --disturbance 1 --obs-mode image \
       --image-size 64 --out "$IMAGE_DEMOS" -q > /dev/null
   fi
-  for seed in $IMAGE_SEEDS; do
+  image_one() {  # seed
     "$PY" bench/competence.py --tag image-recovery-32k --preset cpu-image --demos "$IMAGE_DEMOS" \
-      --override iterations=32000 --seeds "$seed" --n "$N" --conditions seen,lighting \
+      --override iterations=32000 --seeds "$1" --n "$N" --conditions seen,lighting \
       --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
       --jsonl "$OUT/competence_image.jsonl" > /dev/null
-  done
+  }
+  export -f image_one
+  export IMAGE_DEMOS
+  # side by side, one core each (an image training is about 65 min at 8 it/s on one core of
+  # the 2-core family-26 machine with the other training beside it)
+  printf '%s\n' $IMAGE_SEEDS | xargs -P "$JOBS" -L 1 bash -c 'image_one "$@"' _
   "$PY" bench/competence.py --summarize "$OUT/competence_image.jsonl" --classes seen,lighting \
     --table | tee "$OUT/competence_image_table.md"
 fi

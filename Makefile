@@ -5,7 +5,7 @@ BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.mpreg-installed
 OUT    ?= out
 
-.PHONY: demo test test-fast lint bench clean
+.PHONY: demo test test-fast fuzz lint bench clean
 
 # constraints.txt: the versions the shipped demonstrations were recorded with. PYTHONWARNINGS
 # hides only setuptools' notice that every editable install of a package-dir layout prints
@@ -41,6 +41,13 @@ test-fast: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/pytest -q $(PYTEST_XDIST) -m "not slow"
+
+# `make fuzz`: the property tests on fresh random examples (`make test` draws the same ones
+# every run: tests/conftest.py's `gate` profile); FUZZ_SEED=N replays one run's draws.
+FUZZ_SEED ?=
+fuzz: $(STAMP)
+	$(BIN)/pytest -q $(PYTEST_XDIST) -m hypothesis --hypothesis-profile=explore \
+	  $(if $(FUZZ_SEED),--hypothesis-seed=$(FUZZ_SEED))
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(BIN)/python $$b || exit 1; done

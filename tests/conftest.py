@@ -26,6 +26,19 @@ except RuntimeError as exc:  # a plugin imported numpy or torch first: say how t
         f'{exc}; export them first: eval "$(python -m mpreg.runner.kernels --export)"'
     ) from None
 
+# Hypothesis (the property tests): ``gate``, the default, draws the same examples on every run
+# (derandomized: seeded from each test's source, so they change only with the test or
+# Hypothesis), so a CI run cannot fail on a new random draw; ``explore`` draws fresh ones
+# (``make fuzz``: ``-m hypothesis --hypothesis-profile=explore``, the plugin's own marker and
+# option; the option wins over this default). Both print the reproduction blob of a shrunk
+# failure; its example then becomes a fixed test (as test_sim_rotations.py's
+# ``test_a_rotation_just_outside_the_old_half_turn_band_round_trips``).
+from hypothesis import settings as _hypothesis_settings  # noqa: E402 - after the kernels
+
+_hypothesis_settings.register_profile("gate", derandomize=True, database=None, print_blob=True)
+_hypothesis_settings.register_profile("explore", derandomize=False, print_blob=True)
+_hypothesis_settings.load_profile("gate")
+
 PG_ENV = "MPREG_TEST_POSTGRES_URL"
 
 

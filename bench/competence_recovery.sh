@@ -7,8 +7,8 @@
 #   recovery          cpu-object          on data/demos/seen-recovery-n15-seed0  (item 1)
 #   contact           cpu-object-contact  on data/demos/seen-n15-seed0           (item 2 alone)
 #   recovery-contact  cpu-object-contact  on data/demos/seen-recovery-n15-seed0  (both)
-#   baseline          cpu-object          on data/demos/seen-n15-seed0 (CONFIGS=... to add it:
-#                     the issue-12 figure, 253/480, was measured on other env seeds)
+#   baseline          cpu-object          on data/demos/seen-n15-seed0 (neither change; the
+#                     issue-12 figure, 253/480, was measured on other env seeds; measured last)
 # and item 3 (less spread between seeds, same cost: same iterations and batch), each on
 # recovery-contact (cpu-object-contact, recovery demonstrations) with one change, chosen
 # before measuring (docs/policy.md, "Competence, second attempt"):
@@ -31,13 +31,14 @@
 # Usage: bash bench/competence_recovery.sh   (from the repository root)
 # Cost on this 2-core machine (two jobs side by side, one thread each): one 24 000-iteration
 # training is 14 core-minutes idle (29 it/s), 25-40 under load, plus about 5 min of rollouts
-# (160) per checkpoint (rc-noise-48k's trainings twice that): the 18 measurements of the six
-# configurations are about 6-9 h with JOBS=2 on an idle machine.
+# (160) per checkpoint (rc-noise-48k's trainings twice that): the 21 measurements of the seven
+# configurations are about 7-10 h with JOBS=2 on an idle machine, the three image trainings
+# (about 80 min each, side by side) 2.5-3 h more.
 set -euo pipefail
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-runs/competence}
 SEEDS=${SEEDS:-"0 1 2"}
-CONFIGS=${CONFIGS:-"recovery recovery-contact contact rc-noise rc-lr3e-4 rc-noise-48k"}
+CONFIGS=${CONFIGS:-"recovery recovery-contact contact rc-noise rc-lr3e-4 rc-noise-48k baseline"}
 JOBS=${JOBS:-2}
 N=${N:-40}
 SEED0=${SEED0:-2400000}

@@ -108,7 +108,7 @@ if [ -n "$IMAGE_SEEDS" ]; then
   }
   export -f image_one
   export IMAGE_DEMOS
-  # side by side, one core each (an image training is about 65 min at 8 it/s on one core of
+  # side by side, one core each (an image training is about 80 min at 7 it/s on one core of
   # the 2-core family-26 machine with the other training beside it)
   printf '%s\n' $IMAGE_SEEDS | xargs -P "$JOBS" -L 1 bash -c 'image_one "$@"' _
   "$PY" bench/competence.py --summarize "$OUT/competence_image.jsonl" --classes seen,lighting \

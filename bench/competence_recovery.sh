@@ -62,14 +62,15 @@ jobs_list() {
     esac
   done
 }
-one() {  # tag preset demos overrides(comma-separated key=value, - for none) seed
-  local over=() kv
+one() {  # tag preset demos overrides(comma-separated key=value, - for none) seed [jsonl conditions]
+  local over=() kv cond=()
   if [ "$4" != - ]; then
     for kv in ${4//,/ }; do over+=(--override "$kv"); done
   fi
+  if [ -n "${7:-}" ]; then cond=(--conditions "$7"); fi
   "$PY" bench/competence.py --tag "$1" --preset "$2" --demos "$3" "${over[@]}" --seeds "$5" \
-    --n "$N" --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
-    --jsonl "$OUT/competence_recovery.jsonl" > /dev/null
+    --n "$N" "${cond[@]}" --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
+    --jsonl "${6:-$OUT/competence_recovery.jsonl}" > /dev/null
 }
 export -f one
 # Configuration-major: a run stopped early leaves whole configurations (all seeds) measured,
@@ -100,17 +101,12 @@ if [ -n "$IMAGE_SEEDS" ]; then
     "$PY" -m mpreg.cli demos record --n 15 --seed 0 --disturbance 1 --obs-mode image \
       --image-size 64 --out "$IMAGE_DEMOS" -q > /dev/null
   fi
-  image_one() {  # seed
-    "$PY" bench/competence.py --tag image-recovery-32k --preset cpu-image --demos "$IMAGE_DEMOS" \
-      --override iterations=32000 --seeds "$1" --n "$N" --conditions seen,lighting \
-      --seed0 "$SEED0" --protocol "$PROTOCOL" --out "$OUT" \
-      --jsonl "$OUT/competence_image.jsonl" > /dev/null
-  }
-  export -f image_one
-  export IMAGE_DEMOS
   # side by side, one core each (an image training is about 80 min at 7 it/s on one core of
   # the 2-core family-26 machine with the other training beside it)
-  printf '%s\n' $IMAGE_SEEDS | xargs -P "$JOBS" -L 1 bash -c 'image_one "$@"' _
+  for seed in $IMAGE_SEEDS; do
+    echo "image-recovery-32k cpu-image $IMAGE_DEMOS iterations=32000 $seed" \
+      "$OUT/competence_image.jsonl seen,lighting"
+  done | xargs -P "$JOBS" -L 1 bash -c 'one "$@"' _
   "$PY" bench/competence.py --summarize "$OUT/competence_image.jsonl" --classes seen,lighting \
     --table | tee "$OUT/competence_image_table.md"
 fi
